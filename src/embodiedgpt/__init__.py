@@ -1,0 +1,13 @@
+"""EmbodiedGPT: vision-language pre-training via embodied chain of thought."""
+
+import os
+
+# transformers checks the hub for files unless told not to; nothing is ever fetched at run time here.
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from embodiedgpt.configs import EmbodiedGPTConfig  # noqa: E402
+from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration  # noqa: E402
+from embodiedgpt.processing.processor import EmbodiedGPTProcessor  # noqa: E402
+
+__version__ = "0.1.0"
+__all__ = ["EmbodiedGPTConfig", "EmbodiedGPTForConditionalGeneration", "EmbodiedGPTProcessor", "__version__"]

@@ -1,0 +1,280 @@
+"""EmbodiedGPT composed: vision encoder -> Embodied-former -> language projection -> LLaMA with prefix adapter.
+
+    pixels (B, 3, H, W) | (B, T, 3, H, W) ─► encode_visual ─► (B, L, Dv)
+        ─► former(queries, text) ─► z (B, N, D) ─► projection ─► z' (B, N, D')
+        ─► scattered into the <image>/<video> placeholder positions of the prompt ─► LLaMA ─► text
+
+For control, `instance_features` queries the former with the generated plan: z_instance = E(x_vis, x_plan, y_query).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from safetensors.torch import load_file, save_model
+from torch import nn
+from transformers.modeling_outputs import CausalLMOutputWithPast
+
+from embodiedgpt.configs import EmbodiedGPTConfig
+from embodiedgpt.models.embodied_former import EmbodiedFormer
+from embodiedgpt.models.language import PrefixAdapter, build_language_model
+from embodiedgpt.models.vision import VisionEncoder
+
+if TYPE_CHECKING:
+    from embodiedgpt.processing.processor import EmbodiedGPTProcessor
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+
+def _dtype(name: str) -> torch.dtype:
+    dtype = getattr(torch, name)
+    assert isinstance(dtype, torch.dtype)
+    return dtype
+
+
+class EmbodiedGPTForConditionalGeneration(nn.Module):
+    def __init__(self, config: EmbodiedGPTConfig, *, load_pretrained_llm: bool = True) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        self.vision = VisionEncoder(config.vision)
+        self.former = EmbodiedFormer(config.former, config.vision.hidden_size)
+        self.language_projection = nn.Linear(config.former.hidden_size, config.language.hidden_size)
+        self.language_model = build_language_model(config.language, load_pretrained=load_pretrained_llm)
+        self.adapter = PrefixAdapter(config.adapter, config.language) if config.adapter.enabled else None
+        if self.adapter is not None:
+            self.adapter.attach(self.language_model)
+        self.vision.to(_dtype(config.vision.dtype))
+        self.language_model.to(_dtype(config.language.dtype))
+        self.vision.requires_grad_(not config.vision.frozen)
+        self.language_model.requires_grad_(not config.language.frozen)
+        self.processor: EmbodiedGPTProcessor | None = None
+
+    # --- the visual path -----------------------------------------------------------------------------------------
+    def encode_visual(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) image or (B, T, 3, H, W) video -> visual tokens (B, L, Dv)."""
+        return self.vision(pixels)
+
+    def _visual_tokens(self, visual: torch.Tensor) -> torch.Tensor:
+        """Pixels (4-D / 5-D) are encoded; 3-D input is taken as precomputed visual tokens."""
+        if visual.dim() == 3:
+            if visual.shape[-1] != self.config.vision.hidden_size:
+                raise ValueError(
+                    f"visual tokens have width {visual.shape[-1]}; expected {self.config.vision.hidden_size}"
+                )
+            return visual
+        return self.encode_visual(visual)
+
+    def query(
+        self, visual: torch.Tensor, text_ids: torch.Tensor | None = None, text_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """z (B, N, D): the former's queries after reading `visual` (pixels or tokens) and sharing attention with
+        the text."""
+        return self.former(self._visual_tokens(visual), text_ids, text_mask)
+
+    def visual_prompts(
+        self, visual: torch.Tensor, text_ids: torch.Tensor | None = None, text_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """z' (B, N, D'): the soft visual prompts for the LLM."""
+        z = self.query(visual, text_ids, text_mask)
+        return self.language_projection(z.to(self.language_projection.weight.dtype))
+
+    def instance_features(self, visual: torch.Tensor, plan_text: str | Sequence[str] | None = None) -> torch.Tensor:
+        """z_instance (B, N, D) = E(x_vis, x_plan, y_query) for the policy; `plan_text` None queries without text."""
+        if plan_text is None:
+            return self.query(visual)
+        texts = [plan_text] if isinstance(plan_text, str) else list(plan_text)
+        if any(not t.strip() for t in texts):
+            raise ValueError("plan_text is empty; pass None to query the former without text")
+        encoded = self._require_processor("instance_features").encode_former_text(texts)
+        device = self.former.query_tokens.device
+        return self.query(
+            visual, encoded["former_input_ids"].to(device), encoded["former_attention_mask"].to(device)
+        )
+
+    # --- the language path ---------------------------------------------------------------------------------------
+    def _placeholder_mask(self, input_ids: torch.Tensor) -> torch.Tensor:
+        return (input_ids == self.config.image_token_id) | (input_ids == self.config.video_token_id)
+
+    def embed_inputs(self, input_ids: torch.Tensor, visual_prompts: torch.Tensor | None) -> torch.Tensor:
+        """Token embeddings with z' scattered into the placeholder positions: (B, S, D')."""
+        vocab = self.config.language.vocab_size
+        if int(input_ids.max()) >= vocab or int(input_ids.min()) < 0:
+            raise ValueError(f"input_ids must lie in [0, {vocab}); the tokenizer does not fit this model")
+        embeds = self.language_model.get_input_embeddings()(input_ids)
+        mask = self._placeholder_mask(input_ids)
+        counts = mask.sum(dim=1)
+        expected = 0 if visual_prompts is None else visual_prompts.shape[1]
+        for row, count in enumerate(counts.tolist()):
+            if count != expected:
+                raise ValueError(
+                    f"sample {row} has {count} visual placeholder tokens but {expected} were expected "
+                    f"({'no pixel_values given' if visual_prompts is None else 'former.num_query_tokens'}); "
+                    "build input_ids with EmbodiedGPTProcessor so that <image>/<video> is expanded"
+                )
+        if visual_prompts is None:
+            return embeds
+        return embeds.masked_scatter(mask.unsqueeze(-1), visual_prompts.to(embeds.dtype))
+
+    def _prepare(
+        self,
+        input_ids: torch.Tensor,
+        pixel_values: torch.Tensor | None,
+        former_input_ids: torch.Tensor | None,
+        former_attention_mask: torch.Tensor | None,
+    ) -> torch.Tensor:
+        prompts = None
+        if pixel_values is not None:
+            if pixel_values.shape[0] != input_ids.shape[0]:
+                raise ValueError(f"{pixel_values.shape[0]} visual inputs for a batch of {input_ids.shape[0]} prompts")
+            prompts = self.visual_prompts(pixel_values, former_input_ids, former_attention_mask)
+        return self.embed_inputs(input_ids, prompts)
+
+    def forward(
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        pixel_values: torch.Tensor | None = None,
+        labels: torch.Tensor | None = None,
+        former_input_ids: torch.Tensor | None = None,
+        former_attention_mask: torch.Tensor | None = None,
+    ) -> CausalLMOutputWithPast:
+        """Logits, and the next-token loss on `labels` (placeholder positions are always masked out)."""
+        embeds = self._prepare(input_ids, pixel_values, former_input_ids, former_attention_mask)
+        if labels is not None:
+            labels = labels.masked_fill(self._placeholder_mask(input_ids), -100)
+        return self.language_model(inputs_embeds=embeds, attention_mask=attention_mask, labels=labels)
+
+    @torch.no_grad()
+    def generate(
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        pixel_values: torch.Tensor | None = None,
+        former_input_ids: torch.Tensor | None = None,
+        former_attention_mask: torch.Tensor | None = None,
+        *,
+        max_new_tokens: int = 64,
+        do_sample: bool = False,
+        temperature: float = 1.0,
+        top_p: float = 1.0,
+        top_k: int = 0,
+        stop_strings: Sequence[str] | None = None,
+        use_cache: bool = True,
+        seed: int | None = None,
+    ) -> torch.Tensor:
+        """New token ids (B, <= max_new_tokens). Greedy by default; sampling with temperature / top-p / top-k.
+        `stop_strings` needs an attached processor (for its tokenizer); `seed` makes sampling reproducible."""
+        if max_new_tokens < 1:
+            raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
+        if do_sample and temperature <= 0:
+            raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+        embeds = self._prepare(input_ids, pixel_values, former_input_ids, former_attention_mask)
+        if attention_mask is None:
+            attention_mask = torch.ones_like(input_ids)
+        kwargs: dict[str, Any] = {
+            "max_new_tokens": max_new_tokens,
+            "do_sample": do_sample,
+            "use_cache": use_cache,
+            "pad_token_id": 0,
+        }
+        if do_sample:
+            kwargs.update(temperature=temperature, top_p=top_p, top_k=top_k)
+        if self.processor is not None:
+            tokenizer = self.processor.tokenizer
+            kwargs.update(eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id)
+        if stop_strings:
+            kwargs.update(stop_strings=list(stop_strings), tokenizer=self._require_processor("stop_strings").tokenizer)
+        with torch.random.fork_rng(devices=[]):
+            if seed is not None:
+                torch.manual_seed(seed)
+            return self.language_model.generate(inputs_embeds=embeds, attention_mask=attention_mask, **kwargs)
+
+    # --- adapters and parameters ---------------------------------------------------------------------------------
+    @contextmanager
+    def adapter_disabled(self) -> Iterator[None]:
+        """Run the frozen LLM alone, exactly as without the adapter."""
+        if self.adapter is None:
+            yield
+            return
+        with self.adapter.disabled():
+            yield
+
+    def parameter_counts(self) -> dict[str, dict[str, int]]:
+        """Total and trainable parameter counts per module."""
+        modules = {
+            "vision": self.vision.vit,
+            "video_patch_embedding": self.vision.video_patch_embedding,
+            "former": self.former,
+            "language_projection": self.language_projection,
+            "language_model": self.language_model,
+        }
+        if self.adapter is not None:
+            modules["adapter"] = self.adapter
+        return {
+            name: {
+                "total": sum(p.numel() for p in m.parameters()),
+                "trainable": sum(p.numel() for p in m.parameters() if p.requires_grad),
+            }
+            for name, m in modules.items()
+        }
+
+    def _require_processor(self, what: str) -> EmbodiedGPTProcessor:
+        if self.processor is None:
+            raise ValueError(
+                f"{what} needs a processor: set model.processor = EmbodiedGPTProcessor(...) or load a saved folder"
+            )
+        return self.processor
+
+    # --- persistence ---------------------------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path) -> None:
+        """config.json + model.safetensors (+ the processor's files when one is attached)."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        self.config.save(directory / CONFIG_NAME)
+        save_model(self, str(directory / WEIGHTS_NAME), metadata={"format": "pt"})
+        if self.processor is not None:
+            self.processor.save_pretrained(directory)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> EmbodiedGPTForConditionalGeneration:
+        from embodiedgpt.processing.processor import PROCESSOR_CONFIG, EmbodiedGPTProcessor
+
+        directory = Path(directory)
+        for name in (CONFIG_NAME, WEIGHTS_NAME):
+            if not (directory / name).is_file():
+                raise FileNotFoundError(f"{directory} is not a saved EmbodiedGPT model: {name} is missing")
+        config = EmbodiedGPTConfig.load(directory / CONFIG_NAME)
+        model = cls(config, load_pretrained_llm=False)
+        try:
+            state = load_file(str(directory / WEIGHTS_NAME))
+        except Exception as error:
+            raise ValueError(f"cannot read {directory / WEIGHTS_NAME}: {error}") from error
+        model.load_state(state, source=str(directory / WEIGHTS_NAME))
+        if (directory / PROCESSOR_CONFIG).is_file():
+            model.processor = EmbodiedGPTProcessor.from_pretrained(directory)
+            model.processor.check_compatible(config)
+        model.eval()
+        return model
+
+    def load_state(self, state: dict[str, torch.Tensor], *, source: str) -> None:
+        """Strict load with a readable report; tied weights may be stored once (safetensors de-duplicates)."""
+        own = self.state_dict()
+        tied = {k for k in own if k not in state and self._is_tied(k)}
+        missing = sorted(set(own) - set(state) - tied)
+        unexpected = sorted(set(state) - set(own))
+        wrong = [f"{k}: {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in own if
+                 k in state and state[k].shape != own[k].shape]
+        if missing or unexpected or wrong:
+            report = {"missing": missing[:20], "unexpected": unexpected[:20], "shape mismatch": wrong[:20]}
+            raise ValueError(f"weights in {source} do not fit the model: {json.dumps(report)}")
+        self.load_state_dict(state, strict=False)
+
+    def _is_tied(self, key: str) -> bool:
+        return self.config.language.tie_word_embeddings and key == "language_model.lm_head.weight"

@@ -1,0 +1,1 @@
+"""Processing: tokenizers, image/video preprocessing, chat template, prompts and plan parsing."""

@@ -1,0 +1,336 @@
+"""The processor: pixels for the vision encoder, token ids for the LLM and for the Embodied-former.
+
+Text follows a Human/Assistant chat template (the separators of the paper's release, "###", "Human:",
+"Assistant:"). A visual placeholder `<image>` or `<video>` in a human turn is expanded into `num_query_tokens`
+copies of its token, where the model scatters the projected queries z'. Labels are -100 everywhere but on the
+assistant's answers (and the end-of-sequence token after each), so only answers are learnt.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from transformers import PreTrainedTokenizerBase
+
+from embodiedgpt.configs import EmbodiedGPTConfig
+from embodiedgpt.processing.tokenizers import IMAGE, VIDEO, ensure_visual_tokens, load_tokenizer
+from embodiedgpt.processing.video import keyframe_indices
+
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+SYSTEM_PROMPT = (
+    "A conversation between a human and an embodied assistant that sees what the robot sees. "
+    "The assistant describes scenes, answers questions and plans tasks step by step."
+)
+STOP_STRINGS = ("###", "Human:", "Assistant:")
+PLACEHOLDER = re.compile(f"({re.escape(IMAGE)}|{re.escape(VIDEO)})")
+PROCESSOR_CONFIG = "processor_config.json"
+
+ImageLike = Image.Image | np.ndarray | torch.Tensor
+Truncation = Literal["error", "right"]
+
+
+@dataclass
+class Message:
+    role: Literal["human", "assistant"]
+    content: str
+
+
+def _as_messages(conversation: Sequence[Message | dict[str, str]]) -> list[Message]:
+    messages = []
+    for i, m in enumerate(conversation):
+        message = m if isinstance(m, Message) else Message(m.get("role", ""), m.get("content", ""))  # type: ignore[arg-type]
+        if message.role not in ("human", "assistant"):
+            raise ValueError(f"message {i} has role {message.role!r}; expected 'human' or 'assistant'")
+        if not isinstance(message.content, str) or not message.content.strip():
+            raise ValueError(f"message {i} ({message.role}) is empty")
+        messages.append(message)
+    if not messages or messages[0].role != "human":
+        raise ValueError("a conversation must start with a human message")
+    return messages
+
+
+class EmbodiedGPTProcessor:
+    def __init__(
+        self,
+        tokenizer: PreTrainedTokenizerBase,
+        former_tokenizer: PreTrainedTokenizerBase,
+        *,
+        image_size: int = 224,
+        num_query_tokens: int = 32,
+        num_frames: int = 8,
+        max_length: int = 256,
+        former_max_length: int = 128,
+        system_prompt: str = SYSTEM_PROMPT,
+    ) -> None:
+        ensure_visual_tokens(tokenizer)
+        if former_tokenizer.pad_token is None:
+            ensure_visual_tokens(former_tokenizer)
+        self.tokenizer = tokenizer
+        self.former_tokenizer = former_tokenizer
+        self.image_size = image_size
+        self.num_query_tokens = num_query_tokens
+        self.num_frames = num_frames
+        self.max_length = max_length
+        self.former_max_length = former_max_length
+        self.system_prompt = system_prompt
+
+    @classmethod
+    def for_config(
+        cls, config: EmbodiedGPTConfig, tokenizer: PreTrainedTokenizerBase, former_tokenizer: PreTrainedTokenizerBase
+    ) -> EmbodiedGPTProcessor:
+        processor = cls(
+            tokenizer,
+            former_tokenizer,
+            image_size=config.vision.image_size,
+            num_query_tokens=config.former.num_query_tokens,
+            num_frames=config.vision.num_frames,
+            max_length=config.max_length,
+            former_max_length=config.former.max_text_length,
+        )
+        processor.check_compatible(config)
+        return processor
+
+    @property
+    def image_token_id(self) -> int:
+        return int(self.tokenizer.convert_tokens_to_ids(IMAGE))
+
+    @property
+    def video_token_id(self) -> int:
+        return int(self.tokenizer.convert_tokens_to_ids(VIDEO))
+
+    def check_compatible(self, config: EmbodiedGPTConfig) -> None:
+        """Raise if the tokenizers or sizes do not fit the model config."""
+        problems = []
+        if len(self.tokenizer) > config.language.vocab_size:
+            problems.append(f"tokenizer has {len(self.tokenizer)} tokens > language.vocab_size")
+        if len(self.former_tokenizer) > config.former.vocab_size:
+            problems.append(f"former tokenizer has {len(self.former_tokenizer)} tokens > former.vocab_size")
+        if (self.image_token_id, self.video_token_id) != (config.image_token_id, config.video_token_id):
+            problems.append(
+                f"placeholder ids {self.image_token_id}/{self.video_token_id} differ from the config's "
+                f"image_token_id/video_token_id {config.image_token_id}/{config.video_token_id}"
+            )
+        if self.image_size != config.vision.image_size:
+            problems.append(f"image_size {self.image_size} != vision.image_size {config.vision.image_size}")
+        if self.num_query_tokens != config.former.num_query_tokens:
+            problems.append(f"num_query_tokens {self.num_query_tokens} != former.num_query_tokens")
+        if problems:
+            raise ValueError("processor does not fit the model: " + "; ".join(problems))
+
+    # --- pixels --------------------------------------------------------------------------------------------------
+    def _to_tensor(self, image: ImageLike, where: str) -> torch.Tensor:
+        if isinstance(image, Image.Image):
+            image = np.asarray(image.convert("RGB"))
+        if isinstance(image, np.ndarray):
+            if image.ndim != 3 or image.shape[-1] != 3:
+                raise ValueError(f"{where}: array has shape {image.shape}; expected (H, W, 3)")
+            image = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)
+        if not isinstance(image, torch.Tensor) or image.dim() != 3 or image.shape[0] != 3:
+            shape = tuple(image.shape) if hasattr(image, "shape") else type(image).__name__
+            raise ValueError(f"{where}: got {shape}; expected a PIL image, (H, W, 3) array or (3, H, W) tensor")
+        pixels = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        return pixels
+
+    def _normalise(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) in [0, 1] -> resized to the model's size and CLIP-normalised."""
+        size = (self.image_size, self.image_size)
+        if pixels.shape[-2:] != size:
+            pixels = F.interpolate(pixels, size=size, mode="bicubic", antialias=True, align_corners=False)
+        pixels = pixels.clamp(0.0, 1.0)
+        mean = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1)
+        std = torch.tensor(CLIP_STD).view(1, 3, 1, 1)
+        return (pixels - mean) / std
+
+    def preprocess_images(self, images: ImageLike | Sequence[ImageLike]) -> torch.Tensor:
+        """Images -> (B, 3, S, S)."""
+        items = list(images) if isinstance(images, list | tuple) else [images]
+        return torch.cat([self._normalise(self._to_tensor(x, f"image {i}")[None]) for i, x in enumerate(items)])
+
+    def preprocess_videos(self, videos: Any) -> torch.Tensor:
+        """Clips (each (T, H, W, 3) uint8, (T, 3, H, W) tensor or a list of frames) -> (B, num_frames, 3, S, S);
+        clips of another length are resampled to `num_frames` keyframes."""
+        clips = videos if isinstance(videos, list | tuple) else [videos]
+        batch = []
+        for c, clip in enumerate(clips):
+            frames = [self._to_tensor(f, f"video {c} frame {t}") for t, f in enumerate(clip)]
+            if not frames:
+                raise ValueError(f"video {c} has no frames")
+            frames = [frames[i] for i in keyframe_indices(len(frames), self.num_frames)]
+            batch.append(self._normalise(torch.stack(frames)))
+        return torch.stack(batch)
+
+    # --- text ----------------------------------------------------------------------------------------------------
+    def chat_segments(
+        self, conversation: Sequence[Message | dict[str, str]], *, add_generation_prompt: bool
+    ) -> list[tuple[str, bool]]:
+        """The conversation as (text, is_answer) pieces of the chat template."""
+        messages = _as_messages(conversation)
+        segments: list[tuple[str, bool]] = [(self.system_prompt + "\n", False)]
+        for message in messages:
+            if message.role == "human":
+                segments.append((f"### Human: {message.content.strip()}\n### Assistant:", False))
+            else:
+                segments.append((" " + message.content.strip(), True))
+                segments.append(("\n", False))
+        if add_generation_prompt and messages[-1].role == "assistant":
+            raise ValueError("add_generation_prompt needs the conversation to end with a human message")
+        if not add_generation_prompt and messages[-1].role == "human":
+            segments.pop()  # the trailing "### Assistant:" belongs to a generation prompt only
+            segments.append((f"### Human: {messages[-1].content.strip()}\n", False))
+        return segments
+
+    def _tokens(self, text: str) -> list[int]:
+        ids: list[int] = []
+        for piece in PLACEHOLDER.split(text):
+            if piece in (IMAGE, VIDEO):
+                ids.extend([self.tokenizer.convert_tokens_to_ids(piece)] * self.num_query_tokens)
+            elif piece:
+                ids.extend(self.tokenizer(piece, add_special_tokens=False)["input_ids"])
+        return ids
+
+    def encode_conversation(
+        self,
+        conversation: Sequence[Message | dict[str, str]],
+        *,
+        visual: Literal["image", "video"] | None = None,
+        add_generation_prompt: bool = False,
+        truncation: Truncation = "error",
+    ) -> dict[str, list[int]]:
+        """One conversation -> input_ids and labels (answer-only). With `visual`, the first human turn carries the
+        placeholder (added at its start when the text has none)."""
+        messages = _as_messages(conversation)
+        text = "".join(m.content for m in messages)
+        count = len(PLACEHOLDER.findall(text))
+        if visual is not None and count == 0:
+            token = IMAGE if visual == "image" else VIDEO
+            messages[0] = Message("human", f"{token}\n{messages[0].content}")
+            count = 1
+        expected = 0 if visual is None else 1
+        if count != expected:
+            raise ValueError(
+                f"conversation has {count} <image>/<video> placeholders but {expected} visual input(s) were given"
+            )
+        ids = [self.tokenizer.bos_token_id] if self.tokenizer.bos_token_id is not None else []
+        labels = [-100] * len(ids)
+        for piece, is_answer in self.chat_segments(messages, add_generation_prompt=add_generation_prompt):
+            tokens = self._tokens(piece)
+            if is_answer:
+                tokens = [*tokens, self.tokenizer.eos_token_id]
+            ids.extend(tokens)
+            labels.extend(tokens if is_answer else [-100] * len(tokens))
+        return self._truncate({"input_ids": ids, "labels": labels}, truncation)
+
+    def _truncate(self, encoded: dict[str, list[int]], truncation: Truncation) -> dict[str, list[int]]:
+        length = len(encoded["input_ids"])
+        if length <= self.max_length:
+            return encoded
+        if truncation == "error":
+            raise ValueError(
+                f"sequence has {length} tokens, more than max_length={self.max_length}; shorten the text, raise "
+                "max_length or pass truncation='right'"
+            )
+        placeholders = {self.image_token_id, self.video_token_id}
+        if any(t in placeholders for t in encoded["input_ids"][self.max_length :]):
+            raise ValueError(f"truncating to max_length={self.max_length} would cut the visual placeholder tokens")
+        return {key: value[: self.max_length] for key, value in encoded.items()}
+
+    def pad(self, encoded: Sequence[dict[str, list[int]]], padding_side: Literal["left", "right"] = "right") -> dict:
+        """Lists of ids (and labels) -> padded tensors with an attention mask."""
+        width = max(len(e["input_ids"]) for e in encoded)
+        pad_id = self.tokenizer.pad_token_id
+        out: dict[str, list[list[int]]] = {"input_ids": [], "attention_mask": [], "labels": []}
+        for e in encoded:
+            gap = width - len(e["input_ids"])
+            rows = {
+                "input_ids": (e["input_ids"], pad_id),
+                "attention_mask": ([1] * len(e["input_ids"]), 0),
+                "labels": (e.get("labels", [-100] * len(e["input_ids"])), -100),
+            }
+            for key, (values, fill) in rows.items():
+                out[key].append([fill] * gap + values if padding_side == "left" else values + [fill] * gap)
+        return {key: torch.tensor(value, dtype=torch.long) for key, value in out.items()}
+
+    def encode_former_text(self, texts: Sequence[str]) -> dict[str, torch.Tensor]:
+        """Text for the Embodied-former (an instruction or a plan) -> ids and mask."""
+        encoded = self.former_tokenizer(
+            list(texts), padding=True, truncation=True, max_length=self.former_max_length, return_tensors="pt"
+        )
+        return {"former_input_ids": encoded["input_ids"], "former_attention_mask": encoded["attention_mask"]}
+
+    def __call__(
+        self,
+        conversations: Sequence[Sequence[Message | dict[str, str]]] | Sequence[str] | str,
+        *,
+        images: Any = None,
+        videos: Any = None,
+        add_generation_prompt: bool = True,
+        truncation: Truncation = "error",
+        former_text: Sequence[str] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """A batch of prompts (plain strings = one human turn) or conversations, with at most one image or video
+        each, -> model inputs. Left padding for generation, right padding for training."""
+        if images is not None and videos is not None:
+            raise ValueError("give images or videos, not both")
+        batch = [conversations] if isinstance(conversations, str) else list(conversations)
+        convs = [[Message("human", c)] if isinstance(c, str) else _as_messages(c) for c in batch]  # type: ignore[arg-type]
+        inputs: dict[str, torch.Tensor] = {}
+        visual: Literal["image", "video"] | None = None
+        if images is not None:
+            inputs["pixel_values"], visual = self.preprocess_images(images), "image"
+        elif videos is not None:
+            inputs["pixel_values"], visual = self.preprocess_videos(videos), "video"
+        if visual is not None and inputs["pixel_values"].shape[0] != len(convs):
+            raise ValueError(f"{inputs['pixel_values'].shape[0]} {visual}s for {len(convs)} prompts")
+        encoded = [
+            self.encode_conversation(c, visual=visual, add_generation_prompt=add_generation_prompt, truncation=truncation)
+            for c in convs
+        ]
+        inputs.update(self.pad(encoded, "left" if add_generation_prompt else "right"))
+        if add_generation_prompt:
+            del inputs["labels"]  # nothing to learn in a generation prompt
+        if former_text is None:  # the instruction: the last human turn without its placeholder
+            former_text = [PLACEHOLDER.sub("", [m for m in c if m.role == "human"][-1].content).strip() for c in convs]
+        if any(former_text):
+            inputs.update(self.encode_former_text(former_text))
+        return inputs
+
+    def decode(self, ids: torch.Tensor | Sequence[int]) -> str:
+        """Generated ids -> text, cut at the first stop string."""
+        text = self.tokenizer.decode(ids, skip_special_tokens=True)
+        cut = min([i for i in (text.find(s) for s in STOP_STRINGS) if i >= 0], default=len(text))
+        return text[:cut].strip()
+
+    # --- persistence ---------------------------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path) -> None:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        self.tokenizer.save_pretrained(directory / "tokenizer")
+        self.former_tokenizer.save_pretrained(directory / "former_tokenizer")
+        settings = {
+            "image_size": self.image_size,
+            "num_query_tokens": self.num_query_tokens,
+            "num_frames": self.num_frames,
+            "max_length": self.max_length,
+            "former_max_length": self.former_max_length,
+            "system_prompt": self.system_prompt,
+        }
+        (directory / PROCESSOR_CONFIG).write_text(json.dumps(settings, indent=2) + "\n")
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> EmbodiedGPTProcessor:
+        directory = Path(directory)
+        settings_path = directory / PROCESSOR_CONFIG
+        if not settings_path.is_file():
+            raise FileNotFoundError(f"no {PROCESSOR_CONFIG} in {directory}: not a saved processor")
+        settings = json.loads(settings_path.read_text())
+        return cls(load_tokenizer(directory / "tokenizer"), load_tokenizer(directory / "former_tokenizer"), **settings)

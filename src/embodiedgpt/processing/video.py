@@ -1,0 +1,72 @@
+"""Reading images and video clips from disk, and choosing keyframes.
+
+Video decoding uses PyAV (extra `data`). Clips may also be `.npy` arrays as in the released EgoCOT
+((8, 3, 224, 224) uint8) or (T, H, W, 3).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".gif")
+
+
+def keyframe_indices(num_total: int, num_frames: int = 8) -> list[int]:
+    """Indices of `num_frames` frames at the centres of equal segments of a `num_total`-frame video."""
+    if num_total < 1:
+        raise ValueError(f"video has no frames (num_total={num_total})")
+    if num_frames < 1:
+        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+    return [min(num_total - 1, int((i + 0.5) * num_total / num_frames)) for i in range(num_frames)]
+
+
+def read_image(path: str | Path) -> Image.Image:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image not found: {path}")
+    try:
+        with Image.open(path) as image:
+            return image.convert("RGB")
+    except (UnidentifiedImageError, OSError) as error:
+        raise ValueError(f"cannot read image {path}: {error}") from error
+
+
+def read_video(path: str | Path, num_frames: int = 8) -> np.ndarray:
+    """`num_frames` keyframes of a video file or `.npy` clip as (T, H, W, 3) uint8."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"video not found: {path}")
+    frames = _read_npy(path) if path.suffix == ".npy" else _decode(path)
+    return frames[keyframe_indices(len(frames), num_frames)]
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    try:
+        clip = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as error:
+        raise ValueError(f"cannot read clip {path}: {error}") from error
+    if clip.ndim == 4 and clip.shape[1] == 3 and clip.shape[-1] != 3:
+        clip = clip.transpose(0, 2, 3, 1)  # (T, 3, H, W) -> (T, H, W, 3)
+    if clip.ndim != 4 or clip.shape[-1] != 3:
+        raise ValueError(f"clip {path} has shape {clip.shape}; expected (T, 3, H, W) or (T, H, W, 3)")
+    if clip.dtype != np.uint8:
+        clip = np.clip(clip * 255.0 if clip.max() <= 1.0 else clip, 0, 255).astype(np.uint8)
+    return clip
+
+
+def _decode(path: Path) -> np.ndarray:
+    try:
+        import av
+    except ImportError as error:  # pragma: no cover - depends on the installed extras
+        raise ImportError("reading video files needs PyAV: pip install 'embodiedgpt[data]'") from error
+    try:
+        with av.open(str(path)) as container:
+            frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
+    except (av.error.FFmpegError, ValueError) as error:
+        raise ValueError(f"cannot decode video {path}: {error}") from error
+    if not frames:
+        raise ValueError(f"video {path} has no frames")
+    return np.stack(frames)
