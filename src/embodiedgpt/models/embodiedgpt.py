@@ -86,17 +86,17 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         return self.language_projection(z.to(self.language_projection.weight.dtype))
 
     def instance_features(self, visual: torch.Tensor, plan_text: str | Sequence[str] | None = None) -> torch.Tensor:
-        """z_instance (B, N, D) = E(x_vis, x_plan, y_query) for the policy; `plan_text` None queries without text."""
+        """z_instance (B, N, D) = E(x_vis, x_plan, y_query) for the policy. One plan string serves the whole batch;
+        `plan_text` None queries the former without text (the "- closed loop" ablation)."""
+        tokens = self._visual_tokens(visual)
         if plan_text is None:
-            return self.query(visual)
-        texts = [plan_text] if isinstance(plan_text, str) else list(plan_text)
+            return self.former(tokens)
+        texts = [plan_text] * tokens.shape[0] if isinstance(plan_text, str) else list(plan_text)
         if any(not t.strip() for t in texts):
             raise ValueError("plan_text is empty; pass None to query the former without text")
         encoded = self._require_processor("instance_features").encode_former_text(texts)
         device = self.former.query_tokens.device
-        return self.query(
-            visual, encoded["former_input_ids"].to(device), encoded["former_attention_mask"].to(device)
-        )
+        return self.former(tokens, encoded["former_input_ids"].to(device), encoded["former_attention_mask"].to(device))
 
     # --- the language path ---------------------------------------------------------------------------------------
     def _placeholder_mask(self, input_ids: torch.Tensor) -> torch.Tensor:

@@ -273,14 +273,16 @@ class EmbodiedGPTProcessor:
         *,
         images: Any = None,
         videos: Any = None,
+        pixel_values: torch.Tensor | None = None,
         add_generation_prompt: bool = True,
         truncation: Truncation = "error",
         former_text: Sequence[str] | None = None,
     ) -> dict[str, torch.Tensor]:
         """A batch of prompts (plain strings = one human turn) or conversations, with at most one image or video
-        each, -> model inputs. Left padding for generation, right padding for training."""
-        if images is not None and videos is not None:
-            raise ValueError("give images or videos, not both")
+        each (raw `images` / `videos`, or already processed `pixel_values`), -> model inputs. Left padding for
+        generation, right padding for training."""
+        if sum(x is not None for x in (images, videos, pixel_values)) > 1:
+            raise ValueError("give one of images, videos or pixel_values")
         batch = [conversations] if isinstance(conversations, str) else list(conversations)
         convs = [[Message("human", c)] if isinstance(c, str) else _as_messages(c) for c in batch]  # type: ignore[arg-type]
         inputs: dict[str, torch.Tensor] = {}
@@ -289,6 +291,10 @@ class EmbodiedGPTProcessor:
             inputs["pixel_values"], visual = self.preprocess_images(images), "image"
         elif videos is not None:
             inputs["pixel_values"], visual = self.preprocess_videos(videos), "video"
+        elif pixel_values is not None:
+            if pixel_values.dim() not in (4, 5):
+                raise ValueError(f"pixel_values has shape {tuple(pixel_values.shape)}; expected 4-D or 5-D")
+            inputs["pixel_values"], visual = pixel_values, "image" if pixel_values.dim() == 4 else "video"
         if visual is not None and inputs["pixel_values"].shape[0] != len(convs):
             raise ValueError(f"{inputs['pixel_values'].shape[0]} {visual}s for {len(convs)} prompts")
         encoded = [

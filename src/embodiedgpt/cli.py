@@ -1,0 +1,291 @@
+"""The `embodiedgpt` command. Each subcommand is a thin `main` over the library; bad input ends in one line
+`embodiedgpt: error: ...` and exit status 2, never a stack trace."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from embodiedgpt.configs import PRESETS, EmbodiedGPTConfig
+from embodiedgpt.processing.plans import PlanParseError
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE, e.g. vision.hidden_size=64")
+        out[key] = _parse_value(value)
+    return out
+
+
+def _config(args: argparse.Namespace) -> EmbodiedGPTConfig:
+    return EmbodiedGPTConfig.from_preset(args.preset).with_overrides(_overrides(args.set))
+
+
+# --- init / info ---------------------------------------------------------------------------------------------------
+def cmd_init(args: argparse.Namespace) -> int:
+    from embodiedgpt.factory import new_model
+
+    model = new_model(_config(args), seed=args.seed)
+    model.save_pretrained(args.out)
+    print(f"wrote a randomly initialised {args.preset!r} model (seed {args.seed}) to {args.out}")
+    return 0
+
+
+def parameter_table(config: EmbodiedGPTConfig) -> str:
+    """Parameter counts per module, built on the meta device (no memory, any size)."""
+    from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+
+    with torch.device("meta"):
+        model = EmbodiedGPTForConditionalGeneration(config, load_pretrained_llm=False)
+    counts = model.parameter_counts()
+    rows = ["| module | parameters | trainable |", "|---|---:|---:|"]
+    for name, c in counts.items():
+        rows.append(f"| {name} | {c['total']:,} | {c['trainable']:,} |")
+    total = sum(c["total"] for c in counts.values())
+    trainable = sum(c["trainable"] for c in counts.values())
+    rows.append(f"| **total** | {total:,} | {trainable:,} |")
+    return "\n".join(rows)
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    if args.model:
+        from embodiedgpt.models.embodiedgpt import CONFIG_NAME
+
+        config = EmbodiedGPTConfig.load(Path(args.model) / CONFIG_NAME)
+    else:
+        config = _config(args)
+    print(parameter_table(config))
+    return 0
+
+
+# --- generation commands -------------------------------------------------------------------------------------------
+def _load(args: argparse.Namespace) -> tuple[Any, Any]:
+    from embodiedgpt.inference import load_visual
+    from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+
+    model = EmbodiedGPTForConditionalGeneration.from_pretrained(args.model)
+    if model.processor is None:
+        raise ValueError(f"model folder {args.model} has no processor files (tokenizer/, processor_config.json)")
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    return model, load_visual(model.processor, image=args.image, video=args.video)
+
+
+def _options(args: argparse.Namespace) -> Any:
+    from embodiedgpt.inference import GenerationOptions
+
+    return GenerationOptions(
+        max_new_tokens=args.max_new_tokens,
+        do_sample=args.sample,
+        temperature=args.temperature,
+        top_p=args.top_p,
+        top_k=args.top_k,
+        seed=args.seed,
+    )
+
+
+def _single_turn(args: argparse.Namespace, prompt: str) -> str:
+    from embodiedgpt.inference import respond
+    from embodiedgpt.processing.processor import Message
+
+    model, visual = _load(args)
+    return respond(model, [Message("human", prompt)], visual, _options(args))
+
+
+def cmd_caption(args: argparse.Namespace) -> int:
+    from embodiedgpt.inference import caption_prompt
+
+    modality = "image" if args.image else "video"
+    print(_single_turn(args, args.prompt or caption_prompt(modality)))
+    return 0
+
+
+def cmd_vqa(args: argparse.Namespace) -> int:
+    from embodiedgpt.inference import vqa_prompt
+
+    print(_single_turn(args, vqa_prompt(args.question, "image" if args.image else "video", ground=args.ground)))
+    return 0
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from embodiedgpt.inference import plan_prompt
+    from embodiedgpt.processing.plans import parse_plan
+
+    text = _single_turn(args, plan_prompt(args.task))
+    result: dict[str, Any] = {"text": text}
+    try:
+        result["plan"] = parse_plan(text).to_dict()
+    except PlanParseError as error:
+        result["plan"], result["parse_error"] = None, str(error)
+    print(text)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_chat(args: argparse.Namespace) -> int:
+    from embodiedgpt.inference import respond
+    from embodiedgpt.processing.processor import Message
+
+    model, visual = _load(args)
+    scripted = list(args.message or [])
+    interactive = not scripted
+    conversation: list[Message] = []
+    while True:
+        if scripted:
+            text = scripted.pop(0)
+        elif interactive:
+            try:
+                text = input("you> ")
+            except EOFError:
+                break
+        else:
+            break
+        if text.strip().lower() in ("exit", "quit"):
+            break
+        if not text.strip():
+            continue
+        conversation.append(Message("human", text))
+        reply = respond(model, conversation, visual, _options(args))
+        conversation.append(Message("assistant", reply or "..."))
+        print(f"assistant> {reply}", flush=True)
+    return 0
+
+
+# --- demo ------------------------------------------------------------------------------------------------------------
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The model-core walkthrough; the trained end-to-end loop arrives with the demo issue."""
+    from embodiedgpt.factory import new_model
+    from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
+    from embodiedgpt.processing.plans import parse_plan
+    from embodiedgpt.processing.processor import Message
+
+    start = time.perf_counter()
+    out = Path(args.out)
+    print("EmbodiedGPT model-core demo. No pretrained weights exist on this machine and the training and")
+    print("control loop are not built yet, so this shows the architecture running, not a trained model.\n")
+    for preset in ("tiny", "demo", "paper"):
+        print(f"## Preset {preset!r} (built on the meta device)\n")
+        print(parameter_table(EmbodiedGPTConfig.from_preset(preset)) + "\n")
+
+    config = EmbodiedGPTConfig.from_preset("demo")
+    model = new_model(config, seed=args.seed)
+    model.save_pretrained(out / "model")
+    assert model.processor is not None
+    rng = np.random.default_rng(args.seed)
+    clip = rng.integers(0, 256, size=(8, config.vision.image_size, config.vision.image_size, 3), dtype=np.uint8)
+    pixels = model.processor.preprocess_videos([list(clip)])
+    tokens = model.encode_visual(pixels)
+    print(f"video clip {tuple(pixels.shape)} -> visual tokens {tuple(tokens.shape)}; "
+          f"z_instance {tuple(model.instance_features(tokens, 'open the drawer').shape)}")
+    reply = respond(
+        model, [Message("human", plan_prompt("open the drawer"))], Visual(pixels, "video"),
+        GenerationOptions(max_new_tokens=24),
+    )
+    print(f"plan from the RANDOMLY INITIALISED demo model (expect noise): {reply!r}\n")
+    example = (
+        "Task: pick up a cup on the table\nPlan: grasp the handle of the cup with the gripper and lift it up "
+        "Actions: 1. grasp(handle of the cup, gripper) 2. lift up(cup)"
+    )
+    print("the paper's example plan, parsed:")
+    print(json.dumps(parse_plan(example).to_dict(), indent=2))
+    print(f"\nsaved the random demo model to {out / 'model'}; try: embodiedgpt caption --model {out / 'model'} "
+          "--image IMAGE")
+    print(f"elapsed {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+# --- parser ----------------------------------------------------------------------------------------------------------
+def _add_preset(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+
+
+def _add_generation(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", required=True, help="a saved model folder")
+    visual = parser.add_mutually_exclusive_group(required=True)
+    visual.add_argument("--image", help="an image file")
+    visual.add_argument("--video", help="a video file or an .npy clip (T, 3, H, W)")
+    parser.add_argument("--max-new-tokens", type=int, default=128)
+    parser.add_argument("--sample", action="store_true", help="sample instead of greedy decoding")
+    parser.add_argument("--temperature", type=float, default=0.7)
+    parser.add_argument("--top-p", type=float, default=0.9)
+    parser.add_argument("--top-k", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=None)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="embodiedgpt", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("init", help="write a randomly initialised model folder")
+    _add_preset(p)
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(handler=cmd_init)
+
+    p = sub.add_parser("info", help="parameter counts per module")
+    _add_preset(p)
+    p.add_argument("--model", help="read the config of a saved model folder instead of a preset")
+    p.set_defaults(handler=cmd_info)
+
+    p = sub.add_parser("caption", help="describe an image or video")
+    _add_generation(p)
+    p.add_argument("--prompt", help="replace the default caption prompt")
+    p.set_defaults(handler=cmd_caption)
+
+    p = sub.add_parser("vqa", help="answer a question about an image or video")
+    _add_generation(p)
+    p.add_argument("--question", required=True)
+    p.add_argument("--ground", action="store_true", help='prefix "In the scene shown in this image, ..."')
+    p.set_defaults(handler=cmd_vqa)
+
+    p = sub.add_parser("plan", help="chain-of-thought embodied plan, printed and as JSON")
+    _add_generation(p)
+    p.add_argument("--task", help="the task, when the visual input does not show it")
+    p.set_defaults(handler=cmd_plan)
+
+    p = sub.add_parser("chat", help="multi-turn chat about an image or video")
+    _add_generation(p)
+    p.add_argument("--message", action="append", help="scripted human turns (otherwise read from stdin)")
+    p.set_defaults(handler=cmd_chat)
+
+    p = sub.add_parser("demo", help="the main job (currently: the model-core walkthrough)")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(handler=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler: Handler = args.handler
+    try:
+        return handler(args)
+    except (FileNotFoundError, ValueError, ImportError, PlanParseError) as error:
+        message = str(error).splitlines()[0] if str(error) else type(error).__name__
+        print(f"embodiedgpt: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

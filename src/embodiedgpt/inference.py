@@ -1,0 +1,91 @@
+"""Inference helpers shared by the CLI (and later the server): read a visual input from disk, build the chat for a
+task (caption, VQA, plan, chat) and generate an answer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message
+from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PRETRAIN_PROMPT, VIDEO_CAPTION_PROMPTS, grounded
+from embodiedgpt.processing.video import VIDEO_SUFFIXES, read_image, read_video
+
+Modality = Literal["image", "video"]
+
+
+@dataclass
+class Visual:
+    pixels: torch.Tensor  # (1, 3, S, S) or (1, T, 3, S, S)
+    modality: Modality
+
+
+@dataclass
+class GenerationOptions:
+    max_new_tokens: int = 128
+    do_sample: bool = False
+    temperature: float = 0.7
+    top_p: float = 0.9
+    top_k: int = 20
+    seed: int | None = None
+
+
+def load_visual(
+    processor: EmbodiedGPTProcessor, *, image: str | Path | None = None, video: str | Path | None = None
+) -> Visual:
+    """Exactly one of `image` / `video` (a video file or an `.npy` clip) -> processed pixels."""
+    if (image is None) == (video is None):
+        raise ValueError("give exactly one of --image or --video")
+    if image is not None:
+        if Path(image).suffix.lower() in (*VIDEO_SUFFIXES, ".npy"):
+            raise ValueError(f"--image {image} looks like a video; use --video")
+        return Visual(processor.preprocess_images(read_image(image)), "image")
+    frames = read_video(video, processor.num_frames)  # type: ignore[arg-type]
+    return Visual(processor.preprocess_videos([list(frames)]), "video")
+
+
+def caption_prompt(modality: Modality) -> str:
+    return (CAPTION_PROMPTS if modality == "image" else VIDEO_CAPTION_PROMPTS)[0]
+
+
+def vqa_prompt(question: str, modality: Modality, *, ground: bool) -> str:
+    if not question.strip():
+        raise ValueError("--question is empty")
+    return grounded(question, modality) if ground else question.strip()
+
+
+def plan_prompt(task: str | None) -> str:
+    """Listing 1, with the task appended when one is given (for an image, where no video shows it)."""
+    if task is not None and not task.strip():
+        raise ValueError("--task is empty")
+    return COT_PRETRAIN_PROMPT + (f"\nTask: {task.strip()}" if task else "")
+
+
+def respond(
+    model: EmbodiedGPTForConditionalGeneration,
+    conversation: list[Message],
+    visual: Visual,
+    options: GenerationOptions,
+) -> str:
+    """The assistant's next reply to `conversation` (which ends with a human message)."""
+    processor = model.processor
+    if processor is None:
+        raise ValueError("the model folder has no processor (tokenizers); it cannot read text")
+    inputs = processor([conversation], pixel_values=visual.pixels)
+    device = next(model.parameters()).device
+    inputs = {k: v.to(device) for k, v in inputs.items()}
+    ids = model.generate(
+        **inputs,
+        max_new_tokens=options.max_new_tokens,
+        do_sample=options.do_sample,
+        temperature=options.temperature,
+        top_p=options.top_p,
+        top_k=options.top_k,
+        seed=options.seed,
+        stop_strings=("###",),
+    )
+    return processor.decode(ids[0])
+
