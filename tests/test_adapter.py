@@ -92,5 +92,5 @@ def test_language_model_loads_from_a_local_llama_folder(tmp_path):
     torch.testing.assert_close(loaded.model.embed_tokens.weight[:500], llama.model.embed_tokens.weight)
     with pytest.raises(ValueError, match="hidden_size"):
         build_language_model(replace(config, pretrained_path=str(tmp_path), hidden_size=64, num_attention_heads=2))
-    with pytest.raises(FileNotFoundError, match="no config.json"):
+    with pytest.raises(FileNotFoundError, match=r"no config\.json"):
         build_language_model(replace(config, pretrained_path=str(tmp_path / "nothing")))

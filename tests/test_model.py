@@ -136,7 +136,7 @@ def test_save_and_load_round_trip_gives_identical_outputs(model, processor, open
 
 
 def test_from_pretrained_errors(model, tmp_path):
-    with pytest.raises(FileNotFoundError, match="config.json is missing"):
+    with pytest.raises(FileNotFoundError, match=r"config\.json is missing"):
         EmbodiedGPTForConditionalGeneration.from_pretrained(tmp_path)
     model.save_pretrained(tmp_path)
     (tmp_path / "model.safetensors").write_bytes(b"truncated")

@@ -5,9 +5,9 @@ import os
 # transformers checks the hub for files unless told not to; nothing is ever fetched at run time here.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from embodiedgpt.configs import EmbodiedGPTConfig  # noqa: E402
-from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration  # noqa: E402
-from embodiedgpt.processing.processor import EmbodiedGPTProcessor  # noqa: E402
+from embodiedgpt.configs import EmbodiedGPTConfig
+from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 
 __version__ = "0.1.0"
 __all__ = ["EmbodiedGPTConfig", "EmbodiedGPTForConditionalGeneration", "EmbodiedGPTProcessor", "__version__"]

@@ -114,8 +114,7 @@ def _single_turn(args: argparse.Namespace, prompt: str) -> str:
 def cmd_caption(args: argparse.Namespace) -> int:
     from embodiedgpt.inference import caption_prompt
 
-    modality = "image" if args.image else "video"
-    print(_single_turn(args, args.prompt or caption_prompt(modality)))
+    print(_single_turn(args, args.prompt or caption_prompt("image" if args.image else "video")))
     return 0
 
 
@@ -194,10 +193,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     clip = rng.integers(0, 256, size=(8, config.vision.image_size, config.vision.image_size, 3), dtype=np.uint8)
     pixels = model.processor.preprocess_videos([list(clip)])
     tokens = model.encode_visual(pixels)
-    print(f"video clip {tuple(pixels.shape)} -> visual tokens {tuple(tokens.shape)}; "
-          f"z_instance {tuple(model.instance_features(tokens, 'open the drawer').shape)}")
+    print(
+        f"video clip {tuple(pixels.shape)} -> visual tokens {tuple(tokens.shape)}; "
+        f"z_instance {tuple(model.instance_features(tokens, 'open the drawer').shape)}"
+    )
     reply = respond(
-        model, [Message("human", plan_prompt("open the drawer"))], Visual(pixels, "video"),
+        model,
+        [Message("human", plan_prompt("open the drawer"))],
+        Visual(pixels, "video"),
         GenerationOptions(max_new_tokens=24),
     )
     print(f"plan from the RANDOMLY INITIALISED demo model (expect noise): {reply!r}\n")
@@ -207,8 +210,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     print("the paper's example plan, parsed:")
     print(json.dumps(parse_plan(example).to_dict(), indent=2))
-    print(f"\nsaved the random demo model to {out / 'model'}; try: embodiedgpt caption --model {out / 'model'} "
-          "--image IMAGE")
+    print(
+        f"\nsaved the random demo model to {out / 'model'}; try: embodiedgpt caption --model {out / 'model'} "
+        "--image IMAGE"
+    )
     print(f"elapsed {time.perf_counter() - start:.1f} s")
     return 0
 

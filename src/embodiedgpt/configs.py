@@ -45,7 +45,9 @@ class VisionConfig:
     dtype: str = "float32"
 
     def validate(self) -> None:
-        _check(self.hidden_size % self.num_attention_heads == 0, "vision.hidden_size must divide by num_attention_heads")
+        _check(
+            self.hidden_size % self.num_attention_heads == 0, "vision.hidden_size must divide by num_attention_heads"
+        )
         _check(self.image_size % self.patch_size == 0, "vision.image_size must be a multiple of vision.patch_size")
         _check(
             self.num_frames % self.temporal_patch_size == 0,
@@ -85,7 +87,9 @@ class FormerConfig:
     max_text_length: int = 128
 
     def validate(self) -> None:
-        _check(self.hidden_size % self.num_attention_heads == 0, "former.hidden_size must divide by num_attention_heads")
+        _check(
+            self.hidden_size % self.num_attention_heads == 0, "former.hidden_size must divide by num_attention_heads"
+        )
         _check(self.cross_attention_frequency >= 1, "former.cross_attention_frequency must be >= 1")
         _check(self.num_query_tokens >= 1, "former.num_query_tokens must be >= 1")
         _check(

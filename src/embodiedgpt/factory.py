@@ -12,14 +12,19 @@ import torch
 from embodiedgpt.configs import EmbodiedGPTConfig
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing import prompts
-from embodiedgpt.processing.processor import SYSTEM_PROMPT, STOP_STRINGS, EmbodiedGPTProcessor
+from embodiedgpt.processing.processor import STOP_STRINGS, SYSTEM_PROMPT, EmbodiedGPTProcessor
 from embodiedgpt.processing.tokenizers import train_tokenizer
 
 
 def builtin_corpus() -> list[str]:
     """Every prompt the project writes, so a tokenizer trained on it covers the template and the prompt sets."""
     texts = [SYSTEM_PROMPT, *STOP_STRINGS, prompts.EGOCOT_PROMPT, prompts.EGOVQA_PROMPT]
-    for prompt_set in (prompts.COT_PROMPTS, prompts.CAPTION_PROMPTS, prompts.VIDEO_CAPTION_PROMPTS, prompts.VQA_PROMPTS):
+    for prompt_set in (
+        prompts.COT_PROMPTS,
+        prompts.CAPTION_PROMPTS,
+        prompts.VIDEO_CAPTION_PROMPTS,
+        prompts.VQA_PROMPTS,
+    ):
         texts.extend(prompt_set)
     texts.extend(prompts.GROUNDING_PREFIXES.values())
     return texts

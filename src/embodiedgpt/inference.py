@@ -78,7 +78,11 @@ def respond(
     device = next(model.parameters()).device
     inputs = {k: v.to(device) for k, v in inputs.items()}
     ids = model.generate(
-        **inputs,
+        inputs["input_ids"],
+        inputs["attention_mask"],
+        inputs["pixel_values"],
+        inputs.get("former_input_ids"),
+        inputs.get("former_attention_mask"),
         max_new_tokens=options.max_new_tokens,
         do_sample=options.do_sample,
         temperature=options.temperature,
@@ -88,4 +92,3 @@ def respond(
         stop_strings=("###",),
     )
     return processor.decode(ids[0])
-

@@ -50,8 +50,8 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         self.adapter = PrefixAdapter(config.adapter, config.language) if config.adapter.enabled else None
         if self.adapter is not None:
             self.adapter.attach(self.language_model)
-        self.vision.to(_dtype(config.vision.dtype))
-        self.language_model.to(_dtype(config.language.dtype))
+        self.vision.to(dtype=_dtype(config.vision.dtype))
+        nn.Module.to(self.language_model, dtype=_dtype(config.language.dtype))  # PreTrainedModel.to is typed oddly
         self.vision.requires_grad_(not config.vision.frozen)
         self.language_model.requires_grad_(not config.language.frozen)
         self.processor: EmbodiedGPTProcessor | None = None
@@ -269,8 +269,11 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         tied = {k for k in own if k not in state and self._is_tied(k)}
         missing = sorted(set(own) - set(state) - tied)
         unexpected = sorted(set(state) - set(own))
-        wrong = [f"{k}: {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in own if
-                 k in state and state[k].shape != own[k].shape]
+        wrong = [
+            f"{k}: {tuple(state[k].shape)} vs {tuple(own[k].shape)}"
+            for k in own
+            if k in state and state[k].shape != own[k].shape
+        ]
         if missing or unexpected or wrong:
             report = {"missing": missing[:20], "unexpected": unexpected[:20], "shape mismatch": wrong[:20]}
             raise ValueError(f"weights in {source} do not fit the model: {json.dumps(report)}")

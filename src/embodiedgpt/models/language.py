@@ -13,7 +13,7 @@ prompts. The gates start at zero, so the adapted model's logits equal the frozen
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -37,7 +37,7 @@ def hf_language_config(config: LanguageConfig) -> LlamaConfig:
         num_key_value_heads=config.num_key_value_heads,
         max_position_embeddings=config.max_position_embeddings,
         rms_norm_eps=config.rms_norm_eps,
-        rope_theta=config.rope_theta,
+        rope_parameters={"rope_type": "default", "rope_theta": config.rope_theta},
         tie_word_embeddings=config.tie_word_embeddings,
         bos_token_id=1,
         eos_token_id=2,
@@ -109,7 +109,7 @@ class PrefixAdapter(nn.Module):
         finally:
             self.enabled = previous
 
-    def _hook(self, index: int):  # type: ignore[no-untyped-def]
+    def _hook(self, index: int) -> Callable[[nn.Module, tuple, dict, tuple], tuple]:
         def hook(module: nn.Module, args: tuple, kwargs: dict, output: tuple) -> tuple:
             if not self.enabled:
                 return output
@@ -121,11 +121,11 @@ class PrefixAdapter(nn.Module):
         return hook
 
     def prefix_attention(
-        self, attention: nn.Module, index: int, hidden: torch.Tensor, position_embeddings: tuple
+        self, attention: Any, index: int, hidden: torch.Tensor, position_embeddings: tuple
     ) -> torch.Tensor:
         """The gated attention of the sequence (B, S, D) over this layer's prompts -> (B, S, D)."""
         batch, length, _ = hidden.shape
-        head_dim: int = attention.head_dim  # type: ignore[assignment]
+        head_dim: int = attention.head_dim  # a LlamaAttention
         q = attention.q_proj(hidden).view(batch, length, -1, head_dim).transpose(1, 2)  # (B, H, S, d)
         cos, sin = position_embeddings
         q = _rotate(q, cos, sin)

@@ -3,7 +3,7 @@
 The canonical text is the paper's schema (Listing 1):
 
     Task: open the drawer
-    Plan: grasp the drawer handle with the gripper and pull it Actions: 1. grasp(drawer handle, gripper) 2. pull(drawer handle)
+    Plan: grasp the handle with the gripper and pull it Actions: 1. grasp(handle, gripper) 2. pull(handle)
 
 `parse_plan` also reads what LLMs write instead: `plans:`/`actions:` in any case, markdown bold, numbering as
 "1.", "1)", "(1)", "1:", "Step 1:", bullets, one action per line or all inline, missing or unclosed
@@ -41,7 +41,11 @@ class Plan:
     actions: list[Action] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"task": self.task, "plan": self.plan, "actions": [{"verb": a.verb, "args": a.args} for a in self.actions]}
+        return {
+            "task": self.task,
+            "plan": self.plan,
+            "actions": [{"verb": a.verb, "args": a.args} for a in self.actions],
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Plan:
@@ -55,12 +59,13 @@ _HEADER = re.compile(
 )
 _NUMBERED = re.compile(r"(?:^|(?<=[\s;,]))(?:\(?\d{1,2}[.):]|step\s*\d{1,2}\s*[:.)]?)(?=\s*[A-Za-z\"'])", re.I)
 _BULLET = re.compile(r"(?m)^\s*[-*•]\s+")
-_ITEM = re.compile(r"^(?P<verb>[^()\[\]{}]+?)\s*[(\[{](?P<args>[^)\]}]*)[)\]}]?")
+_ITEM = re.compile(r"^(?P<verb>[^()\[\]]+?)\s*[(\[](?P<args>[^)\]]*)[)\]]?")
 _QUOTES = "\"'`“”‘’"
 
 
 def _clean(text: str) -> str:
     text = text.replace("\r\n", "\n").replace("**", "").replace("__", "")
+    text = re.sub(r"\{([^{}\n]*)\}", r"\1", text)  # the schema's own braces: {grasp}({handle}) -> grasp(handle)
     return re.sub(r"[ \t]+", " ", text)
 
 
@@ -84,13 +89,14 @@ def _split_items(body: str) -> list[str]:
     numbered = list(_NUMBERED.finditer(body))
     if numbered:
         ends = [m.start() for m in numbered[1:]] + [len(body)]
-        return [body[m.end() : end] for m, end in zip(numbered, ends, strict=True)]
+        before = body[: numbered[0].start()]  # kept so that an unreadable first item is reported, not dropped
+        return [before] + [body[m.end() : end] for m, end in zip(numbered, ends, strict=True)]
     if _BULLET.search(body):
         return [part for part in _BULLET.split(body) if part.strip()]
     lines = [line for line in re.split(r"[\n;]", body) if line.strip()]
     if len(lines) == 1:  # "grasp(handle), pull(handle)": split at commas outside parentheses
-        lines = re.split(r"(?<=[)\]}])\s*,\s*", lines[0])
-    with_parentheses = [line for line in lines if re.search(r"[(\[{]", line)]
+        lines = re.split(r"(?<=[)\]])\s*,\s*", lines[0])
+    with_parentheses = [line for line in lines if re.search(r"[(\[]", line)]
     return with_parentheses or lines
 
 
@@ -104,7 +110,7 @@ def _parse_item(item: str) -> Action:
     else:
         verb, args = item.split("\n", 1)[0], []
     verb = _strip_value(verb).rstrip(".:").lower()
-    if not verb or not re.search(r"[a-z]", verb):
+    if not re.search(r"[a-z]", verb) or re.search(r"[()\[\]]", verb):
         raise PlanParseError(f"action {item!r} has no verb")
     return Action(verb, args)
 

@@ -102,11 +102,16 @@ class EmbodiedGPTProcessor:
 
     @property
     def image_token_id(self) -> int:
-        return int(self.tokenizer.convert_tokens_to_ids(IMAGE))
+        return self._token_id(IMAGE)
 
     @property
     def video_token_id(self) -> int:
-        return int(self.tokenizer.convert_tokens_to_ids(VIDEO))
+        return self._token_id(VIDEO)
+
+    def _token_id(self, token: str) -> int:
+        value = self.tokenizer.convert_tokens_to_ids(token)
+        assert isinstance(value, int)
+        return value
 
     def check_compatible(self, config: EmbodiedGPTConfig) -> None:
         """Raise if the tokenizers or sizes do not fit the model config."""
@@ -134,7 +139,7 @@ class EmbodiedGPTProcessor:
         if isinstance(image, np.ndarray):
             if image.ndim != 3 or image.shape[-1] != 3:
                 raise ValueError(f"{where}: array has shape {image.shape}; expected (H, W, 3)")
-            image = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)
+            image = torch.from_numpy(np.array(image, copy=True)).permute(2, 0, 1)  # PIL arrays are read-only
         if not isinstance(image, torch.Tensor) or image.dim() != 3 or image.shape[0] != 3:
             shape = tuple(image.shape) if hasattr(image, "shape") else type(image).__name__
             raise ValueError(f"{where}: got {shape}; expected a PIL image, (H, W, 3) array or (3, H, W) tensor")
@@ -153,7 +158,7 @@ class EmbodiedGPTProcessor:
 
     def preprocess_images(self, images: ImageLike | Sequence[ImageLike]) -> torch.Tensor:
         """Images -> (B, 3, S, S)."""
-        items = list(images) if isinstance(images, list | tuple) else [images]
+        items: list[ImageLike] = list(images) if isinstance(images, list | tuple) else [images]  # type: ignore[list-item]
         return torch.cat([self._normalise(self._to_tensor(x, f"image {i}")[None]) for i, x in enumerate(items)])
 
     def preprocess_videos(self, videos: Any) -> torch.Tensor:
@@ -193,7 +198,7 @@ class EmbodiedGPTProcessor:
         ids: list[int] = []
         for piece in PLACEHOLDER.split(text):
             if piece in (IMAGE, VIDEO):
-                ids.extend([self.tokenizer.convert_tokens_to_ids(piece)] * self.num_query_tokens)
+                ids.extend([self._token_id(piece)] * self.num_query_tokens)
             elif piece:
                 ids.extend(self.tokenizer(piece, add_special_tokens=False)["input_ids"])
         return ids
@@ -298,7 +303,9 @@ class EmbodiedGPTProcessor:
         if visual is not None and inputs["pixel_values"].shape[0] != len(convs):
             raise ValueError(f"{inputs['pixel_values'].shape[0]} {visual}s for {len(convs)} prompts")
         encoded = [
-            self.encode_conversation(c, visual=visual, add_generation_prompt=add_generation_prompt, truncation=truncation)
+            self.encode_conversation(
+                c, visual=visual, add_generation_prompt=add_generation_prompt, truncation=truncation
+            )
             for c in convs
         ]
         inputs.update(self.pad(encoded, "left" if add_generation_prompt else "right"))
@@ -312,7 +319,8 @@ class EmbodiedGPTProcessor:
 
     def decode(self, ids: torch.Tensor | Sequence[int]) -> str:
         """Generated ids -> text, cut at the first stop string."""
-        text = self.tokenizer.decode(ids, skip_special_tokens=True)
+        text = self.tokenizer.decode(list(ids), skip_special_tokens=True)
+        assert isinstance(text, str)
         cut = min([i for i in (text.find(s) for s in STOP_STRINGS) if i >= 0], default=len(text))
         return text[:cut].strip()
 

@@ -15,7 +15,7 @@ COT_PRETRAIN_PROMPT = (
     "Watch this video, identify the actions and devise a plan using chain-of-thought. "
     "Extract detailed actions using this schema:\n"
     'Task: {"task description"}\n'
-    'Plan: {"plan with chain-of-thought"} Actions: {{"number"}: {\'verb\'}({\'noun\'})}.'
+    "Plan: {\"plan with chain-of-thought\"} Actions: {{\"number\"}: {'verb'}({'noun'})}."
 )
 
 COT_PROMPTS: tuple[str, ...] = (
@@ -23,19 +23,19 @@ COT_PROMPTS: tuple[str, ...] = (
     "Look at this video, recognise what is being done and write a step-by-step plan with chain-of-thought. "
     "Answer in this schema:\n"
     'Task: {"task description"}\n'
-    'Plan: {"plan with chain-of-thought"} Actions: {{"number"}: {\'verb\'}({\'noun\'})}.',
+    "Plan: {\"plan with chain-of-thought\"} Actions: {{\"number\"}: {'verb'}({'noun'})}.",
     "Observe the video, work out the task being performed and reason out a plan step by step. "
     "Then list the actions in this format:\n"
     'Task: {"task description"}\n'
-    'Plan: {"plan with chain-of-thought"} Actions: {{"number"}: {\'verb\'}({\'noun\'})}.',
+    "Plan: {\"plan with chain-of-thought\"} Actions: {{\"number\"}: {'verb'}({'noun'})}.",
     "From this video, infer the task, think through how to accomplish it, and extract the detailed actions "
     "following this schema:\n"
     'Task: {"task description"}\n'
-    'Plan: {"plan with chain-of-thought"} Actions: {{"number"}: {\'verb\'}({\'noun\'})}.',
+    "Plan: {\"plan with chain-of-thought\"} Actions: {{\"number\"}: {'verb'}({'noun'})}.",
     "Study the clip, identify the actions in it and devise a chain-of-thought plan. "
     "Write the result with this schema:\n"
     'Task: {"task description"}\n'
-    'Plan: {"plan with chain-of-thought"} Actions: {{"number"}: {\'verb\'}({\'noun\'})}.',
+    "Plan: {\"plan with chain-of-thought\"} Actions: {{\"number\"}: {'verb'}({'noun'})}.",
 )
 
 # Section 3: planning posed as VQA, "how to do the task that + original caption".
