@@ -1,0 +1,111 @@
+"""Generate throughput and forward latency of the `demo` preset against transformers' own InstructBLIP built with
+the same sizes, in the same process, fp32 and bf16, on this CPU. Prints a Markdown table with ratios.
+
+    python benchmarks/bench_generate.py [--preset demo] [--new-tokens 32] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+from transformers import InstructBlipConfig, InstructBlipForConditionalGeneration
+
+from embodiedgpt import EmbodiedGPTConfig
+from embodiedgpt.factory import new_model
+from embodiedgpt.models.embodied_former import hf_former_config
+from embodiedgpt.models.language import hf_language_config
+from embodiedgpt.models.vision import hf_vision_config
+
+
+def reference_model(config: EmbodiedGPTConfig) -> InstructBlipForConditionalGeneration:
+    """transformers' InstructBLIP with our sizes (no prefix adapter: it has none)."""
+    hf = InstructBlipConfig(
+        vision_config=hf_vision_config(config.vision).to_dict(),
+        qformer_config=hf_former_config(config.former, config.vision.hidden_size).to_dict(),
+        text_config=hf_language_config(config.language).to_dict(),
+        num_query_tokens=config.former.num_query_tokens,
+        image_token_index=config.image_token_id,
+    )
+    return InstructBlipForConditionalGeneration(hf).eval()
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--preset", default="demo")
+    parser.add_argument("--new-tokens", type=int, default=32)
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    config = EmbodiedGPTConfig.from_preset(args.preset)
+    ours = new_model(config)
+    assert ours.processor is not None
+    theirs = reference_model(config)
+    size = config.vision.image_size
+    inputs = ours.processor(["Describe this image in detail, please."], images=torch.rand(1, 3, size, size)[0])
+    hf_inputs = {
+        "input_ids": inputs["input_ids"],
+        "attention_mask": inputs["attention_mask"],
+        "pixel_values": inputs["pixel_values"],
+        "qformer_input_ids": inputs["former_input_ids"],
+        "qformer_attention_mask": inputs["former_attention_mask"],
+    }
+    gen = {"max_new_tokens": args.new_tokens, "min_new_tokens": args.new_tokens, "do_sample": False}
+    rows = []
+    for dtype in (torch.float32, torch.bfloat16):
+        ours.to(dtype)
+        theirs.to(dtype)
+        pixels = inputs["pixel_values"].to(dtype)
+        with torch.inference_mode():
+            forward_ours = median_seconds(lambda p=pixels: ours(**{**inputs, "pixel_values": p}), args.repeats)
+            forward_theirs = median_seconds(lambda p=pixels: theirs(**{**hf_inputs, "pixel_values": p}), args.repeats)
+            gen_ours = median_seconds(
+                lambda p=pixels: ours.language_model.generate(
+                    inputs_embeds=ours._prepare(inputs["input_ids"], p, inputs["former_input_ids"], None),
+                    attention_mask=inputs["attention_mask"],
+                    pad_token_id=0,
+                    **gen,
+                ),
+                args.repeats,
+            )
+            gen_theirs = median_seconds(
+                lambda p=pixels: theirs.generate(**{**hf_inputs, "pixel_values": p}, pad_token_id=0, **gen),
+                args.repeats,
+            )
+        name = str(dtype).removeprefix("torch.")
+        rows.append((name, forward_ours, forward_theirs, args.new_tokens / gen_ours, args.new_tokens / gen_theirs))
+    counts = ours.parameter_counts()
+    total = sum(c["total"] for c in counts.values())
+    print(
+        f"preset {args.preset!r}: {total / 1e6:.1f} M parameters; {torch.get_num_threads()} threads; "
+        f"prompt {inputs['input_ids'].shape[1]} tokens, {args.new_tokens} new tokens, batch 1, median of "
+        f"{args.repeats}\n"
+    )
+    print(
+        "| dtype | forward ms (ours) | forward ms (InstructBLIP) | ratio | gen tok/s (ours) | "
+        "gen tok/s (InstructBLIP) | ratio |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, f_o, f_t, g_o, g_t in rows:
+        print(
+            f"| {name} | {f_o * 1e3:.1f} | {f_t * 1e3:.1f} | {f_t / f_o:.2f}x | {g_o:.1f} | {g_t:.1f} | "
+            f"{g_o / g_t:.2f}x |"
+        )
+    print("\nratio > 1 means ours is faster (forward: their time / ours; generate: our tokens/s / theirs).")
+
+
+if __name__ == "__main__":
+    main()
