@@ -120,3 +120,20 @@ def test_incompatible_config_is_reported(processor):
     config = EmbodiedGPTConfig.from_preset("tiny", former={"num_query_tokens": 8})
     with pytest.raises(ValueError, match="num_query_tokens"):
         processor.check_compatible(config)
+
+
+def test_tokenizers_without_visual_or_pad_tokens_get_them(tiny_config):
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    def bare() -> PreTrainedTokenizerFast:
+        vocab = {"<unk>": 0, "<s>": 1, "</s>": 2, "a": 3, "b": 4}
+        tokenizer = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+        tokenizer.pre_tokenizer = pre_tokenizers.Whitespace()
+        return PreTrainedTokenizerFast(tokenizer_object=tokenizer, unk_token="<unk>", bos_token="<s>", eos_token="</s>")
+
+    llm, former = bare(), bare()
+    processor = EmbodiedGPTProcessor(llm, former, num_query_tokens=2)
+    assert (processor.image_token_id, processor.video_token_id) == (5, 6)  # appended after the existing rows
+    assert llm.pad_token == "<unk>" and former.pad_token == "<unk>"
+    assert "<image>" not in former.get_vocab()  # the former reads text only

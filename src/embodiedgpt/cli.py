@@ -86,7 +86,6 @@ def _load(args: argparse.Namespace) -> tuple[Any, Any]:
     model = EmbodiedGPTForConditionalGeneration.from_pretrained(args.model)
     if model.processor is None:
         raise ValueError(f"model folder {args.model} has no processor files (tokenizer/, processor_config.json)")
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     return model, load_visual(model.processor, image=args.image, video=args.video)
 
 

@@ -22,7 +22,7 @@ from PIL import Image
 from transformers import PreTrainedTokenizerBase
 
 from embodiedgpt.configs import EmbodiedGPTConfig
-from embodiedgpt.processing.tokenizers import IMAGE, VIDEO, ensure_visual_tokens, load_tokenizer
+from embodiedgpt.processing.tokenizers import IMAGE, VIDEO, ensure_pad_token, ensure_visual_tokens, load_tokenizer
 from embodiedgpt.processing.video import keyframe_indices
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -73,8 +73,7 @@ class EmbodiedGPTProcessor:
         system_prompt: str = SYSTEM_PROMPT,
     ) -> None:
         ensure_visual_tokens(tokenizer)
-        if former_tokenizer.pad_token is None:
-            ensure_visual_tokens(former_tokenizer)
+        ensure_pad_token(former_tokenizer)
         self.tokenizer = tokenizer
         self.former_tokenizer = former_tokenizer
         self.image_size = image_size

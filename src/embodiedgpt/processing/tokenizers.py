@@ -50,6 +50,11 @@ def ensure_visual_tokens(tokenizer: PreTrainedTokenizerBase) -> int:
     """Add `<image>` and `<video>` as special tokens where missing; returns how many were added."""
     missing = [t for t in (IMAGE, VIDEO) if t not in tokenizer.get_vocab()]
     added = tokenizer.add_tokens(missing, special_tokens=True) if missing else 0
+    ensure_pad_token(tokenizer)
+    return added
+
+
+def ensure_pad_token(tokenizer: PreTrainedTokenizerBase) -> None:
+    """Batches need a pad token; LLaMA's tokenizer has none, so reuse its unknown (or end) token."""
     if tokenizer.pad_token is None:
         tokenizer.pad_token = tokenizer.unk_token or tokenizer.eos_token
-    return added
