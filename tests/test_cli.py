@@ -137,3 +137,11 @@ def test_demo_runs_and_saves_a_loadable_model(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "RANDOMLY INITIALISED" in out and '"verb": "lift up"' in out
     assert (tmp_path / "model" / "model.safetensors").is_file()
+
+
+def test_chat_reads_turns_from_stdin_until_exit(model_dir, image_file, monkeypatch, capsys):
+    import io
+
+    monkeypatch.setattr("sys.stdin", io.StringIO("Hello\n\nWhat now?\nexit\nnever sent\n"))
+    assert main(["chat", "--model", str(model_dir), "--image", str(image_file), "--max-new-tokens", "2"]) == 0
+    assert capsys.readouterr().out.count("assistant> ") == 2

@@ -7,7 +7,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -144,19 +144,8 @@ def cmd_chat(args: argparse.Namespace) -> int:
     from embodiedgpt.processing.processor import Message
 
     model, visual = _load(args)
-    scripted = list(args.message or [])
-    interactive = not scripted
     conversation: list[Message] = []
-    while True:
-        if scripted:
-            text = scripted.pop(0)
-        elif interactive:
-            try:
-                text = input("you> ")
-            except EOFError:
-                break
-        else:
-            break
+    for text in args.message or _typed_lines("you> "):
         if text.strip().lower() in ("exit", "quit"):
             break
         if not text.strip():
@@ -166,6 +155,15 @@ def cmd_chat(args: argparse.Namespace) -> int:
         conversation.append(Message("assistant", reply or "..."))
         print(f"assistant> {reply}", flush=True)
     return 0
+
+
+def _typed_lines(prompt: str) -> Iterator[str]:
+    """Lines typed at `prompt` until end of input."""
+    while True:
+        try:
+            yield input(prompt)
+        except EOFError:
+            return
 
 
 # --- demo ------------------------------------------------------------------------------------------------------------
