@@ -4,6 +4,8 @@ import os
 
 # transformers checks the hub for files unless told not to; nothing is ever fetched at run time here.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# MuJoCo picks its GL backend at first import; headless machines need EGL (Mesa software rendering works).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 from embodiedgpt.configs import EmbodiedGPTConfig
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration

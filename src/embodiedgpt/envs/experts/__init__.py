@@ -1,0 +1,1 @@
+"""Scripted experts: Meta-World's own policies and our differential-IK Franka Kitchen experts."""

@@ -1,0 +1,83 @@
+"""Ground-truth chain-of-thought plans for demonstrations, built from the phases a scripted expert went through.
+
+Each phase maps to one action in the paper's format (`verb(object, ...)`), and the plan sentence is one of a few
+paraphrases, so the text a demonstration carries says what the robot actually did, step by step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from embodiedgpt.processing.plans import Action, Plan
+
+# The objects each task's actions are about: (the thing handled, where it goes or what it acts on).
+TASK_OBJECTS: dict[str, tuple[str, str]] = {
+    "assembly-v3": ("nut", "peg"),
+    "bin-picking-v3": ("puck", "target bin"),
+    "button-press-topdown-v3": ("button", "button"),
+    "drawer-open-v3": ("drawer handle", "drawer"),
+    "hammer-v3": ("hammer", "nail"),
+    "microwave": ("microwave handle", "microwave door"),
+    "slide-cabinet": ("cabinet handle", "sliding door"),
+    "hinge-cabinet": ("cabinet handle", "right cabinet door"),
+    "light-switch": ("light switch", "light switch"),
+    "bottom-burner": ("burner knob", "burner knob"),
+}
+SKIPPED_PHASES = {"approach", "hold"}  # part of the reach before them, or of the move before them
+
+PARAPHRASES = (
+    "To {task}, the robot should {steps}.",
+    "First {steps}; that will {task}.",
+    "I will {steps}, so as to {task}.",
+)
+PHRASES = {
+    "reach": "move the gripper to the {0}",
+    "grasp": "grasp the {0}",
+    "lift": "lift the {0}",
+    "place": "place the {0} on the {1}",
+    "hit": "swing the {0} against the {1}",
+    "push": "push the {0}",
+    "pull": "pull the {0}",
+    "slide": "slide the {1} open with the {0}",
+    "turn": "turn the {0}",
+    "move": "move the {0}",
+}
+
+
+def _objects(task: str) -> tuple[str, str]:
+    if task in TASK_OBJECTS:
+        return TASK_OBJECTS[task]
+    noun = task.removesuffix("-v3").split("-")[-1]
+    return noun, noun
+
+
+def phase_actions(task: str, phases: Sequence[str]) -> list[Action]:
+    """One action per phase (consecutive repeats and bookkeeping phases dropped)."""
+    thing, place = _objects(task)
+    arguments = {
+        "reach": [thing],
+        "grasp": [thing, "gripper"],
+        "place": [thing, place],
+        "hit": [place, thing],
+        "slide": [place],
+    }
+    actions: list[Action] = []
+    for phase in phases:
+        if phase in SKIPPED_PHASES or (actions and actions[-1].verb == phase):
+            continue
+        if phase not in PHRASES:
+            raise ValueError(f"phase {phase!r} of task {task!r}: expected one of {sorted(PHRASES)}")
+        actions.append(Action(phase, arguments.get(phase, [thing])))
+    return actions
+
+
+def demonstration_plan(task: str, task_text: str, phases: Sequence[str], variant: int = 0) -> Plan:
+    """The plan of one demonstration; `variant` picks the paraphrase (any int, wrapped around)."""
+    actions = phase_actions(task, phases)
+    if not actions:
+        raise ValueError(f"task {task!r}: a plan needs at least one phase, got {list(phases)!r}")
+    thing, place = _objects(task)
+    steps = [PHRASES[a.verb].format(thing, place) for a in actions]
+    joined = steps[0] if len(steps) == 1 else ", then ".join(steps[:-1]) + " and then " + steps[-1]
+    sentence = PARAPHRASES[variant % len(PARAPHRASES)].format(task=task_text, steps=joined)
+    return Plan(task=task_text, plan=sentence[0].upper() + sentence[1:], actions=actions)
