@@ -37,6 +37,7 @@ class SimEnv(gym.Env):
         render_quality: str,
         terminate_on_success: bool,
         horizon: int,
+        fps: float,
     ) -> None:
         if isinstance(cameras, str):
             cameras = [cameras]
@@ -55,6 +56,7 @@ class SimEnv(gym.Env):
         self.model, self.data = model, data
         self.task_text, self.cameras, self.size, self.horizon = task_text, list(chosen), size, horizon
         self.terminate_on_success = terminate_on_success
+        self.fps = fps  # control steps per second of simulated time
         self.render_mode = "rgb_array"
         self._renderer = CameraRenderer(model, size, chosen)
         self._t = 0

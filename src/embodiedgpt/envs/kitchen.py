@@ -130,6 +130,7 @@ class KitchenEnv(SimEnv):
             render_quality=render_quality,
             terminate_on_success=terminate_on_success,
             horizon=horizon or self.spec_task.horizon,
+            fps=1.0 / self._env.robot_env.dt,
         )
 
     # --- SimEnv hooks ----------------------------------------------------------------------------------------------

@@ -89,6 +89,7 @@ class MetaWorldEnv(SimEnv):
             render_quality=render_quality,
             terminate_on_success=terminate_on_success,
             horizon=horizon,
+            fps=1.0 / env.dt,
         )
 
     def _reset_sim(self, rng: np.random.Generator) -> None:

@@ -6,7 +6,9 @@ Video decoding uses PyAV (extra `data`). Clips may also be `.npy` arrays as in t
 
 from __future__ import annotations
 
+from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -39,7 +41,7 @@ def read_video(path: str | Path, num_frames: int = 8) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"video not found: {path}")
-    frames = _read_npy(path) if path.suffix == ".npy" else _decode(path)
+    frames = _read_npy(path) if path.suffix == ".npy" else decode_video(path)
     return frames[keyframe_indices(len(frames), num_frames)]
 
 
@@ -57,11 +59,18 @@ def _read_npy(path: Path) -> np.ndarray:
     return clip
 
 
-def _decode(path: Path) -> np.ndarray:
+def _av() -> Any:
     try:
         import av
     except ImportError as error:  # pragma: no cover - depends on the installed extras
-        raise ImportError("reading video files needs PyAV: pip install 'embodiedgpt[data]'") from error
+        raise ImportError("reading and writing video files needs PyAV: pip install 'embodiedgpt[data]'") from error
+    return av
+
+
+def decode_video(path: str | Path) -> np.ndarray:
+    """Every frame of a video file as (T, H, W, 3) uint8."""
+    av = _av()
+    path = Path(path)
     try:
         with av.open(str(path)) as container:
             frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
@@ -70,3 +79,39 @@ def _decode(path: Path) -> np.ndarray:
     if not frames:
         raise ValueError(f"video {path} has no frames")
     return np.stack(frames)
+
+
+class VideoWriter:
+    """Streams RGB frames into an H.264 mp4 (yuv420p, so width and height must be even)."""
+
+    def __init__(self, path: str | Path, fps: float, size: tuple[int, int], crf: int = 18, preset: str = "veryfast"):
+        height, width = size
+        if height % 2 or width % 2:
+            raise ValueError(f"video size {height}x{width}: H.264 in yuv420p needs even sizes")
+        av = _av()
+        self.path, self.size = Path(path), (height, width)
+        self._container = av.open(str(self.path), "w", format="mp4")
+        self._stream = self._container.add_stream(
+            "libx264", rate=Fraction(fps).limit_denominator(1000), options={"crf": str(crf), "preset": preset}
+        )
+        self._stream.width, self._stream.height, self._stream.pix_fmt = width, height, "yuv420p"
+        self.frames = 0
+
+    def write(self, frame: np.ndarray) -> None:
+        if frame.shape != (*self.size, 3) or frame.dtype != np.uint8:
+            raise ValueError(f"frame has shape {frame.shape} {frame.dtype}: expected {(*self.size, 3)} uint8")
+        av = _av()
+        for packet in self._stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+            self._container.mux(packet)
+        self.frames += 1
+
+    def close(self) -> None:
+        for packet in self._stream.encode():
+            self._container.mux(packet)
+        self._container.close()
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

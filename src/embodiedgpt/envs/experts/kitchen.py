@@ -156,7 +156,7 @@ class KitchenExpert:
             free &= ~blocked
         return step
 
-    # --- the policy ----------------------------------------------------------------------------------------------------
+    # --- the policy -------------------------------------------------------------------------------------------------
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         self._load_state(np.asarray(obs[OBS_ENV_STATE], dtype=np.float64))
         motion, hand, handle = self.motion, self._site_pose(self._ee), self._site_pose(self._site)

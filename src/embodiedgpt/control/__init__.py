@@ -1,0 +1,1 @@
+"""Closed loop around the simulators: recording demonstrations, evaluating policies, reports."""
