@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from embodiedgpt.configs import PRESETS, EmbodiedGPTConfig
+from embodiedgpt.control.record import RecordingError
 from embodiedgpt.processing.plans import PlanParseError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -215,6 +216,89 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- simulation -----------------------------------------------------------------------------------------------------
+def cmd_record(args: argparse.Namespace) -> int:
+    from embodiedgpt.control.record import RecordConfig, parse_cameras, record
+
+    config = RecordConfig(
+        suite=args.suite,
+        task=args.task,
+        episodes=args.episodes,
+        cameras=parse_cameras(args.cameras),
+        size=args.size,
+        seed=args.seed,
+        keep_failed=args.keep_failed,
+        steps_after_success=args.steps_after_success,
+        render_quality=args.render_quality,
+    )
+    writer = record(config, args.out)
+    print(f"{args.out}: {writer.num_episodes} episodes, {writer.total_frames} frames ({writer.attempts} attempts)")
+    return 0
+
+
+def cmd_check_dataset(args: argparse.Namespace) -> int:
+    from embodiedgpt.data.lerobot import check_dataset
+
+    problems = check_dataset(args.path)
+    for problem in problems:
+        print(f"{args.path}: {problem}")
+    if not problems:
+        print(f"{args.path}: well formed")
+    return 1 if problems else 0
+
+
+def _evaluate_all(args: argparse.Namespace, tasks: Sequence[str], make_policy: Callable[[str], Any]) -> list[Any]:
+    from embodiedgpt.control.evaluate import evaluate
+    from embodiedgpt.control.record import parse_cameras
+    from embodiedgpt.control.report import success_bar_chart, success_table
+
+    results = []
+    for task in tasks:
+        for camera in parse_cameras(args.cameras):
+            out = Path(args.out) / task / camera
+            results.append(
+                evaluate(
+                    make_policy(task),
+                    args.suite,
+                    task,
+                    camera,
+                    args.episodes,
+                    args.seed,
+                    size=args.size,
+                    num_envs=args.num_envs,
+                    out=out,
+                    max_videos=args.videos,
+                )
+            )
+    print(success_table(results))
+    chart = success_bar_chart(results, Path(args.out) / "success.png", title=f"{args.suite}: success rate")
+    print(f"per-episode results in {args.out}/<task>/<camera>/eval_info.json; chart {chart}")
+    return results
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from embodiedgpt.control.evaluate import RandomPolicy
+    from embodiedgpt.envs import make_expert
+
+    def make_policy(task: str) -> Any:
+        if args.policy == "expert":
+            return make_expert(args.suite, task)
+        return RandomPolicy(4 if args.suite == "metaworld" else 9, seed=args.seed)
+
+    _evaluate_all(args, args.task, make_policy)
+    return 0
+
+
+def cmd_verify_experts(args: argparse.Namespace) -> int:
+    from embodiedgpt.envs import PAPER_TASKS, make_expert
+
+    results = _evaluate_all(args, args.task or PAPER_TASKS[args.suite], lambda task: make_expert(args.suite, task))
+    below = [r.task for r in results if r.success_rate < args.target]
+    if below:
+        print(f"below the {100 * args.target:.0f} % target: {', '.join(below)}")
+    return 1 if below else 0
+
+
 # --- parser ----------------------------------------------------------------------------------------------------------
 def _add_preset(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
@@ -232,6 +316,20 @@ def _add_generation(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--top-p", type=float, default=0.9)
     parser.add_argument("--top-k", type=int, default=20)
     parser.add_argument("--seed", type=int, default=None)
+
+
+def _add_sim(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--suite", choices=["metaworld", "kitchen"], required=True)
+    parser.add_argument("--size", type=int, default=224, help="square image size in pixels")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def _add_evaluation(parser: argparse.ArgumentParser, episodes: int = 20) -> None:
+    parser.add_argument("--cameras", default="left", help="comma-separated; each is evaluated on its own")
+    parser.add_argument("--episodes", type=int, default=episodes)
+    parser.add_argument("--num-envs", type=int, default=2, help="worker processes")
+    parser.add_argument("--videos", type=int, default=2, help="rollout videos kept per task and camera")
+    parser.add_argument("--out", default="runs/eval")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -270,6 +368,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--message", action="append", help="scripted human turns (otherwise read from stdin)")
     p.set_defaults(handler=cmd_chat)
 
+    p = sub.add_parser("record", help="record scripted-expert demonstrations (LeRobot v3 layout, resumable)")
+    _add_sim(p)
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=25)
+    p.add_argument("--cameras", default="left,right")
+    p.add_argument("--out", required=True)
+    p.add_argument("--keep-failed", action="store_true", help="keep episodes the expert did not solve")
+    p.add_argument("--steps-after-success", type=int, default=10)
+    p.add_argument("--render-quality", choices=["fast", "stock"], default="fast")
+    p.set_defaults(handler=cmd_record)
+
+    p = sub.add_parser("check-dataset", help="check that a recorded folder is well formed")
+    p.add_argument("path")
+    p.set_defaults(handler=cmd_check_dataset)
+
+    p = sub.add_parser("evaluate", help="success rate of a policy over fresh random resets")
+    _add_sim(p)
+    _add_evaluation(p)
+    p.add_argument("--task", action="append", required=True, help="a task (repeat for several)")
+    p.add_argument("--policy", choices=["expert", "random"], default="expert")
+    p.set_defaults(handler=cmd_evaluate)
+
+    p = sub.add_parser("verify-experts", help="the scripted experts' success over many resets, as a table")
+    _add_sim(p)
+    _add_evaluation(p, episodes=100)
+    p.add_argument("--task", action="append", help="a task (default: the paper's five of the suite)")
+    p.add_argument("--target", type=float, default=0.9, help="exit status 1 below this success rate")
+    p.set_defaults(handler=cmd_verify_experts)
+
     p = sub.add_parser("demo", help="the main job (currently: the model-core walkthrough)")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--seed", type=int, default=0)
@@ -283,7 +410,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     handler: Handler = args.handler
     try:
         return handler(args)
-    except (FileNotFoundError, ValueError, ImportError, PlanParseError) as error:
+    except (FileNotFoundError, ValueError, ImportError, PlanParseError, RecordingError) as error:
         message = str(error).splitlines()[0] if str(error) else type(error).__name__
         print(f"embodiedgpt: error: {message}", file=sys.stderr)
         return 2

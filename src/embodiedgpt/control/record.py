@@ -22,6 +22,10 @@ from embodiedgpt.keys import SUCCESS
 from embodiedgpt.processing.plans import format_plan
 
 
+class RecordingError(RuntimeError):
+    """The expert could not produce the episodes asked for."""
+
+
 @dataclass(frozen=True)
 class RecordConfig:
     suite: str
@@ -68,7 +72,7 @@ def record(config: RecordConfig, out: str | Path, progress: bool = True) -> Data
         )
         while writer.num_episodes < config.episodes:
             if writer.attempts >= max_attempts:
-                raise RuntimeError(
+                raise RecordingError(
                     f"the {config.task} expert succeeded in {writer.num_episodes} of {writer.attempts} attempts; "
                     f"{config.episodes} episodes were asked for (raise max_attempts or pass keep_failed)"
                 )
