@@ -145,3 +145,32 @@ def test_chat_reads_turns_from_stdin_until_exit(model_dir, image_file, monkeypat
     monkeypatch.setattr("sys.stdin", io.StringIO("Hello\n\nWhat now?\nexit\nnever sent\n"))
     assert main(["chat", "--model", str(model_dir), "--image", str(image_file), "--max-new-tokens", "2"]) == 0
     assert capsys.readouterr().out.count("assistant> ") == 2
+
+
+def test_record_check_and_evaluate_from_the_command_line(tmp_path, capsys):
+    out = tmp_path / "demos"
+    argv = ["record", "--suite", "metaworld", "--task", "drawer-open-v3", "--episodes", "1", "--cameras", "left"]
+    assert main([*argv, "--size", "16", "--out", str(out)]) == 0
+    assert "1 episodes" in capsys.readouterr().out
+    assert main(["check-dataset", str(out)]) == 0
+    assert "well formed" in capsys.readouterr().out
+    (out / "meta/stats.json").unlink()
+    assert main(["check-dataset", str(out)]) == 1
+    assert "missing meta/stats.json" in capsys.readouterr().out
+    evaluation = tmp_path / "eval"
+    argv = ["evaluate", "--suite", "kitchen", "--task", "microwave", "--policy", "random", "--episodes", "1"]
+    assert main([*argv, "--size", "16", "--num-envs", "1", "--out", str(evaluation)]) == 0
+    assert "| kitchen | microwave | left | 1 | 0 % | 0 % |" in capsys.readouterr().out
+    assert (evaluation / "success.png").is_file() and (evaluation / "microwave/left/eval_info.json").is_file()
+
+
+def test_verify_experts_fails_below_target(tmp_path, capsys):
+    argv = ["verify-experts", "--suite", "metaworld", "--task", "button-press-topdown-v3", "--episodes", "1"]
+    assert main([*argv, "--size", "16", "--num-envs", "1", "--out", str(tmp_path)]) == 0
+    assert main([*argv, "--size", "16", "--num-envs", "1", "--out", str(tmp_path), "--target", "1.01"]) == 1
+    assert "below the 101 % target: button-press-topdown-v3" in capsys.readouterr().out
+
+
+def test_simulation_errors_are_one_line(capsys):
+    assert main(["record", "--suite", "kitchen", "--task", "kettle", "--out", "x", "--episodes", "1"]) == 2
+    assert "embodiedgpt: error: kitchen task 'kettle'" in capsys.readouterr().err

@@ -25,7 +25,9 @@ def microwave():
     env.close()
 
 
-@pytest.mark.parametrize(("fixture", "state_dim", "env_dim", "action_dim"), [("drawer", 4, 39, 4), ("microwave", 9, 62, 9)])
+@pytest.mark.parametrize(
+    ("fixture", "state_dim", "env_dim", "action_dim"), [("drawer", 4, 39, 4), ("microwave", 9, 62, 9)]
+)
 def test_observation_dict(request, fixture, state_dim, env_dim, action_dim):
     env = request.getfixturevalue(fixture)
     obs, info = env.reset(seed=0)

@@ -76,7 +76,7 @@ def test_resume_after_a_kill_keeps_whole_episodes_only(tmp_path):
     buffer, _, _ = synthetic_episode(writer, 5, seed=0)
     buffer.commit("t", attempt=0)
     writer.note_attempt()
-    half, _, _ = synthetic_episode(writer, 3, seed=1)  # killed while recording: temporary files only
+    _unfinished, _, _ = synthetic_episode(writer, 3, seed=1)  # killed while recording: temporary files only
     orphan = tmp_path / DATA_PATH.format(chunk_index=0, file_index=1)  # killed mid-commit: data but no row
     orphan.write_bytes(b"partial")
     reopened = DatasetWriter(tmp_path, SPEC)

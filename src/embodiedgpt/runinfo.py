@@ -23,7 +23,7 @@ def git_revision() -> str | None:
 
 
 def run_environment() -> dict[str, Any]:
-    versions = {}
+    versions: dict[str, str | None] = {}
     for name in PACKAGES:
         try:
             versions[name] = metadata.version(name)

@@ -116,7 +116,10 @@ def evaluate(
         options["horizon"] = horizon
     factory = partial(make_env, suite, task, camera, size, **options)
     vector_cls = gym.vector.AsyncVectorEnv if num_envs > 1 else gym.vector.SyncVectorEnv
-    extra = {"shared_memory": False} if num_envs > 1 else {}
+    # spawn, not fork: a forked worker inherits the parent's EGL/OpenGL state and can hang on its first render.
+    # Shared memory stays on: without it gymnasium 1.4's worker does not clear its autoreset flag on reset(), and
+    # the first step of the next round would be an autoreset instead of a step.
+    extra: dict[str, Any] = {"context": "spawn"} if num_envs > 1 else {}
     envs = vector_cls([factory] * num_envs, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP, **extra)
     out_dir = Path(out) if out is not None else None
     if out_dir is not None:
@@ -168,12 +171,12 @@ def _run_round(
             actions = np.asarray(policies[0].select_action(obs), dtype=np.float32).reshape(n, action_dim)
         else:
             actions = np.zeros((n, action_dim), np.float32)
-            for i in np.flatnonzero(active):
+            for i in map(int, np.flatnonzero(active)):
                 actions[i] = policies[i].select_action(_unbatch(obs, i))
         actions[~active] = 0.0
         obs, _, terminated, truncated, info = envs.step(actions)
         step_success = np.asarray(info[SUCCESS], dtype=bool)
-        for i in np.flatnonzero(active):
+        for i in map(int, np.flatnonzero(active)):
             steps[i] += 1
             success[i] |= step_success[i]
             last[i] = step_success[i]
@@ -191,4 +194,3 @@ def _run_round(
                     writer.write(frame)
         results.append(EpisodeResult(start + i, seeds[i], bool(success[i]), bool(last[i]), int(steps[i]), video))
     return results
-

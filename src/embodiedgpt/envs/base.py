@@ -19,7 +19,7 @@ from embodiedgpt.keys import OBS_ENV_STATE, OBS_STATE, SUCCESS, TASK, image_key
 class SimEnv(gym.Env):
     """Base of `MetaWorldEnv` and `KitchenEnv`. `render()` returns the first camera's image."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 30}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}  # noqa: RUF012 (gymnasium declares it)
     suite: ClassVar[str]
     state_dim: ClassVar[int]
     environment_state_dim: ClassVar[int]
@@ -108,7 +108,7 @@ class SimEnv(gym.Env):
         truncated = self._t >= self.horizon
         return self._observation(), float(success), terminated, truncated, {SUCCESS: success}
 
-    def render(self) -> np.ndarray:  # type: ignore[override]
+    def render(self) -> np.ndarray:
         return self._renderer.render(self.data, self.cameras[0])
 
     def close(self) -> None:

@@ -71,7 +71,7 @@ def robot_joint_bounds() -> np.ndarray:
 
 def _rotation_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Axis-angle-like error (small-angle) that rotates `current` towards `target`, both 3x3."""
-    return 0.5 * sum(np.cross(current[:, i], target[:, i]) for i in range(3))
+    return 0.5 * np.cross(current.T, target.T).sum(axis=0)
 
 
 class KitchenExpert:

@@ -65,7 +65,8 @@ class MetaWorldExpert:
         if task not in ENV_POLICY_MAP:
             raise ValueError(f"Meta-World task {task!r} has no scripted policy")
         self.task = task
-        self.policy: Any = ENV_POLICY_MAP[task]()
+        policy_class: Any = ENV_POLICY_MAP[task]
+        self.policy = policy_class()
         self.phases = TASK_PHASES.get(task, GENERIC_PHASES)
         self.reset()
 

@@ -1,0 +1,73 @@
+"""The evaluation harness: vector envs, experts near their success rate, random near zero, outputs on disk."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from embodiedgpt.control.evaluate import EVAL_INFO, EpisodeResult, EvalResult, RandomPolicy, evaluate
+from embodiedgpt.control.report import success_bar_chart, success_table
+from embodiedgpt.envs import make_expert
+from embodiedgpt.processing.video import decode_video
+
+
+def test_expert_succeeds_and_outputs_are_written(tmp_path):
+    expert = make_expert("metaworld", "drawer-open-v3")
+    result = evaluate(expert, "metaworld", "drawer-open-v3", "left", 3, seed=5, size=16, out=tmp_path, progress=False)
+    assert result.success_rate == 1.0 and [e.seed for e in result.episodes] == [5, 6, 7]
+    info = json.loads((tmp_path / EVAL_INFO).read_text())
+    assert info["success_rate"] == 1.0 and len(info["per_episode"]) == 3 and info["environment"]["mujoco"]
+    first = result.episodes[0]
+    video = decode_video(tmp_path / first.video)
+    assert video.shape == (first.steps + 1, 16, 16, 3)  # the reset frame and one frame per step
+    assert result.episodes[2].video is None  # max_videos=2
+
+
+def test_random_policy_fails():
+    result = evaluate(RandomPolicy(9), "kitchen", "microwave", "left", 2, size=8, progress=False)
+    assert result.success_rate == 0.0 and all(e.steps == 50 for e in result.episodes)
+
+
+class Counting:
+    """Stateful per-env policy: every copy must see only its own episode."""
+
+    def __init__(self) -> None:
+        self.steps = 0
+
+    def reset(self) -> None:
+        self.steps = 0
+
+    def select_action(self, obs):
+        self.steps += 1
+        assert obs["observation.state"].shape == (4,)
+        return np.zeros(4)
+
+
+def test_per_env_policies_are_copies_and_results_match_a_single_env():
+    policy = Counting()
+    two = evaluate(policy, "metaworld", "drawer-open-v3", "left", 3, size=8, horizon=7, num_envs=2, progress=False)
+    one = evaluate(policy, "metaworld", "drawer-open-v3", "left", 3, size=8, horizon=7, num_envs=1, progress=False)
+    assert policy.steps == 0  # the original was copied, never stepped
+    assert [e.steps for e in two.episodes] == [7, 7, 7]
+    assert [(e.seed, e.success) for e in two.episodes] == [(e.seed, e.success) for e in one.episodes]
+
+
+def test_bad_counts_are_errors():
+    with pytest.raises(ValueError, match="episodes 0"):
+        evaluate(RandomPolicy(4), "metaworld", "drawer-open-v3", episodes=0)
+
+
+def test_table_and_chart(tmp_path):
+    results = [
+        EvalResult(
+            "metaworld", task, camera, 0, [EpisodeResult(0, 0, ok, ok, 10), EpisodeResult(1, 1, False, False, 9)]
+        )
+        for task, ok in (("drawer-open-v3", True), ("hammer-v3", False))
+        for camera in ("left", "right")
+    ]
+    table = success_table(results)
+    assert "| metaworld | drawer-open-v3 | left | 2 | 50 % | 50 % |" in table and table.count("\n") == 5
+    chart = success_bar_chart(results, tmp_path / "chart.png")
+    assert chart.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and chart.stat().st_size > 5000
