@@ -82,9 +82,10 @@ def decode_video(path: str | Path) -> np.ndarray:
 
 
 class VideoWriter:
-    """Streams RGB frames into an H.264 mp4 (yuv420p, so width and height must be even)."""
+    """Streams RGB frames into an H.264 mp4 (yuv420p, so width and height must be even). One encoder thread by
+    default: x264's own threads compete with the software renderer for the few cores a recording runs on."""
 
-    def __init__(self, path: str | Path, fps: float, size: tuple[int, int], crf: int = 18, preset: str = "veryfast"):
+    def __init__(self, path: str | Path, fps: float, size: tuple[int, int], crf: int = 18, preset: str = "ultrafast"):
         height, width = size
         if height % 2 or width % 2:
             raise ValueError(f"video size {height}x{width}: H.264 in yuv420p needs even sizes")
@@ -92,7 +93,9 @@ class VideoWriter:
         self.path, self.size = Path(path), (height, width)
         self._container = av.open(str(self.path), "w", format="mp4")
         self._stream = self._container.add_stream(
-            "libx264", rate=Fraction(fps).limit_denominator(1000), options={"crf": str(crf), "preset": preset}
+            "libx264",
+            rate=Fraction(fps).limit_denominator(1000),
+            options={"crf": str(crf), "preset": preset, "threads": "1"},
         )
         self._stream.width, self._stream.height, self._stream.pix_fmt = width, height, "yuv420p"
         self.frames = 0
