@@ -42,7 +42,7 @@ class Motion:
 
 
 MOTIONS = {
-    "microwave": Motion("microwave", -1.0, -0.35, ((0.0, -0.10, 0.0), (0.0, 0.0, 0.0)), True, "pull"),
+    "microwave": Motion("microwave", -1.0, -0.12, ((0.0, -0.10, 0.0), (0.0, 0.0, 0.0)), True, "pull"),
     "slide-cabinet": Motion("slide_cabinet", 0.30, 0.2, ((-0.06, -0.05, 0.0), (-0.06, 0.0, 0.0)), False, "slide"),
     "hinge-cabinet": Motion(
         "right_hinge_cabinet", 1.5, 0.40, ((-0.07, -0.10, 0.0), (-0.07, 0.035, 0.0), (0.0, 0.035, 0.0)), False, "pull"
@@ -102,6 +102,7 @@ class KitchenExpert:
         self._hand_from_handle: np.ndarray | None = None
         self._home_rotation: np.ndarray | None = None
         self._last_distance = np.inf
+        self._reach_joints: np.ndarray | None = None
 
     # --- kinematics on the private model ----------------------------------------------------------------------------
     def _load_state(self, state: np.ndarray) -> None:
@@ -190,7 +191,13 @@ class KitchenExpert:
             lead = 0.0 if self.phase == "hold" else motion.lead
             target = self._handle_pose_at(q + lead) @ self._hand_from_handle
         self._phase_steps += 1
-        arm = GAIN * self._arm_step(target) + self.data.qfrc_bias[ARM] / self._kp
+        if self.phase == "reach":  # far away: straight in joint space, every joint at its own speed
+            if self._reach_joints is None:
+                self._reach_joints = self._solve_ik(target)
+            step = self._reach_joints - self.data.qpos[ARM]
+        else:
+            step = self._arm_step(target)
+        arm = GAIN * step + self.data.qfrc_bias[ARM] / self._kp
         action = np.zeros(9)
         action[ARM] = arm / ACTION_STEP
         peak = np.abs(action[ARM]).max()
@@ -198,6 +205,21 @@ class KitchenExpert:
             action[ARM] /= peak  # keep the direction; the servos are slower than the commands anyway
         action[FINGERS] = -1.0 if close else 1.0
         return action
+
+    def _solve_ik(self, target: np.ndarray, iterations: int = 100) -> np.ndarray:
+        """Joint positions (7,) that put the hand at `target`, iterated from the current ones within the bounds."""
+        import mujoco
+
+        saved = self.data.qpos.copy()
+        for _ in range(iterations):
+            q = self.data.qpos[ARM] + np.clip(self._arm_step(target), -0.1, 0.1)
+            self.data.qpos[ARM] = np.clip(q, self._bounds[:, 0], self._bounds[:, 1])
+            mujoco.mj_kinematics(self.model, self.data)
+            mujoco.mj_comPos(self.model, self.data)
+        solution = self.data.qpos[ARM].copy()
+        self.data.qpos[:] = saved
+        mujoco.mj_forward(self.model, self.data)
+        return solution
 
     def _pose_with(self, handle: np.ndarray, offset: tuple[float, float, float]) -> np.ndarray:
         assert self._home_rotation is not None
