@@ -37,9 +37,11 @@ def steps_per_second(suite: str, cameras: list[str], size: int, quality: str, st
 
 
 def expert_loop_fps(suite: str, cameras: list[str], size: int, episodes: int) -> float:
-    """What the recorder does, minus the recording: expert, step, render until success + 10 steps."""
+    """What the recorder does, minus the recording: expert, step, render until success + 10 steps. Timed from the
+    construction of the env and the expert, as `recorder_fps` is (the recorder builds its own)."""
+    start = time.perf_counter()
     env, expert = make_env(suite, TASKS[suite], camera=cameras, size=size), make_expert(suite, TASKS[suite])
-    frames, start = 0, time.perf_counter()
+    frames = 0
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
         expert.reset()
@@ -69,7 +71,7 @@ def recorder_fps(suite: str, cameras: list[str], size: int, episodes: int) -> fl
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=150)
-    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=4)
     args = parser.parse_args()
     print("| suite | cameras | size | render | steps/s |\n|---|---|---|---|---|")
     for suite in ("metaworld", "kitchen"):

@@ -44,9 +44,7 @@ class Motion:
 MOTIONS = {
     "microwave": Motion("microwave", -1.0, -0.12, ((0.0, -0.10, 0.0), (0.0, 0.0, 0.0)), True, "pull"),
     "slide-cabinet": Motion("slide_cabinet", 0.30, 0.2, ((-0.06, -0.05, 0.0), (-0.06, 0.0, 0.0)), False, "slide"),
-    "hinge-cabinet": Motion(
-        "right_hinge_cabinet", 1.5, 0.40, ((-0.07, -0.10, 0.0), (-0.07, 0.035, 0.0), (0.0, 0.035, 0.0)), False, "pull"
-    ),
+    "hinge-cabinet": Motion("right_hinge_cabinet", 1.5, 0.15, ((0.0, -0.10, 0.0), (0.0, -0.01, 0.0)), True, "pull"),
     "light-switch": Motion("light_switch", -0.85, -0.35, ((0.05, -0.08, 0.0), (0.05, 0.0, 0.0)), False, "push"),
     "bottom-burner": Motion("knob_Joint_2", -1.1, -0.40, ((0.0, -0.10, 0.0), (0.0, -0.02, 0.0)), True, "turn"),
 }
