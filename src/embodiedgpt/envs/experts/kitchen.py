@@ -39,12 +39,13 @@ class Motion:
     waypoints: tuple[tuple[float, float, float], ...]  # the last one is the contact point
     grasp: bool  # open, reach, then close on the handle; otherwise fingers closed all along (hook or push)
     verb: str  # the phase name while moving the handle: pull, push, slide, turn
+    turn_hand: bool = True  # turn the hand with the handle (a knob); a bar handle may turn inside the fingers
 
 
 MOTIONS = {
-    "microwave": Motion("microwave", -1.0, -0.12, ((0.0, -0.10, 0.0), (0.0, 0.0, 0.0)), True, "pull"),
+    "microwave": Motion("microwave", -1.0, -0.3, ((0.0, -0.10, 0.0), (0.0, 0.0, 0.0)), True, "pull", False),
     "slide-cabinet": Motion("slide_cabinet", 0.30, 0.2, ((-0.06, -0.05, 0.0), (-0.06, 0.0, 0.0)), False, "slide"),
-    "hinge-cabinet": Motion("right_hinge_cabinet", 1.5, 0.15, ((0.0, -0.10, 0.0), (0.0, -0.01, 0.0)), True, "pull"),
+    "hinge-cabinet": Motion("right_hinge_cabinet", 1.5, 0.35, ((0.0, -0.10, 0.0), (0.0, -0.01, 0.0)), True, "pull", False),
     "light-switch": Motion("light_switch", -0.85, -0.35, ((0.05, -0.08, 0.0), (0.05, 0.0, 0.0)), False, "push"),
     "bottom-burner": Motion("knob_Joint_2", -1.1, -0.40, ((0.0, -0.10, 0.0), (0.0, -0.02, 0.0)), True, "turn"),
 }
@@ -98,8 +99,10 @@ class KitchenExpert:
         self._phase_steps = 0
         self._waypoint = 0
         self._hand_from_handle: np.ndarray | None = None
+        self._contact_rotation = np.eye(3)
         self._home_rotation: np.ndarray | None = None
         self._last_distance = np.inf
+        self._stalled = 0
         self._reach_joints: np.ndarray | None = None
 
     # --- kinematics on the private model ----------------------------------------------------------------------------
@@ -166,10 +169,11 @@ class KitchenExpert:
         if self.phase in ("reach", "approach"):
             target = self._pose_with(handle, motion.waypoints[self._waypoint])
             distance = float(np.linalg.norm(target[:3, 3] - hand[:3, 3]))
-            stalled = self._last_distance - distance < 0.002  # pressed against the handle: as close as it gets
+            # no progress: pressed against the handle, or the IK solution was off; as close as it gets
+            self._stalled = self._stalled + 1 if self._last_distance - distance < 0.002 else 0
             self._last_distance = distance
             last = self._waypoint == len(motion.waypoints) - 1
-            if distance < (0.01 if last else 0.04) or (distance < 0.03 and stalled):
+            if distance < (0.01 if last else 0.04) or (distance < 0.03 and self._stalled) or (self._stalled >= 3 and distance < 0.06):
                 if last:
                     self._advance("grasp" if motion.grasp else "move")
                 else:
@@ -183,11 +187,14 @@ class KitchenExpert:
             close = True
             if self._hand_from_handle is None:
                 self._hand_from_handle = np.linalg.inv(handle) @ hand
+                self._contact_rotation = hand[:3, :3].copy()
             done = (q - motion.goal) * np.sign(motion.lead) >= 0
             if done and self.phase == "move":
                 self._advance("hold")
             lead = 0.0 if self.phase == "hold" else motion.lead
             target = self._handle_pose_at(q + lead) @ self._hand_from_handle
+            if not motion.turn_hand:  # a bar handle turns inside the closed fingers: keep the hand's orientation
+                target[:3, :3] = self._contact_rotation
         self._phase_steps += 1
         if self.phase == "reach":  # far away: straight in joint space, every joint at its own speed
             if self._reach_joints is None:
