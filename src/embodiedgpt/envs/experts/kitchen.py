@@ -24,7 +24,6 @@ from embodiedgpt.keys import OBS_ENV_STATE
 ACTION_STEP = 0.16  # rad of target change per unit of action (2 rad/s * 0.08 s)
 ARM = slice(0, 7)
 FINGERS = slice(7, 9)
-DAMPING = 0.05  # damped least squares: keeps steps bounded near singular poses
 ROTATION_WEIGHT = 0.5  # metres per radian in the IK error
 GAIN = 3.0  # the servos cover only part of a commanded step in one control period
 
@@ -40,14 +39,19 @@ class Motion:
     grasp: bool  # open, reach, then close on the handle; otherwise fingers closed all along (hook or push)
     verb: str  # the phase name while moving the handle: pull, push, slide, turn
     turn_hand: bool = True  # turn the hand with the handle (a knob); a bar handle may turn inside the fingers
+    damping: float = 0.05  # damped least squares: keeps IK steps bounded near singular poses
 
 
 MOTIONS = {
     "microwave": Motion("microwave", -1.0, -0.3, ((0.0, -0.10, 0.0), (0.0, 0.0, 0.0)), True, "pull", False),
     "slide-cabinet": Motion("slide_cabinet", 0.30, 0.2, ((-0.06, -0.05, 0.0), (-0.06, 0.0, 0.0)), False, "slide"),
-    "hinge-cabinet": Motion("right_hinge_cabinet", 1.5, 0.35, ((0.0, -0.10, 0.0), (0.0, -0.01, 0.0)), True, "pull", False),
+    "hinge-cabinet": Motion(
+        "right_hinge_cabinet", 1.5, 0.35, ((0.0, -0.10, 0.0), (0.0, -0.01, 0.0)), True, "pull", False
+    ),
     "light-switch": Motion("light_switch", -0.85, -0.35, ((0.05, -0.08, 0.0), (0.05, 0.0, 0.0)), False, "push"),
-    "bottom-burner": Motion("knob_Joint_2", -1.1, -0.40, ((0.0, -0.10, 0.0), (0.0, -0.02, 0.0)), True, "turn"),
+    "bottom-burner": Motion(
+        "knob_Joint_2", -1.1, -0.40, ((0.0, -0.10, 0.0), (0.0, -0.02, 0.0)), True, "turn", damping=0.02
+    ),
 }
 PHASES = ("reach", "approach", "grasp", "move", "hold")
 
@@ -149,7 +153,7 @@ class KitchenExpert:
         free = np.ones(7, dtype=bool)
         for _ in range(3):  # joints at a bound that the step would push further are taken out, then solve again
             j = jac * free
-            step = j.T @ np.linalg.solve(j @ j.T + DAMPING**2 * np.eye(6), error)
+            step = j.T @ np.linalg.solve(j @ j.T + self.motion.damping**2 * np.eye(6), error)
             blocked = ((q + step < self._bounds[:, 0] + 0.02) & (step < 0)) | (
                 (q + step > self._bounds[:, 1] - 0.02) & (step > 0)
             )
@@ -173,7 +177,11 @@ class KitchenExpert:
             self._stalled = self._stalled + 1 if self._last_distance - distance < 0.002 else 0
             self._last_distance = distance
             last = self._waypoint == len(motion.waypoints) - 1
-            if distance < (0.01 if last else 0.04) or (distance < 0.03 and self._stalled) or (self._stalled >= 3 and distance < 0.06):
+            if (
+                distance < (0.01 if last else 0.04)
+                or (distance < 0.03 and self._stalled)
+                or (self._stalled >= 3 and distance < 0.06)
+            ):
                 if last:
                     self._advance("grasp" if motion.grasp else "move")
                 else:
