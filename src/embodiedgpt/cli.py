@@ -299,6 +299,42 @@ def cmd_verify_experts(args: argparse.Namespace) -> int:
     return 1 if below else 0
 
 
+# --- EgoCOT / EgoVQA ------------------------------------------------------------------------------------------------
+def cmd_ego_build(args: argparse.Namespace) -> int:
+    from embodiedgpt.egocot.clip_filter import ClipScorer
+    from embodiedgpt.egocot.llm import LocalChatBackend, OpenAIChatBackend, SampleCache, Sampler, Sampling
+    from embodiedgpt.egocot.pipeline import BuildConfig, Builder
+
+    if bool(args.llm_local) == bool(args.llm_base_url):
+        raise ValueError("give either --llm-base-url URL --llm-model NAME, or --llm-local DIR")
+    if args.llm_base_url and not args.llm_model:
+        raise ValueError("--llm-base-url needs --llm-model")
+    backend: Any = (
+        LocalChatBackend(args.llm_local) if args.llm_local else OpenAIChatBackend(args.llm_base_url, args.llm_model)
+    )
+    config = BuildConfig(
+        narrations=args.narrations,
+        videos=args.videos,
+        out=args.out,
+        kind=args.kind,
+        alpha=args.alpha,
+        limit=args.limit,
+        size=args.size,
+        shard_size=args.shard_size,
+        caption_threshold=args.caption_threshold,
+        plan_threshold=args.plan_threshold,
+    )
+    sampler = Sampler(backend, SampleCache(Path(args.out) / "cache"), Sampling(), args.concurrency, args.budget)
+    manifest = Builder(config, sampler, ClipScorer(args.clip) if args.clip else None).run()
+    print("| stage | count |\n|---|---|")
+    for name, count in manifest.counts.items():
+        print(f"| {name} | {count} |")
+    for reason, count in sorted(manifest.rejected.items()):
+        print(f"| rejected: {reason} | {count} |")
+    print(f"alpha {manifest.alpha:.2f} s; {sampler.requests} LLM requests this run; manifest {args.out}/manifest.json")
+    return 0
+
+
 # --- parser ----------------------------------------------------------------------------------------------------------
 def _add_preset(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
@@ -396,6 +432,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", action="append", help="a task (default: the paper's five of the suite)")
     p.add_argument("--target", type=float, default=0.9, help="exit status 1 below this success rate")
     p.set_defaults(handler=cmd_verify_experts)
+
+    for kind in ("egocot", "egovqa"):
+        group = sub.add_parser(kind, help=f"{'EgoCOT' if kind == 'egocot' else 'EgoVQA'} builder")
+        p = group.add_subparsers(dest="action", required=True).add_parser("build", help=f"build {kind} from narrations")
+        p.add_argument("--narrations", required=True, help="Ego4D narration.json or EgoClip .csv")
+        p.add_argument("--videos", required=True, help="folder of <video_uid>.mp4")
+        p.add_argument("--out", required=True)
+        p.add_argument("--llm-base-url", help="an OpenAI-compatible endpoint (key from OPENAI_API_KEY)")
+        p.add_argument("--llm-model")
+        p.add_argument("--llm-local", help="a local transformers causal LM folder instead")
+        p.add_argument("--clip", help="a local CLIP folder; without it the CLIP filter is skipped")
+        p.add_argument("--limit", type=int)
+        p.add_argument("--alpha", type=float, help="clip scale in seconds (default: computed; paper 4.9)")
+        p.add_argument("--size", type=int, default=224)
+        p.add_argument("--shard-size", type=int, default=256)
+        p.add_argument("--concurrency", type=int, default=4)
+        p.add_argument("--budget", type=int, help="at most this many LLM requests in this run")
+        p.add_argument("--caption-threshold", type=float, default=0.2)
+        p.add_argument("--plan-threshold", type=float, default=0.2)
+        p.set_defaults(handler=cmd_ego_build, kind=kind)
 
     p = sub.add_parser("demo", help="the main job (currently: the model-core walkthrough)")
     p.add_argument("--out", default="runs/demo")

@@ -1,0 +1,223 @@
+"""The EgoCOT / EgoVQA build: ingest -> first cleaning -> clips -> keyframes -> LLM samples -> parse -> CLIP.
+
+Work is done in shards of `shard_size` narrations. A shard's outputs (released-schema records, rich records,
+rejects) are written together, atomically, when the whole shard is done; a finished shard is never redone. Inside
+an unfinished shard, keyframes already on disk and LLM samples already in the cache are reused, so killing the run
+at any point and running the same command again ends with every record exactly once and no repeated LLM request.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from tqdm import tqdm
+
+from embodiedgpt.egocot.cleaning import NO_INTERACTION_PHRASES, clean
+from embodiedgpt.egocot.clip_filter import ClipScorer
+from embodiedgpt.egocot.clips import Clip, pair_clips
+from embodiedgpt.egocot.generation import PROMPT_VERSION, egocot_request, egovqa_request, parse_cot, parse_qa
+from embodiedgpt.egocot.keyframes import extract_keyframes, find_video
+from embodiedgpt.egocot.llm import LLMError, Sampler
+from embodiedgpt.egocot.narrations import load_narrations
+from embodiedgpt.processing.plans import PlanParseError, format_plan
+
+log = logging.getLogger(__name__)
+Kind = Literal["egocot", "egovqa"]
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    narrations: str
+    videos: str
+    out: str
+    kind: Kind = "egocot"
+    alpha: float | None = None  # None: computed from the narrations (the paper's value is 4.9 s)
+    limit: int | None = None  # first N narrations that survive the first cleaning
+    size: int = 224
+    shard_size: int = 256
+    caption_threshold: float = 0.2
+    plan_threshold: float = 0.2
+    no_interaction_phrases: tuple[str, ...] = NO_INTERACTION_PHRASES
+
+
+@dataclass
+class Manifest:
+    config: dict[str, Any]
+    alpha: float = 0.0
+    model: str = ""
+    clip_model: str | None = None
+    prompt_version: str = PROMPT_VERSION
+    counts: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+    shards: list[str] = field(default_factory=list)
+
+
+def _write_lines(path: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows))
+    os.replace(tmp, path)
+
+
+def _keyframes(clip: Clip, config: BuildConfig, clips_dir: Path) -> tuple[str, np.ndarray]:
+    name = clip.narration.key.replace(":", "_") + ".npy"
+    path = clips_dir / name
+    if path.is_file():
+        return name, np.load(path)
+    frames = extract_keyframes(find_video(config.videos, clip.narration.video_uid), clip.start, clip.end, config.size)
+    tmp = path.with_name(f".{name}.tmp.npy")
+    np.save(tmp, frames)
+    os.replace(tmp, path)
+    return name, frames
+
+
+class Builder:
+    def __init__(self, config: BuildConfig, sampler: Sampler, scorer: ClipScorer | None = None) -> None:
+        self.config, self.sampler, self.scorer = config, sampler, scorer
+        self.out = Path(config.out)
+        self.clips_dir = self.out / "clips"
+        self.clips_dir.mkdir(parents=True, exist_ok=True)
+        if scorer is None:
+            log.warning("no CLIP model given: the CLIP filter is skipped and scores are null")
+
+    def run(self, progress: bool = True) -> Manifest:
+        config = self.config
+        narrations = load_narrations(config.narrations)
+        kept, dropped, report = clean(narrations, config.no_interaction_phrases)
+        if config.limit is not None:
+            kept = kept[: config.limit]
+        clips, alpha = pair_clips(kept, alpha=config.alpha, gaps_from=narrations)
+        manifest = Manifest(asdict(config), alpha=alpha, model=self.sampler.backend.model)
+        manifest.clip_model = self.scorer.name if self.scorer else None
+        rejected: Counter[str] = Counter(dict(report.dropped))
+        counts: Counter[str] = Counter(narrations=report.total, after_first_cleaning=report.kept, clips=len(clips))
+        _write_lines(self.out / "rejects-cleaning.jsonl", [{"key": n.key, "reason": r} for n, r in dropped])
+        shards = range(0, len(clips), config.shard_size)
+        for number, start in enumerate(tqdm(shards, desc=f"{config.kind} shards", disable=not progress)):
+            name = f"{number:05d}"
+            done = self.out / f"records-{name}.jsonl"
+            if not done.is_file():
+                self._shard(clips[start : start + config.shard_size], name)
+            rows = [json.loads(line) for line in done.read_text().splitlines()]
+            rejects = [json.loads(line) for line in (self.out / f"rejects-{name}.jsonl").read_text().splitlines()]
+            counts["records"] += len(rows)
+            rejected.update(r["reason"] for r in rejects)
+            manifest.shards.append(name)
+        manifest.counts, manifest.rejected = dict(counts), dict(rejected)
+        self._write_rejects(manifest)
+        (self.out / "manifest.json").write_text(json.dumps(asdict(manifest), indent=2) + "\n")
+        return manifest
+
+    def _write_rejects(self, manifest: Manifest) -> None:
+        """rejects.jsonl: every rejected narration, from the cleaning file and every shard (rebuilt each run)."""
+        parts = [self.out / "rejects-cleaning.jsonl", *(self.out / f"rejects-{s}.jsonl" for s in manifest.shards)]
+        with (self.out / "rejects.jsonl").open("w") as handle:
+            for part in parts:
+                handle.write(part.read_text())
+
+    def _shard(self, clips: list[Clip], name: str) -> None:
+        kind = self.config.kind
+        rejects: list[dict[str, Any]] = []
+        usable: list[tuple[Clip, str, np.ndarray]] = []
+        for clip in clips:
+            try:
+                image, frames = _keyframes(clip, self.config, self.clips_dir)
+                usable.append((clip, image, frames))
+            except (FileNotFoundError, ValueError) as error:
+                rejects.append({"key": clip.narration.key, "reason": "video", "detail": str(error)})
+        request = egocot_request if kind == "egocot" else egovqa_request
+        samples = self.sampler.samples([request(clip.narration.caption) for clip, _, _ in usable])
+        records, released = [], []
+        for (clip, image, frames), replies in zip(usable, samples, strict=True):
+            record, reason = self._record(clip, image, frames, replies)
+            if record is None:
+                rejects.append({"key": clip.narration.key, "reason": reason})
+                continue
+            records.append(record)
+            if kind == "egocot":
+                released.append(
+                    {
+                        "image": image,
+                        "caption": record["caption"],
+                        "planing": record["plan_text"],
+                        "score": record["score"],
+                    }
+                )
+        if kind == "egocot":
+            _write_lines(self.out / f"egocot-{name}.jsonl", released)
+        _write_lines(self.out / f"rejects-{name}.jsonl", rejects)
+        _write_lines(self.out / f"records-{name}.jsonl", records)  # last: its presence marks the shard done
+
+    def _record(
+        self, clip: Clip, image: str, frames: np.ndarray, replies: list[str | LLMError]
+    ) -> tuple[dict[str, Any] | None, str]:
+        narration, kind = clip.narration, self.config.kind
+        errors = [str(r) for r in replies if isinstance(r, LLMError)]
+        texts = [r for r in replies if isinstance(r, str)]
+        if not texts:
+            return None, "llm_error"
+        parsed: list[Any] = []
+        unparsed = []
+        for text in texts:
+            try:
+                parsed.append(parse_cot(text, narration.caption) if kind == "egocot" else parse_qa(text))
+            except (PlanParseError, ValueError) as error:
+                unparsed.append(str(error)[:200])
+        if not parsed:
+            return None, "unparsable"
+        if kind == "egocot":
+            candidates = [format_plan(p) for p in parsed]
+        else:
+            pairs = list(dict.fromkeys(pair for sample in parsed for pair in sample))
+            candidates = [f"{q} {a}" for q, a in pairs]
+        caption_score: float | None = None
+        scores: list[float | None] = [None] * len(candidates)
+        if self.scorer is not None:
+            caption_score, *measured = self.scorer.scores(frames, [narration.caption, *candidates])
+            scores = list(measured)
+            if caption_score < self.config.caption_threshold:
+                return None, "clip_caption"
+        best = int(np.argmax([s if s is not None else 0.0 for s in scores])) if kind == "egocot" else 0
+        best_score = scores[best] if scores else None
+        if kind == "egocot" and best_score is not None and best_score < self.config.plan_threshold:
+            return None, "clip_plan"
+        record: dict[str, Any] = {
+            "key": narration.key,
+            "video_uid": narration.video_uid,
+            "narration_source": narration.source,
+            "timestamp": narration.timestamp,
+            "clip_start": clip.start,
+            "clip_end": clip.end,
+            "image": image,
+            "caption": narration.caption,
+            "caption_score": caption_score,
+            "model": self.sampler.backend.model,
+            "prompt_version": PROMPT_VERSION,
+            "unparsed_samples": unparsed,
+            "llm_errors": errors,
+        }
+        if kind == "egocot":
+            plan = parsed[best]
+            record |= {
+                "plan_text": candidates[best],
+                "plan": plan.plan,
+                "actions": [{"verb": a.verb, "args": a.args} for a in plan.actions],
+                "score": scores[best],
+                "plan_scores": scores,
+            }
+        else:
+            kept = [
+                {"question": q, "answer": a, "score": s}
+                for (q, a), s in zip(pairs, scores, strict=True)
+                if s is None or s >= self.config.plan_threshold
+            ]
+            if not kept:
+                return None, "clip_qa"
+            record["qa"] = kept
+        return record, ""
