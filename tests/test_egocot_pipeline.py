@@ -183,3 +183,83 @@ def test_cli_build_and_its_errors(world, capsys):
     assert "| records | 2 |" in printed and "| rejected: video | 1 |" in printed
     assert main(argv) == 2
     assert "either --llm-base-url" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_real_kill_loses_nothing_and_repeats_no_finished_request(world):
+    """SIGKILL a running `embodiedgpt egocot build` after its first shard, run it again, compare."""
+    import collections
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    tmp_path, server = world
+    many = {"vid_a": {"narration_pass_1": {"narrations": []}}}
+    for i in range(8):
+        many["vid_a"]["narration_pass_1"]["narrations"].append(
+            {"timestamp_sec": 0.5 + i, "narration_text": f"#C C opens drawer number {i}"}
+        )
+    (tmp_path / "narration.json").write_text(json.dumps(many))
+
+    def slow_reply(body):
+        time.sleep(0.05)
+        return reply(body)
+
+    server.responder = slow_reply
+    out = tmp_path / "killed"
+    argv = [
+        sys.executable,
+        "-m",
+        "embodiedgpt.cli",
+        "egocot",
+        "build",
+        "--narrations",
+        str(tmp_path / "narration.json"),
+    ]
+    argv += ["--videos", str(tmp_path / "videos"), "--out", str(out), "--size", "32", "--shard-size", "2"]
+    argv += ["--llm-base-url", server.url, "--llm-model", "scripted", "--concurrency", "2"]
+    env = os.environ | {"OPENAI_API_KEY": ""}
+    process = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (out / "records-00001.jsonl").exists() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert (out / "records-00000.jsonl").exists() and not (out / "manifest.json").exists()
+    subprocess.run(argv, env=env, check=True, capture_output=True, timeout=300)
+    keys = [json.loads(line)["key"] for f in sorted(out.glob("records-*.jsonl")) for line in f.read_text().splitlines()]
+    assert keys == [f"vid_a:narration_pass_1:{i}" for i in range(8)]  # every record exactly once, in order
+    asked = collections.Counter((b["messages"][-1]["content"], b["seed"]) for b in server.bodies)
+    assert len(asked) == 8 * 5
+    assert sum(n - 1 for n in asked.values()) <= 2  # only requests in flight at the kill (concurrency 2) are repeated
+
+
+@pytest.mark.slow
+def test_ray_runner_gives_the_same_records(world):
+    """The shards as Ray Data tasks on a local Ray cluster: same outputs as the in-process runner."""
+    import ray
+
+    from embodiedgpt.egocot.pipeline import Services
+
+    tmp_path, server = world
+    build(tmp_path, server, out="local")
+    config = BuildConfig(
+        str(tmp_path / "narration.json"),
+        str(tmp_path / "videos"),
+        str(tmp_path / "ray"),
+        size=32,
+        shard_size=2,
+        caption_threshold=-1.0,
+        plan_threshold=-1.0,
+    )
+    services = Services(llm_base_url=server.url, llm_model="scripted", clip=str(tmp_path / "clip"), concurrency=2)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        manifest = Builder(config, services.sampler(config.out), services.scorer()).run(False, ray_services=services)
+    finally:
+        ray.shutdown()
+    assert manifest.counts["records"] == 2
+    for name in ("egocot-00000.jsonl", "egocot-00001.jsonl", "rejects.jsonl"):
+        assert (tmp_path / "ray" / name).read_text() == (tmp_path / "local" / name).read_text()

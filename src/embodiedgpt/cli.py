@@ -301,17 +301,12 @@ def cmd_verify_experts(args: argparse.Namespace) -> int:
 
 # --- EgoCOT / EgoVQA ------------------------------------------------------------------------------------------------
 def cmd_ego_build(args: argparse.Namespace) -> int:
-    from embodiedgpt.egocot.clip_filter import ClipScorer
-    from embodiedgpt.egocot.llm import LocalChatBackend, OpenAIChatBackend, SampleCache, Sampler, Sampling
-    from embodiedgpt.egocot.pipeline import BuildConfig, Builder
+    from embodiedgpt.egocot.pipeline import BuildConfig, Builder, Services
 
-    if bool(args.llm_local) == bool(args.llm_base_url):
-        raise ValueError("give either --llm-base-url URL --llm-model NAME, or --llm-local DIR")
-    if args.llm_base_url and not args.llm_model:
-        raise ValueError("--llm-base-url needs --llm-model")
-    backend: Any = (
-        LocalChatBackend(args.llm_local) if args.llm_local else OpenAIChatBackend(args.llm_base_url, args.llm_model)
+    services = Services(
+        args.llm_base_url, args.llm_model, args.llm_local, args.clip, args.concurrency, args.budget, args.clip_bf16
     )
+    sampler = services.sampler(args.out)  # checks the LLM options before anything runs
     config = BuildConfig(
         narrations=args.narrations,
         videos=args.videos,
@@ -324,8 +319,8 @@ def cmd_ego_build(args: argparse.Namespace) -> int:
         caption_threshold=args.caption_threshold,
         plan_threshold=args.plan_threshold,
     )
-    sampler = Sampler(backend, SampleCache(Path(args.out) / "cache"), Sampling(), args.concurrency, args.budget)
-    manifest = Builder(config, sampler, ClipScorer(args.clip) if args.clip else None).run()
+    builder = Builder(config, sampler, services.scorer())
+    manifest = builder.run(ray_services=services if args.runner == "ray" else None)
     print("| stage | count |\n|---|---|")
     for name, count in manifest.counts.items():
         print(f"| {name} | {count} |")
@@ -451,6 +446,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--budget", type=int, help="at most this many LLM requests in this run")
         p.add_argument("--caption-threshold", type=float, default=0.2)
         p.add_argument("--plan-threshold", type=float, default=0.2)
+        p.add_argument("--clip-bf16", action="store_true", help="CLIP under bf16 autocast (faster on AMX CPUs)")
+        p.add_argument("--runner", choices=["local", "ray"], default="local", help="ray: shards as Ray Data tasks")
         p.set_defaults(handler=cmd_ego_build, kind=kind)
 
     p = sub.add_parser("demo", help="the main job (currently: the model-core walkthrough)")

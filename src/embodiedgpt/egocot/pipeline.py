@@ -13,6 +13,7 @@ import logging
 import os
 from collections import Counter
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
@@ -77,6 +78,53 @@ def _keyframes(clip: Clip, config: BuildConfig, clips_dir: Path) -> tuple[str, n
     return name, frames
 
 
+@dataclass(frozen=True)
+class Services:
+    """A picklable recipe for the LLM sampler and the CLIP scorer, so that every Ray worker builds its own."""
+
+    llm_base_url: str | None = None
+    llm_model: str | None = None
+    llm_local: str | None = None
+    clip: str | None = None
+    concurrency: int = 4
+    budget: int | None = None  # per process (each Ray worker has its own)
+    clip_bf16: bool = False
+
+    def sampler(self, out: str | Path) -> Sampler:
+        from embodiedgpt.egocot.llm import LocalChatBackend, OpenAIChatBackend, SampleCache, Sampling
+
+        if bool(self.llm_local) == bool(self.llm_base_url):
+            raise ValueError("give either --llm-base-url URL --llm-model NAME, or --llm-local DIR")
+        if self.llm_base_url and not self.llm_model:
+            raise ValueError("--llm-base-url needs --llm-model")
+        backend: Any = (
+            LocalChatBackend(self.llm_local) if self.llm_local else OpenAIChatBackend(self.llm_base_url, self.llm_model)  # type: ignore[arg-type]
+        )
+        return Sampler(backend, SampleCache(Path(out) / "cache"), Sampling(), self.concurrency, self.budget)
+
+    def scorer(self) -> ClipScorer | None:
+        return ClipScorer(self.clip, bf16=self.clip_bf16) if self.clip else None
+
+
+def _ray_shard(row: dict[str, Any], config: BuildConfig, services: Services) -> dict[str, Any]:
+    builder = Builder(config, services.sampler(config.out), services.scorer())
+    builder._shard(row["clips"], row["name"])
+    return {"name": row["name"]}
+
+
+def run_shards_on_ray(config: BuildConfig, services: Services, shards: list[tuple[str, list[Clip]]]) -> None:
+    """Unfinished shards as a Ray Dataset, one shard per task; outputs land in the same files as in-process."""
+    try:
+        import ray
+        import ray.data
+    except ImportError as error:
+        raise ImportError("--runner ray needs Ray Data: pip install 'ray[data]'") from error
+    if not ray.is_initialized():
+        ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    items = [{"name": name, "clips": clips} for name, clips in shards]
+    ray.data.from_items(items).map(partial(_ray_shard, config=config, services=services)).materialize()
+
+
 class Builder:
     def __init__(self, config: BuildConfig, sampler: Sampler, scorer: ClipScorer | None = None) -> None:
         self.config, self.sampler, self.scorer = config, sampler, scorer
@@ -86,7 +134,8 @@ class Builder:
         if scorer is None:
             log.warning("no CLIP model given: the CLIP filter is skipped and scores are null")
 
-    def run(self, progress: bool = True) -> Manifest:
+    def run(self, progress: bool = True, ray_services: Services | None = None) -> Manifest:
+        """Build every shard not built yet; with `ray_services`, the unfinished shards run on Ray first."""
         config = self.config
         narrations = load_narrations(config.narrations)
         kept, dropped, report = clean(narrations, config.no_interaction_phrases)
@@ -99,6 +148,14 @@ class Builder:
         counts: Counter[str] = Counter(narrations=report.total, after_first_cleaning=report.kept, clips=len(clips))
         _write_lines(self.out / "rejects-cleaning.jsonl", [{"key": n.key, "reason": r} for n, r in dropped])
         shards = range(0, len(clips), config.shard_size)
+        if ray_services is not None:
+            pending = [
+                (f"{n:05d}", clips[start : start + config.shard_size])
+                for n, start in enumerate(shards)
+                if not (self.out / f"records-{n:05d}.jsonl").is_file()
+            ]
+            if pending:
+                run_shards_on_ray(config, ray_services, pending)
         for number, start in enumerate(tqdm(shards, desc=f"{config.kind} shards", disable=not progress)):
             name = f"{number:05d}"
             done = self.out / f"records-{name}.jsonl"
