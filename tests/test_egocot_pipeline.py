@@ -17,7 +17,7 @@ from embodiedgpt.egocot.generation import egocot_request
 from embodiedgpt.egocot.llm import OpenAIChatBackend, SampleCache, Sampler
 from embodiedgpt.egocot.pipeline import BuildConfig, Builder
 from embodiedgpt.processing.tokenizers import train_tokenizer
-from embodiedgpt.processing.video import VideoWriter
+from embodiedgpt.processing.video import VideoWriter, decode_video
 
 NARRATIONS = {
     "vid_a": {
@@ -159,6 +159,20 @@ def test_clip_threshold_and_missing_clip(world):
     unscored, _ = build(tmp_path, server, scorer=False, out="plain")
     rows = [json.loads(line) for line in (tmp_path / "plain/egocot-00000.jsonl").read_text().splitlines()]
     assert unscored.clip_model is None and rows[0]["score"] is None
+
+
+def test_keyframes_as_mp4_and_cleaning_percentages(world):
+    tmp_path, server = world
+    config = BuildConfig(
+        str(tmp_path / "narration.json"), str(tmp_path / "videos"), str(tmp_path / "mp4"), size=32, clip_format="mp4"
+    )
+    sampler = Sampler(OpenAIChatBackend(server.url, "scripted", api_key=""), SampleCache(tmp_path / "mp4/cache"))
+    manifest = Builder(config, sampler).run(progress=False)
+    clips = sorted((tmp_path / "mp4/clips").glob("*.mp4"))
+    assert len(clips) == 3 and decode_video(clips[0]).shape == (8, 32, 32, 3)
+    assert manifest.first_cleaning_percent["no_interaction"] == pytest.approx(20.0)
+    again = Builder(config, Sampler(sampler.backend, sampler.cache)).run(progress=False)  # frames read back
+    assert again.counts == manifest.counts
 
 
 def test_egovqa_build(world):

@@ -315,6 +315,7 @@ def cmd_ego_build(args: argparse.Namespace) -> int:
         alpha=args.alpha,
         limit=args.limit,
         size=args.size,
+        clip_format=args.clip_format,
         shard_size=args.shard_size,
         caption_threshold=args.caption_threshold,
         plan_threshold=args.plan_threshold,
@@ -441,6 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--limit", type=int)
         p.add_argument("--alpha", type=float, help="clip scale in seconds (default: computed; paper 4.9)")
         p.add_argument("--size", type=int, default=224)
+        p.add_argument("--clip-format", choices=["npy", "mp4"], default="npy", help="how keyframes are stored")
         p.add_argument("--shard-size", type=int, default=256)
         p.add_argument("--concurrency", type=int, default=4)
         p.add_argument("--budget", type=int, help="at most this many LLM requests in this run")

@@ -28,9 +28,11 @@ from embodiedgpt.egocot.keyframes import extract_keyframes, find_video
 from embodiedgpt.egocot.llm import LLMError, Sampler
 from embodiedgpt.egocot.narrations import load_narrations
 from embodiedgpt.processing.plans import PlanParseError, format_plan
+from embodiedgpt.processing.video import VideoWriter, decode_video
 
 log = logging.getLogger(__name__)
 Kind = Literal["egocot", "egovqa"]
+KEYFRAME_VIDEO_FPS = 4
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,7 @@ class BuildConfig:
     alpha: float | None = None  # None: computed from the narrations (the paper's value is 4.9 s)
     limit: int | None = None  # first N narrations that survive the first cleaning
     size: int = 224
+    clip_format: Literal["npy", "mp4"] = "npy"  # (8, 3, H, W) uint8 like the release, or an 8-frame mp4
     shard_size: int = 256
     caption_threshold: float = 0.2
     plan_threshold: float = 0.2
@@ -57,6 +60,7 @@ class Manifest:
     prompt_version: str = PROMPT_VERSION
     counts: dict[str, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
+    first_cleaning_percent: dict[str, float] = field(default_factory=dict)
     shards: list[str] = field(default_factory=list)
 
 
@@ -67,13 +71,19 @@ def _write_lines(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def _keyframes(clip: Clip, config: BuildConfig, clips_dir: Path) -> tuple[str, np.ndarray]:
-    name = clip.narration.key.replace(":", "_") + ".npy"
+    """The clip's keyframes (8, 3, H, W), from disk when a previous run saved them."""
+    name = f"{clip.narration.key.replace(':', '_')}.{config.clip_format}"
     path = clips_dir / name
     if path.is_file():
-        return name, np.load(path)
+        return name, np.load(path) if config.clip_format == "npy" else decode_video(path).transpose(0, 3, 1, 2)
     frames = extract_keyframes(find_video(config.videos, clip.narration.video_uid), clip.start, clip.end, config.size)
-    tmp = path.with_name(f".{name}.tmp.npy")
-    np.save(tmp, frames)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    if config.clip_format == "npy":
+        np.save(tmp, frames)
+    else:
+        with VideoWriter(tmp, KEYFRAME_VIDEO_FPS, (config.size, config.size)) as writer:
+            for frame in frames.transpose(0, 2, 3, 1):
+                writer.write(np.ascontiguousarray(frame))
     os.replace(tmp, path)
     return name, frames
 
@@ -144,6 +154,7 @@ class Builder:
         clips, alpha = pair_clips(kept, alpha=config.alpha, gaps_from=narrations)
         manifest = Manifest(asdict(config), alpha=alpha, model=self.sampler.backend.model)
         manifest.clip_model = self.scorer.name if self.scorer else None
+        manifest.first_cleaning_percent = report.percentages()
         rejected: Counter[str] = Counter(dict(report.dropped))
         counts: Counter[str] = Counter(narrations=report.total, after_first_cleaning=report.kept, clips=len(clips))
         _write_lines(self.out / "rejects-cleaning.jsonl", [{"key": n.key, "reason": r} for n, r in dropped])
