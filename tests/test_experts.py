@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from embodiedgpt.envs import PAPER_TASKS, make_env, make_expert
+from embodiedgpt.envs.kitchen import kitchen_task
 from embodiedgpt.envs.plans import phase_actions
 
 
@@ -33,12 +34,13 @@ def test_metaworld_expert_solves_fresh_layouts(task):
         assert phases[0] == "reach" and len(phase_actions(task, phases)) >= 2
 
 
-@pytest.mark.parametrize("task", ["slide-cabinet", "light-switch"])
+@pytest.mark.parametrize("task", PAPER_TASKS["kitchen"])
 def test_kitchen_expert_solves_most_random_starts_within_the_horizon(task):
     runs = [run_expert("kitchen", task, seed) for seed in (21, 22, 23)]
-    assert sum(success for success, _, _ in runs) >= 2, [(s, n) for s, _, n in runs]  # measured 80-100 %
+    assert sum(success for success, _, _ in runs) >= 2, [(s, n) for s, _, n in runs]  # measured 90-100 %
+    horizon = kitchen_task(task).horizon
     for _, phases, steps in runs:
-        assert phases[0] == "reach" and "move" in phases and steps <= 50
+        assert phases[0] == "reach" and "move" in phases and steps <= horizon
 
 
 def test_metaworld_phases_follow_the_task():

@@ -43,10 +43,10 @@ class Motion:
 
 
 MOTIONS = {
-    "microwave": Motion("microwave", -1.0, -0.3, ((0.0, -0.10, 0.0), (0.0, 0.0, 0.0)), True, "pull", False),
+    "microwave": Motion("microwave", -1.0, -0.3, ((0.0, -0.10, 0.04), (0.0, 0.0, 0.04)), True, "pull", False),
     "slide-cabinet": Motion("slide_cabinet", 0.30, 0.2, ((-0.06, -0.05, 0.0), (-0.06, 0.0, 0.0)), False, "slide"),
     "hinge-cabinet": Motion(
-        "right_hinge_cabinet", 1.5, 0.35, ((0.0, -0.10, 0.0), (0.0, -0.01, 0.0)), True, "pull", False
+        "right_hinge_cabinet", 1.5, 0.35, ((0.0, -0.10, -0.08), (0.0, -0.01, -0.08)), True, "pull", False
     ),
     "light-switch": Motion("light_switch", -0.85, -0.35, ((0.05, -0.08, 0.0), (0.05, 0.0, 0.0)), False, "push"),
     "bottom-burner": Motion(
