@@ -108,7 +108,9 @@ def test_build_writes_both_schemas_rejects_and_a_manifest(world):
     }
     saved = json.loads((out / "manifest.json").read_text())
     assert saved["counts"] == {"narrations": 5, "after_first_cleaning": 4, "clips": 4, "records": 2}
-    assert saved["rejected"] == {"no_interaction": 1, "unparsable": 1, "video": 1}
+    assert saved["rejected"] == {"no_interaction": 1, "unparsable": 1, "video": 1, "sample_unparsable": 5}
+    samples = [json.loads(line) for line in (out / "rejects.jsonl").read_text().splitlines() if "sample" in line]
+    assert [r["sample"] for r in samples] == [0, 1, 2, 3, 4] and samples[0]["text"] == "I cannot help with that."
     assert saved["alpha"] == pytest.approx(2.0) and manifest.clip_model == "clip"
     assert server.requests == sampler.requests == 15  # 3 clips with a video x 5 samples
     table = pa_json.read_json(out / "egocot-00000.jsonl")  # readable by pyarrow / datasets loaders

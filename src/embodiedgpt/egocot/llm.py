@@ -19,6 +19,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from tqdm import tqdm
+
 Messages = list[dict[str, str]]
 RETRY_STATUS = {408, 409, 429, 500, 502, 503, 504}
 
@@ -208,6 +210,7 @@ class Sampler:
         self.backend, self.cache, self.sampling = backend, cache, sampling or Sampling()
         self.concurrency, self.budget = concurrency, budget
         self.requests = 0  # requests sent by this sampler (cache hits are free)
+        self.progress = False
         self._lock = threading.Lock()
 
     def _one(self, messages: Messages, index: int) -> str | LLMError:
@@ -229,6 +232,7 @@ class Sampler:
     def samples(self, prompts: Sequence[Messages]) -> list[list[str | LLMError]]:
         jobs = [(p, i) for p in range(len(prompts)) for i in range(self.sampling.num_samples)]
         with ThreadPoolExecutor(self.concurrency) as pool:
-            results = list(pool.map(lambda job: self._one(prompts[job[0]], job[1]), jobs))
+            work = pool.map(lambda job: self._one(prompts[job[0]], job[1]), jobs)
+            results = list(tqdm(work, total=len(jobs), desc="LLM samples", leave=False, disable=not self.progress))
         n = self.sampling.num_samples
         return [results[p * n : (p + 1) * n] for p in range(len(prompts))]

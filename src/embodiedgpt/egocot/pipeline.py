@@ -141,11 +141,13 @@ class Builder:
         self.out = Path(config.out)
         self.clips_dir = self.out / "clips"
         self.clips_dir.mkdir(parents=True, exist_ok=True)
+        self.progress = False
         if scorer is None:
             log.warning("no CLIP model given: the CLIP filter is skipped and scores are null")
 
     def run(self, progress: bool = True, ray_services: Services | None = None) -> Manifest:
         """Build every shard not built yet; with `ray_services`, the unfinished shards run on Ray first."""
+        self.progress = self.sampler.progress = progress
         config = self.config
         narrations = load_narrations(config.narrations)
         kept, dropped, report = clean(narrations, config.no_interaction_phrases)
@@ -193,7 +195,7 @@ class Builder:
         kind = self.config.kind
         rejects: list[dict[str, Any]] = []
         usable: list[tuple[Clip, str, np.ndarray]] = []
-        for clip in clips:
+        for clip in tqdm(clips, desc=f"shard {name}: keyframes", leave=False, disable=not self.progress):
             try:
                 image, frames = _keyframes(clip, self.config, self.clips_dir)
                 usable.append((clip, image, frames))
@@ -203,7 +205,8 @@ class Builder:
         samples = self.sampler.samples([request(clip.narration.caption) for clip, _, _ in usable])
         records, released = [], []
         for (clip, image, frames), replies in zip(usable, samples, strict=True):
-            record, reason = self._record(clip, image, frames, replies)
+            record, reason, sample_rejects = self._record(clip, image, frames, replies)
+            rejects += sample_rejects
             if record is None:
                 rejects.append({"key": clip.narration.key, "reason": reason})
                 continue
@@ -224,21 +227,23 @@ class Builder:
 
     def _record(
         self, clip: Clip, image: str, frames: np.ndarray, replies: list[str | LLMError]
-    ) -> tuple[dict[str, Any] | None, str]:
+    ) -> tuple[dict[str, Any] | None, str, list[dict[str, Any]]]:
+        """(record or None, why not, one reject row per failed sample: nothing is dropped silently)."""
         narration, kind = clip.narration, self.config.kind
-        errors = [str(r) for r in replies if isinstance(r, LLMError)]
-        texts = [r for r in replies if isinstance(r, str)]
-        if not texts:
-            return None, "llm_error"
         parsed: list[Any] = []
-        unparsed = []
-        for text in texts:
+        failed: list[dict[str, Any]] = []
+        for index, reply in enumerate(replies):
+            row = {"key": narration.key, "sample": index}
+            if isinstance(reply, LLMError):
+                failed.append(row | {"reason": "sample_llm_error", "detail": str(reply)[:300]})
+                continue
             try:
-                parsed.append(parse_cot(text, narration.caption) if kind == "egocot" else parse_qa(text))
+                parsed.append(parse_cot(reply, narration.caption) if kind == "egocot" else parse_qa(reply))
             except (PlanParseError, ValueError) as error:
-                unparsed.append(str(error)[:200])
+                failed.append(row | {"reason": "sample_unparsable", "detail": str(error)[:300], "text": reply[:1000]})
         if not parsed:
-            return None, "unparsable"
+            llm_failed = all(isinstance(r, LLMError) for r in replies)
+            return None, "llm_error" if llm_failed else "unparsable", failed
         if kind == "egocot":
             candidates = [format_plan(p) for p in parsed]
         else:
@@ -250,11 +255,11 @@ class Builder:
             caption_score, *measured = self.scorer.scores(frames, [narration.caption, *candidates])
             scores = list(measured)
             if caption_score < self.config.caption_threshold:
-                return None, "clip_caption"
+                return None, "clip_caption", failed
         best = int(np.argmax([s if s is not None else 0.0 for s in scores])) if kind == "egocot" else 0
         best_score = scores[best] if scores else None
         if kind == "egocot" and best_score is not None and best_score < self.config.plan_threshold:
-            return None, "clip_plan"
+            return None, "clip_plan", failed
         record: dict[str, Any] = {
             "key": narration.key,
             "video_uid": narration.video_uid,
@@ -267,8 +272,7 @@ class Builder:
             "caption_score": caption_score,
             "model": self.sampler.backend.model,
             "prompt_version": PROMPT_VERSION,
-            "unparsed_samples": unparsed,
-            "llm_errors": errors,
+            "failed_samples": [f["sample"] for f in failed],
         }
         if kind == "egocot":
             plan = parsed[best]
@@ -286,6 +290,6 @@ class Builder:
                 if s is None or s >= self.config.plan_threshold
             ]
             if not kept:
-                return None, "clip_qa"
+                return None, "clip_qa", failed
             record["qa"] = kept
-        return record, ""
+        return record, "", failed
