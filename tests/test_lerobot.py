@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import torch
 
 from embodiedgpt.data.lerobot import (
     DATA_PATH,
@@ -52,6 +53,9 @@ def test_write_then_read_back(tmp_path):
     brightness = episode.images["left"].reshape(8, -1).mean(axis=1)
     np.testing.assert_allclose(brightness, [10 * t for t in range(8)], atol=3)  # lossy video, flat frames
     assert episode.metadata["seed"] == 1 and episode.metadata["dataset_from_index"] == 5
+    tensors = episode.tensors()
+    assert tuple(tensors[image_key("left")].shape) == (8, 3, 16, 16) and tensors["action"].dtype == torch.float32
+    assert torch.equal(tensors[OBS_STATE], torch.from_numpy(episode.state))
     frames = pq.read_table(tmp_path / DATA_PATH.format(chunk_index=0, file_index=1))
     assert frames.column("index").to_pylist() == list(range(5, 13))
 

@@ -320,6 +320,21 @@ class Episode:
     def __len__(self) -> int:
         return len(self.action)
 
+    def tensors(self) -> dict[str, Any]:
+        """The episode as torch tensors under the shared keys; images (T, 3, H, W) uint8."""
+        import torch
+
+        out: dict[str, Any] = {
+            image_key(camera): torch.from_numpy(np.ascontiguousarray(frames.transpose(0, 3, 1, 2)))
+            for camera, frames in self.images.items()
+        }
+        out[OBS_STATE] = torch.from_numpy(self.state)
+        out[OBS_ENV_STATE] = torch.from_numpy(self.environment_state)
+        out[ACTION] = torch.from_numpy(self.action)
+        out["next.success"] = torch.from_numpy(self.success)
+        out["timestamp"] = torch.from_numpy(self.timestamp)
+        return out
+
 
 class EpisodeDataset:
     """Reads a dataset folder; `check_dataset` first, so a broken folder fails with every problem named."""
