@@ -115,10 +115,6 @@ class SimEnv(gym.Env):
         self._renderer.close()
 
     # --- observation ------------------------------------------------------------------------------------------------
-    @property
-    def elapsed_steps(self) -> int:
-        return self._t
-
     def _observation(self) -> dict[str, Any]:
         obs: dict[str, Any] = {image_key(c): self._renderer.render(self.data, c) for c in self.cameras}
         obs[OBS_STATE] = np.asarray(self._state(), dtype=np.float32)

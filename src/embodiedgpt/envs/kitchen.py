@@ -57,19 +57,17 @@ def kitchen_task(name: str) -> KitchenTask:
     return KITCHEN_TASKS[name]
 
 
-def _target_position(model: Any, data: Any, site: str) -> tuple[float, float, float]:
+def _site_position(data: Any, site: str) -> tuple[float, float, float]:
     return tuple(float(v) for v in data.site(site).xpos)  # type: ignore[return-value]
 
 
-def kitchen_views(model: Any, data: Any) -> dict[str, CameraView]:
+def kitchen_views(data: Any) -> dict[str, CameraView]:
     """R3M's left_cap2 (looking at the burner knobs) and right_cap2 (looking at the microwave), and the stock
     `left_cap` / `right_cap`. Placed once from the unshifted kitchen, so the camera stays put when the desk moves.
     left_cap2 is raised from z 1.8 to 2.6: in this kitchen the counter's edge hides the scene from 1.8."""
     return {
-        "left": CameraView("left", position=(-1.4, -1.0, 2.6), target=_target_position(model, data, "knob2_site")),
-        "right": CameraView(
-            "right", position=(1.3, -0.7, 3.4), target=_target_position(model, data, "microhandle_site")
-        ),
+        "left": CameraView("left", position=(-1.4, -1.0, 2.6), target=_site_position(data, "knob2_site")),
+        "right": CameraView("right", position=(1.3, -0.7, 3.4), target=_site_position(data, "microhandle_site")),
         **{name: CameraView(name, stock=name) for name in ("left_cap", "right_cap")},
     }
 
@@ -125,7 +123,7 @@ class KitchenEnv(SimEnv):
             data,
             task_text=self.spec_task.text,
             cameras=cameras,
-            views=kitchen_views(model, data),
+            views=kitchen_views(data),
             size=size,
             render_quality=render_quality,
             terminate_on_success=terminate_on_success,

@@ -35,13 +35,6 @@ VIEWS = {
 }
 
 
-def metaworld_task_names() -> list[str]:
-    """Every Meta-World v3 task; the paper's five are `METAWORLD_TASK_NAMES`."""
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-
-    return list(ALL_V3_ENVIRONMENTS)
-
-
 def task_text(task: str) -> str:
     return TASK_TEXT.get(task, task.removesuffix("-v3").replace("-", " "))
 
