@@ -1,0 +1,1 @@
+"""Training: which parameters each stage trains, the paper's optimiser and schedule (the trainer follows)."""

@@ -1,0 +1,52 @@
+"""Which parameters train in each stage (sections 3.1 and 3.3). Everything else is frozen, and only the trained
+parameters are saved as the stage's delta.
+
+    stage 0  text-only instruction tuning of the LLaMA
+    stage 1  image-text alignment: the Embodied-former (queries included) and the language projection
+    stage 2  instruction tuning: the language projection and the prefix adapter
+    stage 3  embodied chain of thought on video: the Conv3D video patch embedding, the projection, the adapter
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+STAGE_MODULES: dict[int, tuple[str, ...]] = {
+    0: ("language_model",),
+    1: ("former", "language_projection"),
+    2: ("language_projection", "adapter"),
+    3: ("vision.video_patch_embedding", "language_projection", "adapter"),
+}
+
+
+def _check_stage(stage: int) -> None:
+    if stage not in STAGE_MODULES:
+        raise ValueError(f"stage {stage!r}: expected one of {sorted(STAGE_MODULES)}")
+
+
+def trains_in_stage(name: str, stage: int) -> bool:
+    _check_stage(stage)
+    return any(name == prefix or name.startswith(prefix + ".") for prefix in STAGE_MODULES[stage])
+
+
+def trainable_parameter_names(model: torch.nn.Module, stage: int) -> list[str]:
+    names = [name for name, _ in model.named_parameters() if trains_in_stage(name, stage)]
+    if not names:
+        raise ValueError(f"stage {stage}: the model has none of {STAGE_MODULES[stage]}")
+    return names
+
+
+def apply_stage(model: torch.nn.Module, stage: int) -> list[str]:
+    """Freeze everything but the stage's parameters; returns the trained names."""
+    names = set(trainable_parameter_names(model, stage))
+    for name, parameter in model.named_parameters():
+        parameter.requires_grad_(name in names)
+    return sorted(names)
+
+
+def stage_delta(model: torch.nn.Module, stage: int) -> dict[str, Any]:
+    """The state of the stage's trained parameters only: what a stage checkpoint stores."""
+    names = set(trainable_parameter_names(model, stage))
+    return {name: tensor.detach().clone() for name, tensor in model.state_dict().items() if name in names}
