@@ -44,6 +44,15 @@ def _load_json(path: Path) -> Any:
         raise RecordFormatError(f"{path}: not JSON ({error})") from error
 
 
+def _json_array(path: Path, what: str) -> Iterator[tuple[str, Any]]:
+    """("file#index", item) for each item of a JSON array file."""
+    data = _load_json(path)
+    if not isinstance(data, list):
+        raise RecordFormatError(f"{path}: expected a JSON array of {what}")
+    for index, item in enumerate(data):
+        yield f"{path}#{index}", item
+
+
 def _text(value: Any, where: str, name: str) -> str:
     if not isinstance(value, str) or not value.strip():
         raise RecordFormatError(f"{where}: {name!r} must be a non-empty string, got {value!r}")
@@ -86,12 +95,7 @@ def read_image_text_jsonl(path: str | Path, image_root: str | Path) -> Iterator[
 
 def read_llava_instruct(path: str | Path, image_root: str | Path | None = None) -> Iterator[Record]:
     """Multi-turn chat; `<image>` stays in the text where LLaVA put it, the processor expands it."""
-    path = Path(path)
-    data = _load_json(path)
-    if not isinstance(data, list):
-        raise RecordFormatError(f"{path}: expected a JSON array of conversations")
-    for index, item in enumerate(data):
-        where = f"{path}#{index}"
+    for where, item in _json_array(Path(path), "conversations"):
         turns = item.get("conversations") if isinstance(item, dict) else None
         if not isinstance(turns, list) or not turns:
             raise RecordFormatError(f"{where}: 'conversations' must be a non-empty list")
@@ -108,12 +112,7 @@ def read_llava_instruct(path: str | Path, image_root: str | Path | None = None) 
 
 def read_alpaca(path: str | Path) -> Iterator[Record]:
     """Stage 0: instruction (+ input) as the human turn, output as the answer."""
-    path = Path(path)
-    data = _load_json(path)
-    if not isinstance(data, list):
-        raise RecordFormatError(f"{path}: expected a JSON array of instruction records")
-    for index, item in enumerate(data):
-        where = f"{path}#{index}"
+    for where, item in _json_array(Path(path), "instruction records"):
         if not isinstance(item, dict):
             raise RecordFormatError(f"{where}: expected an object with 'instruction' and 'output'")
         instruction = _text(item.get("instruction"), where, "instruction")
