@@ -279,11 +279,15 @@ def _evaluate_all(args: argparse.Namespace, tasks: Sequence[str], make_policy: C
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from embodiedgpt.control.evaluate import RandomPolicy
     from embodiedgpt.envs import make_expert
+    from embodiedgpt.envs.kitchen import KitchenEnv
+    from embodiedgpt.envs.metaworld import MetaWorldEnv
+
+    action_dim = (MetaWorldEnv if args.suite == "metaworld" else KitchenEnv).action_dim
 
     def make_policy(task: str) -> Any:
         if args.policy == "expert":
             return make_expert(args.suite, task)
-        return RandomPolicy(4 if args.suite == "metaworld" else 9, seed=args.seed)
+        return RandomPolicy(action_dim, seed=args.seed)
 
     _evaluate_all(args, args.task, make_policy)
     return 0

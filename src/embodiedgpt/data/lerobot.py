@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from embodiedgpt.fileio import atomic_write, temporary_sibling, write_text_atomic
 from embodiedgpt.keys import ACTION, OBS_ENV_STATE, OBS_STATE, image_key
 from embodiedgpt.processing.video import VideoWriter, decode_video
 
@@ -116,18 +117,15 @@ def _location(episode_index: int) -> dict[str, int]:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def _write_table(path: Path, table: Any) -> None:
     import pyarrow.parquet as pq
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 class EpisodeBuffer:
@@ -140,7 +138,7 @@ class EpisodeBuffer:
         for camera in spec.cameras:
             path = writer.root / VIDEO_PATH.format(video_key=image_key(camera), **_location(episode_index))
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.tmp")
+            tmp = temporary_sibling(path)  # renamed into place by commit()
             self._videos[camera] = (VideoWriter(tmp, spec.fps, (spec.image_size, spec.image_size)), tmp, path)
         self._columns: dict[str, list[Any]] = {key: [] for key in (*VECTOR_FEATURES, "next.success")}
 
@@ -170,12 +168,10 @@ class EpisodeBuffer:
         writer, n = self.writer, len(self)
         task_index = writer.task_index(task)
         start = writer.total_frames
-        columns = {
-            key: pa.array(np.stack(self._columns[key]).tolist(), pa.list_(pa.float32())) for key in VECTOR_FEATURES
-        }
+        vectors = {key: np.stack(self._columns[key]) for key in VECTOR_FEATURES}
         table = pa.table(
             {
-                **columns,
+                **{key: pa.array(v.tolist(), pa.list_(pa.float32())) for key, v in vectors.items()},
                 "next.success": pa.array(self._columns["next.success"], pa.bool_()),
                 "timestamp": pa.array(np.arange(n, dtype=np.float32) / np.float32(writer.spec.fps)),
                 "frame_index": pa.array(np.arange(n, dtype=np.int64)),
@@ -206,7 +202,7 @@ class EpisodeBuffer:
                 f"videos/{key}/from_timestamp": 0.0,
                 f"videos/{key}/to_timestamp": n / writer.spec.fps,
             }
-        writer._append_episode(row | metadata, table)
+        writer._append_episode(row | metadata, vectors)
 
 
 class DatasetWriter:
@@ -255,12 +251,12 @@ class DatasetWriter:
             if path.name.startswith(".") or index >= self.num_episodes:
                 path.unlink()
 
-    def _append_episode(self, row: dict[str, Any], frames: Any) -> None:
+    def _append_episode(self, row: dict[str, Any], vectors: dict[str, np.ndarray]) -> None:
         import pyarrow as pa
 
         self.episodes.append(row)
         _write_table(self.root / EPISODES_PATH, pa.Table.from_pylist(self.episodes))
-        self._update_stats(frames)
+        self._update_stats(vectors)
         self._write_meta()
 
     def _write_meta(self) -> None:
@@ -272,12 +268,12 @@ class DatasetWriter:
         info = self.spec.to_info(self.num_episodes, self.total_frames, len(self.tasks))
         _write_json(self.root / "meta/info.json", info)
 
-    def _update_stats(self, frames: Any) -> None:
+    def _update_stats(self, vectors: dict[str, np.ndarray]) -> None:
         """Running sums in stats.json, so that a new episode costs its own frames only."""
         path = self.root / "meta/stats.json"
         stats = json.loads(path.read_text()) if path.exists() else {}
         for key in VECTOR_FEATURES:
-            values = np.asarray(frames.column(key).to_pylist(), dtype=np.float64)
+            values = vectors[key].astype(np.float64)
             old = stats.get(key)
             count = values.shape[0] + (old["count"][0] if old else 0)
             total = values.sum(0) + (np.asarray(old["sum"]) if old else 0.0)

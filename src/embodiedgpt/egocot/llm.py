@@ -21,6 +21,8 @@ from typing import Any, Protocol
 
 from tqdm import tqdm
 
+from embodiedgpt.fileio import write_text_atomic
+
 Messages = list[dict[str, str]]
 RETRY_STATUS = {408, 409, 429, 500, 502, 503, 504}
 
@@ -189,9 +191,7 @@ class SampleCache:
     def put(self, key: str, text: str) -> None:
         path = self._path(key)
         path.parent.mkdir(exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{threading.get_ident()}.tmp")
-        tmp.write_text(json.dumps({"text": text}, ensure_ascii=False))
-        os.replace(tmp, path)
+        write_text_atomic(path, json.dumps({"text": text}, ensure_ascii=False))
 
 
 class Sampler:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from functools import partial
@@ -27,6 +26,7 @@ from embodiedgpt.egocot.generation import PROMPT_VERSION, egocot_request, egovqa
 from embodiedgpt.egocot.keyframes import extract_keyframes, find_video
 from embodiedgpt.egocot.llm import LLMError, Sampler
 from embodiedgpt.egocot.narrations import load_narrations
+from embodiedgpt.fileio import atomic_write, write_text_atomic
 from embodiedgpt.processing.plans import PlanParseError, format_plan
 from embodiedgpt.processing.video import VideoWriter, decode_video
 
@@ -65,9 +65,7 @@ class Manifest:
 
 
 def _write_lines(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows))
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows))
 
 
 def _keyframes(clip: Clip, config: BuildConfig, clips_dir: Path) -> tuple[str, np.ndarray]:
@@ -77,14 +75,14 @@ def _keyframes(clip: Clip, config: BuildConfig, clips_dir: Path) -> tuple[str, n
     if path.is_file():
         return name, np.load(path) if config.clip_format == "npy" else decode_video(path).transpose(0, 3, 1, 2)
     frames = extract_keyframes(find_video(config.videos, clip.narration.video_uid), clip.start, clip.end, config.size)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    if config.clip_format == "npy":
-        np.save(tmp, frames)
-    else:
-        with VideoWriter(tmp, KEYFRAME_VIDEO_FPS, (config.size, config.size)) as writer:
-            for frame in frames.transpose(0, 2, 3, 1):
-                writer.write(np.ascontiguousarray(frame))
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        if config.clip_format == "npy":
+            with tmp.open("wb") as handle:  # a file object: np.save would add ".npy" to a path
+                np.save(handle, frames)
+        else:
+            with VideoWriter(tmp, KEYFRAME_VIDEO_FPS, (config.size, config.size)) as writer:
+                for frame in frames.transpose(0, 2, 3, 1):
+                    writer.write(np.ascontiguousarray(frame))
     return name, frames
 
 

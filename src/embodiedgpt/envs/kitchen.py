@@ -23,7 +23,8 @@ NUM_QPOS, NUM_QVEL = 30, 29
 STEPS_IN_GOAL = 5  # success: in the goal region on MORE than this many steps (R3M)
 OTHER_JOINT_TOLERANCE = 0.1  # rad or m an untouched articulated object may move
 KETTLE_TOLERANCE = 0.05  # m the kettle may move
-KETTLE_QPOS = slice(23, 30)
+KETTLE_QPOS = slice(23, 30)  # a free joint: position (3) then quaternion (4)
+KETTLE_POSITION = slice(23, 26)
 
 
 @dataclass(frozen=True)
@@ -140,7 +141,7 @@ class KitchenEnv(SimEnv):
         model, data = self._env.model, self._env.data
         self._offset = rng.uniform(-self.desk_shift, self.desk_shift, size=3)
         model.body_pos[self._desk_id] = self._desk_home + self._offset
-        data.qpos[KETTLE_QPOS.start : KETTLE_QPOS.start + 3] += self._offset
+        data.qpos[KETTLE_POSITION] += self._offset
         arm = self._arm_home * (1.0 + rng.uniform(-self.joint_noise, self.joint_noise, size=7))
         bounds = self._env.robot_env.robot_pos_bound[:7]
         data.qpos[:7] = np.clip(arm, bounds[:, 0], bounds[:, 1])  # the env clips its servo targets to these
@@ -175,7 +176,7 @@ class KitchenEnv(SimEnv):
     def others_left_alone(self) -> bool:
         """No other articulated object moved more than 0.1 and the kettle no more than 5 cm since reset."""
         moved = np.abs(self.data.qpos[self._other_joints] - self._start_qpos[self._other_joints])
-        kettle = np.linalg.norm(self.data.qpos[23:26] - self._start_qpos[23:26])
+        kettle = np.linalg.norm(self.data.qpos[KETTLE_POSITION] - self._start_qpos[KETTLE_POSITION])
         return bool(moved.max(initial=0.0) < OTHER_JOINT_TOLERANCE and kettle < KETTLE_TOLERANCE)
 
     def close(self) -> None:
