@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	# torch first, from the local CPU build: otherwise pip resolves a multi-GB CUDA build
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[dev,data,sim,egocot]"
+	$(BIN)/python -m pip install -q -e ".[dev,data,sim,egocot,train]"
 	touch $(STAMP)
 
 venv: $(STAMP)

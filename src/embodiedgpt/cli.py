@@ -335,6 +335,35 @@ def cmd_ego_build(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- training ------------------------------------------------------------------------------------------------------
+TRAIN_FLAGS = ("stage", "preset", "init", "out", "steps", "batch_size", "micro_batch_size", "lr", "precision", "seed")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from embodiedgpt.training.config import TrainConfig, resolve
+    from embodiedgpt.training.distributed import init_distributed, shutdown_distributed
+    from embodiedgpt.training.trainer import Trainer, TrainingInterrupted
+
+    settings = TrainConfig.load(args.config) if args.config else {}
+    flags = {name: getattr(args, name) for name in TRAIN_FLAGS if getattr(args, name) is not None}
+    if args.data:
+        flags["data"] = args.data
+    config = resolve(settings, {**flags, **_overrides(args.set)})
+    dist = init_distributed()
+    try:
+        result = Trainer(config, dist=dist, progress=not args.quiet).run(resume=args.resume)
+    except TrainingInterrupted as interrupted:
+        print(f"embodiedgpt: {interrupted}", file=sys.stderr)
+        return 130
+    finally:
+        shutdown_distributed()
+    if dist.is_main:
+        loss = result.history["train"][-1]["loss"]
+        print(f"stage {config.stage}: {len(result.trained)} trained tensors; final training loss {loss:.4f}")
+        print(f"model {result.final}; curves {result.out / 'loss.png'}; metrics {result.out / 'metrics.json'}")
+    return 0
+
+
 # --- parser ----------------------------------------------------------------------------------------------------------
 def _add_preset(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
@@ -456,6 +485,24 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--runner", choices=["local", "ray"], default="local", help="ray: shards as Ray Data tasks")
         p.set_defaults(handler=cmd_ego_build, kind=kind)
 
+    p = sub.add_parser("train", help="one training stage (0-3); runs under torchrun for several processes")
+    p.add_argument("--config", help="a .json or .toml file of training settings (flags and --set override it)")
+    p.add_argument("--stage", type=int, choices=[0, 1, 2, 3])
+    p.add_argument("--data", action="append", help="FORMAT:PATH[,root=DIR][,weight=W] (repeat to mix)")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="a fresh model of this preset (default tiny)")
+    p.add_argument("--init", help="start from this saved model folder, e.g. the previous stage's OUT/final")
+    p.add_argument("--out")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--batch-size", type=int, help="global batch per optimiser step")
+    p.add_argument("--micro-batch-size", type=int, help="per process per forward (accumulation fills the rest)")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--precision", choices=["fp32", "bf16", "fp16"])
+    p.add_argument("--seed", type=int)
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any training setting; model.* too")
+    p.set_defaults(handler=cmd_train)
+
     p = sub.add_parser("demo", help="the main job (currently: the model-core walkthrough)")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--seed", type=int, default=0)
@@ -469,7 +516,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     handler: Handler = args.handler
     try:
         return handler(args)
-    except (FileNotFoundError, ValueError, ImportError, PlanParseError, RecordingError) as error:
+    except (FileNotFoundError, FileExistsError, ValueError, ImportError, PlanParseError, RecordingError) as error:
         message = str(error).splitlines()[0] if str(error) else type(error).__name__
         print(f"embodiedgpt: error: {message}", file=sys.stderr)
         return 2

@@ -59,6 +59,13 @@ def _as_messages(conversation: Sequence[Message | dict[str, str]]) -> list[Messa
     return messages
 
 
+def instruction(conversation: Sequence[Message]) -> str:
+    """What the Embodied-former reads with the pixels: the first human turn (the one the visual belongs to),
+    without its placeholder. Training and inference take the same turn, so that later chat turns see the same
+    visual prompts."""
+    return PLACEHOLDER.sub("", next(m.content for m in conversation if m.role == "human")).strip()
+
+
 class EmbodiedGPTProcessor:
     def __init__(
         self,
@@ -310,8 +317,8 @@ class EmbodiedGPTProcessor:
         inputs.update(self.pad(encoded, "left" if add_generation_prompt else "right"))
         if add_generation_prompt:
             del inputs["labels"]  # nothing to learn in a generation prompt
-        if former_text is None:  # the instruction: the last human turn without its placeholder
-            former_text = [PLACEHOLDER.sub("", [m for m in c if m.role == "human"][-1].content).strip() for c in convs]
+        if former_text is None:
+            former_text = [instruction(c) for c in convs]
         if any(former_text):
             inputs.update(self.encode_former_text(former_text))
         return inputs

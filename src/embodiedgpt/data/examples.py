@@ -1,0 +1,139 @@
+"""Records -> training examples: the prompt before a lone answer, pixels (augmented for training), token ids.
+
+Augmentation follows the paper: a 224 x 224 random resized crop (scale 0.5-1, as BLIP-2's training transform) and
+a horizontal flip, drawn once per example and applied alike to every frame of a clip. A flip mirrors the scene, so
+an example whose text says "left" or "right" is never flipped (swapping the words would also hit "left the room"
+or "the right tool"). The randomness is seeded by the example's stream position, so a resumed or multi-process run
+augments exactly as a single uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+
+from embodiedgpt.data.records import Record, TarMember
+from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message, instruction
+from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PROMPTS, VIDEO_CAPTION_PROMPTS, pick
+from embodiedgpt.processing.video import read_image, read_video
+
+Modality = Literal["image", "video"]
+SIDES = re.compile(r"\b(left|right)", re.IGNORECASE)
+
+
+class ExampleError(ValueError):
+    """A record whose image or clip cannot be read, or whose text does not fit; names the record."""
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    scale: tuple[float, float] = (0.5, 1.0)
+    ratio: tuple[float, float] = (3 / 4, 4 / 3)
+    flip: bool = True
+
+    def __call__(self, frames: torch.Tensor, size: int, seed: int, *, allow_flip: bool) -> torch.Tensor:
+        """(T, 3, H, W) in [0, 1] -> (T, 3, size, size): one crop and one flip for all T frames."""
+        from kornia.augmentation import RandomHorizontalFlip, RandomResizedCrop
+
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            out = RandomResizedCrop((size, size), scale=self.scale, ratio=self.ratio, same_on_batch=True)(frames)
+            if self.flip and allow_flip:
+                out = RandomHorizontalFlip(p=0.5, same_on_batch=True)(out)
+        return out
+
+
+def mentions_sides(conversation: list[Message]) -> bool:
+    return any(SIDES.search(message.content) for message in conversation)
+
+
+def conversation_for(record: Record, index: int) -> list[Message]:
+    """The record's conversation; a lone answer (caption, plan) gets the question of its prompt set, a different
+    paraphrase per example (`index`) as the paper does for stage 3."""
+    conversation = list(record.conversation)
+    if conversation[0].role == "assistant":
+        if record.meta.get("kind") == "egocot":
+            prompts = COT_PROMPTS
+        elif record.video is not None:
+            prompts = VIDEO_CAPTION_PROMPTS
+        elif record.image is not None:
+            prompts = CAPTION_PROMPTS
+        else:
+            raise ExampleError(f"{record.source}: a text-only record must start with a human turn")
+        conversation.insert(0, Message("human", pick(prompts, index)))
+    return conversation
+
+
+def _image(source: Path | TarMember, where: str) -> np.ndarray:
+    if isinstance(source, Path):
+        return np.asarray(read_image(source))
+    try:
+        with Image.open(io.BytesIO(source.read())) as image:
+            return np.asarray(image.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as error:
+        raise ExampleError(f"{where}: cannot read image {source.name} in {source.shard}: {error}") from error
+
+
+def load_frames(record: Record, num_frames: int) -> tuple[torch.Tensor, Modality] | None:
+    """(T, 3, H, W) float in [0, 1] (T = 1 for an image), or None for a text-only record."""
+    try:
+        if record.video is not None:
+            frames, modality = read_video(record.video, num_frames), "video"
+        elif record.image is not None:
+            frames, modality = _image(record.image, record.source)[None], "image"
+        else:
+            return None
+    except (FileNotFoundError, ValueError) as error:
+        raise ExampleError(f"{record.source}: {error}") from error
+    return torch.from_numpy(np.array(frames)).permute(0, 3, 1, 2).float() / 255.0, modality  # type: ignore[return-value]
+
+
+@dataclass
+class Example:
+    input_ids: list[int]
+    labels: list[int]
+    former_text: str
+    pixels: torch.Tensor | None  # (3, S, S) image or (T, 3, S, S) clip, CLIP-normalised
+    modality: Modality | None
+    source: str
+
+    @property
+    def num_answer_tokens(self) -> int:
+        return sum(label != -100 for label in self.labels)
+
+
+def encode_example(
+    record: Record,
+    index: int,
+    processor: EmbodiedGPTProcessor,
+    *,
+    augmentation: Augmentation | None,
+    seed: int,
+) -> Example:
+    """One record -> token ids with answer-only labels and its pixels; `augmentation` None for validation."""
+    conversation = conversation_for(record, index)
+    loaded = load_frames(record, processor.num_frames)
+    pixels, modality = None, None
+    if loaded is not None:
+        frames, modality = loaded
+        if augmentation is not None:
+            frames = augmentation(frames, processor.image_size, seed, allow_flip=not mentions_sides(conversation))
+        pixels = (
+            processor.preprocess_videos([frames])[0]
+            if modality == "video"
+            else processor.preprocess_images(frames[0])[0]
+        )
+    try:
+        encoded = processor.encode_conversation(conversation, visual=modality, truncation="right")
+    except ValueError as error:
+        raise ExampleError(f"{record.source}: {error}") from error
+    if not any(label != -100 for label in encoded["labels"]):
+        raise ExampleError(f"{record.source}: no answer token is left within max_length={processor.max_length}")
+    return Example(encoded["input_ids"], encoded["labels"], instruction(conversation), pixels, modality, record.source)

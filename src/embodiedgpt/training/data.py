@@ -1,0 +1,119 @@
+"""The stage's data: records of every source, a held-out validation split, the weighted mixture over the rest,
+and batches grouped by modality (a model forward takes images, clips or text alone)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from embodiedgpt.data.examples import Augmentation, Example, ExampleError, encode_example
+from embodiedgpt.data.mixture import WeightedMixture
+from embodiedgpt.data.records import Record
+from embodiedgpt.data.sources import DataSource
+from embodiedgpt.processing.processor import EmbodiedGPTProcessor
+
+
+def split_records(records: list[Record], fraction: float, seed: int, source: int) -> tuple[list[int], list[int]]:
+    """(train, validation) indices: a seeded `fraction` held out, at least one when a source has two records."""
+    count = round(fraction * len(records)) if len(records) > 1 else 0
+    count = min(max(count, 1 if fraction > 0 and len(records) > 1 else 0), len(records) - 1)
+    order = np.random.default_rng([seed, 2, source]).permutation(len(records))
+    return sorted(order[count:].tolist()), sorted(order[:count].tolist())
+
+
+class StageData:
+    def __init__(
+        self,
+        sources: Sequence[DataSource],
+        records: list[list[Record]],
+        processor: EmbodiedGPTProcessor,
+        *,
+        seed: int,
+        val_fraction: float,
+        augmentation: Augmentation | None,
+        on_bad_record: Callable[[ExampleError], None] | None = None,
+    ) -> None:
+        self.sources = list(sources)
+        self.processor = processor
+        self.seed = seed
+        self.augmentation = augmentation
+        self.on_bad_record = on_bad_record
+        self.records = records
+        splits = [split_records(r, val_fraction, seed, i) for i, r in enumerate(self.records)]
+        self.train_indices = [train for train, _ in splits]
+        self.val_indices = [val for _, val in splits]
+        self.mixture = WeightedMixture([len(t) for t in self.train_indices], [s.weight for s in self.sources], seed)
+
+    def _encode(self, source: int, index: int, seed: int, augment: bool) -> Example | None:
+        record = self.records[source][index]
+        try:
+            return encode_example(
+                record, index, self.processor, augmentation=self.augmentation if augment else None, seed=seed
+            )
+        except ExampleError as error:
+            if self.on_bad_record is None:
+                raise
+            self.on_bad_record(error)
+            return None
+
+    def train_examples(self, start: int, stop: int, rank: int, world_size: int) -> list[Example]:
+        """This rank's examples of stream positions start .. stop - 1 (every world_size-th one)."""
+        picks = self.mixture.picks(start, stop)
+        out = []
+        for position in range(start + rank, stop, world_size):
+            source, slot = picks[position - start]
+            example = self._encode(source, self.train_indices[source][slot], self.seed * 1_000_003 + position, True)
+            if example is not None:
+                out.append(example)
+        return out
+
+    def val_examples(self, limit: int, rank: int, world_size: int) -> list[Example]:
+        pairs = [(s, i) for s, indices in enumerate(self.val_indices) for i in indices][:limit]
+        encoded = [self._encode(s, i, 0, False) for s, i in pairs[rank::world_size]]
+        return [e for e in encoded if e is not None]
+
+    def summary(self) -> list[dict[str, object]]:
+        return [
+            {"source": str(s), "records": len(r), "train": len(t), "val": len(v)}
+            for s, r, t, v in zip(self.sources, self.records, self.train_indices, self.val_indices, strict=True)
+        ]
+
+
+def record_texts(records: list[list[Record]]) -> list[str]:
+    """Every message of every record, for training a fresh model's tokenizers."""
+    return [m.content for source in records for r in source for m in r.conversation]
+
+
+def collate(examples: Sequence[Example], processor: EmbodiedGPTProcessor) -> list[dict[str, torch.Tensor]]:
+    """Model inputs, one batch per modality present (images, clips, text), padded on the right."""
+    groups: dict[str | None, list[Example]] = {}
+    for example in examples:
+        groups.setdefault(example.modality, []).append(example)
+    batches = []
+    for modality, group in groups.items():
+        batch = processor.pad([{"input_ids": e.input_ids, "labels": e.labels} for e in group], "right")
+        if modality is not None:
+            batch["pixel_values"] = torch.stack([e.pixels for e in group])  # type: ignore[misc]
+            batch.update(processor.encode_former_text([e.former_text for e in group]))
+        batches.append(batch)
+    return batches
+
+
+def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """The summed next-token cross-entropy over answer tokens (normalised later by the global token count)."""
+    return torch.nn.functional.cross_entropy(
+        logits[:, :-1].flatten(0, 1).float(), labels[:, 1:].flatten(), ignore_index=-100, reduction="sum"
+    )
+
+
+def count_answer_tokens(examples: Sequence[Example]) -> int:
+    return sum(e.num_answer_tokens for e in examples)
+
+
+def append_skipped(path: Path, error: ExampleError, rank: int) -> None:
+    with path.open("a") as handle:
+        handle.write(json.dumps({"rank": rank, "error": str(error)}) + "\n")
