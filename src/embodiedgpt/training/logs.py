@@ -23,15 +23,17 @@ class RunLogger:
         tensorboard: bool,
         wandb_project: str | None,
         config: dict[str, Any],
-        enabled: bool,
+        main: bool,
+        progress: bool,
     ) -> None:
         self.out = out
-        self.enabled = enabled
+        self.enabled = main
+        self.progress = main and progress
         self.history = history
-        self.bar = tqdm(total=total_steps, initial=start_step, desc="train", unit="step", disable=not enabled)
+        self.bar = tqdm(total=total_steps, initial=start_step, desc="train", unit="step", disable=not self.progress)
         self.tensorboard = None
         self.wandb = None
-        if not enabled:
+        if not main:
             return
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -53,7 +55,8 @@ class RunLogger:
 
     def validation(self, step: int, loss: float) -> None:
         self.history.setdefault("val", []).append({"step": step, "loss": loss})
-        self.bar.write(f"step {step}: validation loss {loss:.4f}")
+        if self.progress:
+            self.bar.write(f"step {step}: validation loss {loss:.4f}")
         self._scalars("val", step, {"loss": loss})
 
     def _scalars(self, prefix: str, step: int, values: dict[str, float]) -> None:

@@ -144,7 +144,8 @@ class Trainer:
             tensorboard=config.tensorboard,
             wandb_project=config.wandb_project,
             config=config.to_dict(),
-            enabled=dist.is_main and self.progress,
+            main=dist.is_main,
+            progress=self.progress,
         )
         step = state["step"]
         try:

@@ -1,0 +1,152 @@
+"""The trainer: exact resume, multi-process equivalence, checkpoints, bad records and bad configs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from embodiedgpt.cli import main
+from embodiedgpt.data.examples import ExampleError
+from embodiedgpt.training.checkpoint import completed_checkpoints
+from embodiedgpt.training.config import TrainConfig, resolve
+from embodiedgpt.training.trainer import Trainer, TrainingInterrupted
+from training_world import write_world
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict[str, str]:
+    return write_world(tmp_path_factory.mktemp("world"))
+
+
+def _config(world: dict[str, str], out: Path, **overrides) -> TrainConfig:
+    settings = {
+        "stage": 0,
+        "out": str(out),
+        "data": [world["0"], world["1"] + ",weight=2"],  # text and images, augmented: every path of the loop
+        "steps": 6,
+        "batch_size": 4,
+        "micro_batch_size": 2,
+        "lr": 1e-3,
+        "save_every": 2,
+        "keep_last": 2,
+        "eval_every": 3,
+        "val_fraction": 0.1,
+        "tensorboard": False,
+        **overrides,
+    }
+    return TrainConfig(**settings)
+
+
+def _losses(result) -> list[float]:
+    return [row["loss"] for row in result.history["train"]]
+
+
+def test_interrupted_and_resumed_run_follows_the_uninterrupted_one(world, tmp_path):
+    whole = Trainer(_config(world, tmp_path / "whole"), progress=False).run()
+
+    def crash_after_step_3(info) -> None:
+        if info.step == 3:
+            raise KeyboardInterrupt
+
+    interrupted = _config(world, tmp_path / "resumed")
+    with pytest.raises(TrainingInterrupted, match="interrupted at step 3"):
+        Trainer(interrupted, progress=False).run(callbacks=[crash_after_step_3])
+    assert [p.name for p in completed_checkpoints(tmp_path / "resumed")] == ["step-00000002", "step-00000003"]
+    (tmp_path / "resumed/checkpoints/step-00000004.partial").mkdir()  # a write killed half-way is ignored
+    resumed = Trainer(interrupted, progress=False).run(resume=True)
+
+    assert _losses(resumed) == pytest.approx(_losses(whole), rel=1e-6, abs=1e-7)
+    assert [r["step"] for r in resumed.history["val"]] == [3, 6]
+    final_whole, final_resumed = (load_file(str(r.final / "delta.safetensors")) for r in (whole, resumed))
+    for name, tensor in final_whole.items():
+        torch.testing.assert_close(final_resumed[name], tensor, rtol=1e-6, atol=1e-7)
+    assert len(completed_checkpoints(tmp_path / "whole")) == 2  # keep_last
+    assert (tmp_path / "whole/loss.png").stat().st_size > 0
+    assert json.loads((tmp_path / "whole/metrics.json").read_text())["train"][-1]["step"] == 6
+
+
+def test_a_finished_run_is_not_overwritten_and_resume_refuses_changed_settings(world, tmp_path):
+    config = _config(world, tmp_path / "run", steps=2)
+    Trainer(config, progress=False).run()
+    with pytest.raises(FileExistsError, match="already holds a training run; pass --resume"):
+        Trainer(config, progress=False).run()
+    with pytest.raises(ValueError, match=r"the run.s settings changed.*batch_size"):
+        Trainer(_config(world, tmp_path / "run", steps=2, batch_size=8), progress=False).run(resume=True)
+
+
+def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(world, tmp_path):
+    common = ["--stage", "0", "--steps", "3", "--batch-size", "4", "--micro-batch-size", "2", "--quiet"]
+    data = ["--data", world["0"], "--data", world["1"], "--set", "tensorboard=false", "--set", "val_fraction=0"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    single = [sys.executable, "-m", "embodiedgpt.cli", "train", "--out", str(tmp_path / "one"), *common, *data]
+    subprocess.run(single, check=True, env=env, capture_output=True, timeout=300)
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    double = [*torchrun, "-m", "embodiedgpt.cli", "train", "--out", str(tmp_path / "two"), *common, *data]
+    done = subprocess.run(double, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    runs = [json.loads((tmp_path / name / "metrics.json").read_text())["train"] for name in ("one", "two")]
+    assert [r["loss"] for r in runs[1]] == pytest.approx([r["loss"] for r in runs[0]], rel=1e-5)
+    one, two = (load_file(str(tmp_path / name / "final/delta.safetensors")) for name in ("one", "two"))
+    for name, tensor in one.items():
+        torch.testing.assert_close(two[name], tensor, rtol=1e-4, atol=1e-6)
+    assert json.loads((tmp_path / "two/run.json").read_text())["world_size"] == 2
+
+
+def test_bad_records_stop_the_run_or_are_skipped_and_listed(world, tmp_path):
+    pairs = Path(world["1"].split(":", 1)[1].split(",")[0])
+    broken = tmp_path / "pairs.jsonl"
+    broken.write_text(pairs.read_text() + json.dumps({"image": "missing.png", "caption": "gone"}) + "\n")
+    spec = f"image-text:{broken},root={pairs.parent / 'images'}"
+    with pytest.raises(ExampleError, match=r"pairs.jsonl:5: image not found"):
+        Trainer(_config(world, tmp_path / "strict", data=[spec], steps=3, val_fraction=0), progress=False).run()
+    lenient = _config(world, tmp_path / "lenient", data=[spec], steps=3, val_fraction=0, on_bad_record="skip")
+    result = Trainer(lenient, progress=False).run()
+    skipped = [json.loads(line) for line in (tmp_path / "lenient/skipped.jsonl").read_text().splitlines()]
+    assert skipped and all("pairs.jsonl:5" in row["error"] for row in skipped)
+    assert result.history["train"][-1]["step"] == 3
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"stage": 5}, "stage must be one of"),
+        ({"precision": "fp8"}, "precision must be one of"),
+        ({"steps": 0}, "steps must be an integer >= 1"),
+        ({"lr": -1.0}, "lr > 0"),
+        ({"data": ["coco"]}, "expected FORMAT:PATH"),
+        ({"init": "x", "model": {"vision.dtype": "bfloat16"}}, "a model from init keeps its saved config"),
+        ({"learning_rate": 1.0}, r"unknown training config keys \['learning_rate'\]"),
+    ],
+)
+def test_bad_configs_are_named(settings, message):
+    with pytest.raises(ValueError, match=message):
+        resolve(settings, {})
+
+
+def test_accumulation_must_divide_the_global_batch():
+    config = TrainConfig(batch_size=6, micro_batch_size=4)
+    with pytest.raises(ValueError, match="batch_size 6 is not a multiple of micro_batch_size x processes"):
+        config.accumulation_steps(1)
+    assert TrainConfig(batch_size=8, micro_batch_size=2).accumulation_steps(2) == 2
+
+
+def test_cli_reads_a_toml_config_overrides_it_and_reports_errors(world, tmp_path, capsys):
+    config_file = tmp_path / "train.toml"
+    data = ", ".join(json.dumps(s) for s in (world["0"],))
+    config_file.write_text(f"stage = 0\nsteps = 50\nbatch_size = 2\nmicro_batch_size = 2\ndata = [{data}]\n")
+    out = tmp_path / "cli"
+    args = ["train", "--config", str(config_file), "--out", str(out), "--steps", "2", "--quiet"]
+    assert main([*args, "--set", "tensorboard=false"]) == 0
+    assert json.loads((out / "run.json").read_text())["config"]["steps"] == 2
+    assert "final training loss" in capsys.readouterr().out
+    assert main([*args, "--set", "model.vision.hidden_size=48"]) == 2  # the run exists: refused before the model
+    assert "already holds a training run" in capsys.readouterr().err
+    assert main(["train", "--config", str(tmp_path / "none.toml")]) == 2
+    assert "training config file not found" in capsys.readouterr().err
