@@ -1,15 +1,16 @@
 """Records -> training examples: the prompt before a lone answer, pixels (augmented for training), token ids.
 
-Augmentation follows the paper: a 224 x 224 random resized crop (scale 0.5-1, as BLIP-2's training transform) and
-a horizontal flip, drawn once per example and applied alike to every frame of a clip. A flip mirrors the scene, so
-an example whose text says "left" or "right" is never flipped (swapping the words would also hit "left the room"
-or "the right tool"). The randomness is seeded by the example's stream position, so a resumed or multi-process run
-augments exactly as a single uninterrupted one.
+Augmentation follows the paper: a 224 x 224 random resized crop (scale 0.5-1 as BLIP-2's training transform,
+aspect 3/4-4/3, bilinear with antialiasing) and a horizontal flip, drawn once per example and applied alike to
+every frame of a clip. A flip mirrors the scene, so an example whose text says "left" or "right" is never flipped
+(swapping the words would also hit "left the room" or "the right tool"). The randomness is seeded by the example's
+stream position, so a resumed or multi-process run augments exactly as a single uninterrupted one.
 """
 
 from __future__ import annotations
 
 import io
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 
 from embodiedgpt.data.records import Record, TarMember
@@ -38,16 +40,29 @@ class Augmentation:
     ratio: tuple[float, float] = (3 / 4, 4 / 3)
     flip: bool = True
 
-    def __call__(self, frames: torch.Tensor, size: int, seed: int, *, allow_flip: bool) -> torch.Tensor:
-        """(T, 3, H, W) in [0, 1] -> (T, 3, size, size): one crop and one flip for all T frames."""
-        from kornia.augmentation import RandomHorizontalFlip, RandomResizedCrop
+    def crop_box(self, height: int, width: int, rng: np.random.Generator) -> tuple[int, int, int, int]:
+        """(top, left, h, w): area a uniform fraction of the image in `scale`, aspect log-uniform in `ratio`
+        (ten tries, then the largest centred crop within `ratio`), as torchvision's RandomResizedCrop."""
+        area = height * width
+        for _ in range(10):
+            target = area * rng.uniform(*self.scale)
+            aspect = math.exp(rng.uniform(math.log(self.ratio[0]), math.log(self.ratio[1])))
+            w, h = round(math.sqrt(target * aspect)), round(math.sqrt(target / aspect))
+            if 0 < w <= width and 0 < h <= height:
+                return int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1)), h, w
+        aspect = min(max(width / height, self.ratio[0]), self.ratio[1])
+        w, h = (width, round(width / aspect)) if width / height < aspect else (round(height * aspect), height)
+        return (height - h) // 2, (width - w) // 2, h, w
 
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            out = RandomResizedCrop((size, size), scale=self.scale, ratio=self.ratio, same_on_batch=True)(frames)
-            if self.flip and allow_flip:
-                out = RandomHorizontalFlip(p=0.5, same_on_batch=True)(out)
-        return out
+    def __call__(self, frames: torch.Tensor, size: int, seed: int, *, allow_flip: bool) -> torch.Tensor:
+        """(T, 3, H, W) in [0, 1] -> (T, 3, size, size): one crop and one flip for all T frames. Its own
+        generator, never torch's global one, so data can be prepared in a thread beside the training step."""
+        rng = np.random.default_rng(seed)
+        top, left, h, w = self.crop_box(frames.shape[-2], frames.shape[-1], rng)
+        crop = frames[..., top : top + h, left : left + w]
+        out = F.interpolate(crop, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+        flip = bool(rng.integers(0, 2))
+        return out.flip(-1) if self.flip and allow_flip and flip else out
 
 
 def mentions_sides(conversation: list[Message]) -> bool:

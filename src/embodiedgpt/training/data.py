@@ -4,7 +4,8 @@ and batches grouped by modality (a model forward takes images, clips or text alo
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,16 @@ def split_records(records: list[Record], fraction: float, seed: int, source: int
     return sorted(order[count:].tolist()), sorted(order[:count].tolist())
 
 
+@dataclass
+class Batch:
+    examples: list[Example]
+    skipped: list[ExampleError]  # records left out (only with skip_bad_records)
+
+    @classmethod
+    def of(cls, encoded: list[Example | ExampleError]) -> Batch:
+        return cls([e for e in encoded if isinstance(e, Example)], [e for e in encoded if isinstance(e, ExampleError)])
+
+
 class StageData:
     def __init__(
         self,
@@ -35,46 +46,44 @@ class StageData:
         seed: int,
         val_fraction: float,
         augmentation: Augmentation | None,
-        on_bad_record: Callable[[ExampleError], None] | None = None,
+        skip_bad_records: bool = False,
     ) -> None:
         self.sources = list(sources)
         self.processor = processor
         self.seed = seed
         self.augmentation = augmentation
-        self.on_bad_record = on_bad_record
+        self.skip_bad_records = skip_bad_records
         self.records = records
         splits = [split_records(r, val_fraction, seed, i) for i, r in enumerate(self.records)]
         self.train_indices = [train for train, _ in splits]
         self.val_indices = [val for _, val in splits]
         self.mixture = WeightedMixture([len(t) for t in self.train_indices], [s.weight for s in self.sources], seed)
 
-    def _encode(self, source: int, index: int, seed: int, augment: bool) -> Example | None:
+    def _encode(self, source: int, index: int, seed: int, augment: bool) -> Example | ExampleError:
         record = self.records[source][index]
         try:
             return encode_example(
                 record, index, self.processor, augmentation=self.augmentation if augment else None, seed=seed
             )
         except ExampleError as error:
-            if self.on_bad_record is None:
+            if not self.skip_bad_records:
                 raise
-            self.on_bad_record(error)
-            return None
+            return error
 
-    def train_examples(self, start: int, stop: int, rank: int, world_size: int) -> list[Example]:
+    def train_examples(self, start: int, stop: int, rank: int, world_size: int) -> Batch:
         """This rank's examples of stream positions start .. stop - 1 (every world_size-th one)."""
         picks = self.mixture.picks(start, stop)
-        out = []
+        encoded = []
         for position in range(start + rank, stop, world_size):
             source, slot = picks[position - start]
-            example = self._encode(source, self.train_indices[source][slot], self.seed * 1_000_003 + position, True)
-            if example is not None:
-                out.append(example)
-        return out
+            encoded.append(
+                self._encode(source, self.train_indices[source][slot], self.seed * 1_000_003 + position, True)
+            )
+        return Batch.of(encoded)
 
-    def val_examples(self, limit: int, rank: int, world_size: int) -> list[Example]:
+    def val_examples(self, limit: int, rank: int, world_size: int) -> Batch:
         pairs = [(s, i) for s, indices in enumerate(self.val_indices) for i in indices][:limit]
-        encoded = [self._encode(s, i, 0, False) for s, i in pairs[rank::world_size]]
-        return [e for e in encoded if e is not None]
+        return Batch.of([self._encode(s, i, 0, False) for s, i in pairs[rank::world_size]])
 
     def summary(self) -> list[dict[str, object]]:
         return [

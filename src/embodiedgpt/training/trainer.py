@@ -13,6 +13,7 @@ import json
 import signal
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,10 +26,12 @@ from embodiedgpt.configs import EmbodiedGPTConfig
 from embodiedgpt.data.examples import Augmentation, Example, ExampleError
 from embodiedgpt.fileio import write_text_atomic
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 from embodiedgpt.runinfo import run_environment
 from embodiedgpt.training.checkpoint import completed_checkpoints, load_checkpoint, save_checkpoint
 from embodiedgpt.training.config import TrainConfig
 from embodiedgpt.training.data import (
+    Batch,
     StageData,
     answer_token_loss,
     append_skipped,
@@ -93,9 +96,10 @@ class Trainer:
             )
         return checkpoints[-1] if resume and checkpoints else None
 
-    def _skip(self, error: ExampleError) -> None:
-        append_skipped(self.out / "skipped.jsonl", error, self.dist.rank)
-        self.skipped += 1
+    def _record_skipped(self, errors: list[ExampleError]) -> None:
+        for error in errors:
+            append_skipped(self.out / "skipped.jsonl", error, self.dist.rank)
+        self.skipped += len(errors)
 
     def run(self, *, resume: bool = False, callbacks: Sequence[Callable[[StepInfo], None]] = ()) -> TrainResult:
         config, dist = self.config, self.dist
@@ -116,7 +120,7 @@ class Trainer:
             seed=config.seed,
             val_fraction=config.val_fraction,
             augmentation=Augmentation() if config.augment else None,
-            on_bad_record=self._skip if config.on_bad_record == "skip" else None,
+            skip_bad_records=config.on_bad_record == "skip",
         )
         if config.stage == 3 and config.inflate_video_patch and checkpoint is None:
             model.vision.video_patch_embedding.inflate_from(model.vision.vit.embeddings.patch_embedding)
@@ -148,16 +152,26 @@ class Trainer:
             progress=self.progress,
         )
         step = state["step"]
+        self.val_batch = data.val_examples(config.val_max_examples, dist.rank, dist.world_size)
+        self._record_skipped(self.val_batch.skipped)
         try:
-            with _interrupts_as_exceptions():
+            with _interrupts_as_exceptions(), ThreadPoolExecutor(1, thread_name_prefix="data") as prefetch:
+                upcoming = prefetch.submit(self._batch_of, data, step)
                 while step < config.steps:
-                    info = self._step(model, data, parameters, optimizer, schedule, scaler, step)
+                    started = time.perf_counter()
+                    batch = upcoming.result()  # the next step's data is prepared while this one computes
+                    if step + 1 < config.steps:
+                        upcoming = prefetch.submit(self._batch_of, data, step + 1)
+                    self._record_skipped(batch.skipped)
+                    info = self._step(
+                        model, batch.examples, processor, parameters, optimizer, schedule, scaler, started
+                    )
                     step += 1
                     state = {"step": step, "history": logger.history, "skipped": self.skipped}
                     if step % config.log_every == 0 or step == config.steps:
                         logger.train(step, info)
                     if step % config.eval_every == 0 or step == config.steps:
-                        loss = self.validate(model, data)
+                        loss = self.validate(model, processor)
                         if loss is not None:
                             logger.validation(step, loss)
                     logger.advance()
@@ -176,26 +190,29 @@ class Trainer:
         return TrainResult(self.out, final, logger.history, trained)
 
     # --- one step ------------------------------------------------------------------------------------------------
+    def _batch_of(self, data: StageData, step: int) -> Batch:
+        start = step * self.config.batch_size
+        return data.train_examples(start, start + self.config.batch_size, self.dist.rank, self.dist.world_size)
+
     def _step(
         self,
         model: EmbodiedGPTForConditionalGeneration,
-        data: StageData,
+        examples: list[Example],
+        processor: EmbodiedGPTProcessor,
         parameters: list[torch.nn.Parameter],
         optimizer: torch.optim.Optimizer,
         schedule: Any,
         scaler: torch.amp.GradScaler,
-        step: int,
+        started: float,
     ) -> dict[str, float]:
+        """One optimiser step; rates count from `started`, when the step began waiting for its data."""
         config, dist = self.config, self.dist
-        started = time.perf_counter()
-        start = step * config.batch_size
-        examples = data.train_examples(start, start + config.batch_size, dist.rank, dist.world_size)
         tokens = dist.all_sum(torch.tensor(float(count_answer_tokens(examples)))).item()
         norm = max(tokens, 1.0)
         loss_sum = torch.zeros((), dtype=torch.float64)
         seen_tokens = 0
         for chunk in _chunks(examples, config.micro_batch_size):
-            for batch in collate(chunk, data.processor):
+            for batch in collate(chunk, processor):
                 batch = {k: v.to(self.dist.device) for k, v in batch.items()}
                 labels = batch.pop("labels")
                 with self._autocast():
@@ -229,13 +246,12 @@ class Trainer:
         return torch.autocast(self.dist.device.type, dtype=AUTOCAST[self.config.precision])
 
     @torch.no_grad()
-    def validate(self, model: EmbodiedGPTForConditionalGeneration, data: StageData) -> float | None:
+    def validate(self, model: EmbodiedGPTForConditionalGeneration, processor: EmbodiedGPTProcessor) -> float | None:
         """The mean answer-token loss on the held-out split (None when there is none)."""
-        examples = data.val_examples(self.config.val_max_examples, self.dist.rank, self.dist.world_size)
         total = torch.zeros(2, dtype=torch.float64)
         model.eval()
-        for chunk in _chunks(examples, self.config.micro_batch_size):
-            for batch in collate(chunk, data.processor):
+        for chunk in _chunks(self.val_batch.examples, self.config.micro_batch_size):
+            for batch in collate(chunk, processor):
                 batch = {k: v.to(self.dist.device) for k, v in batch.items()}
                 labels = batch.pop("labels")
                 with self._autocast():

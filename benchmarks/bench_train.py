@@ -1,0 +1,113 @@
+"""Training throughput of one stage of the `demo` preset on this CPU, fp32 against bf16 autocast, and the model
+FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak measured in the same run.
+
+    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 12] [--batch 8]
+
+FLOPs per step are counted by torch's FlopCounterMode on a real training step (forward and backward of the frozen
+and the trained parts, as they run), not estimated from the parameter count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.flop_counter import FlopCounterMode
+
+from embodiedgpt.training.config import TrainConfig
+from embodiedgpt.training.data import StageData, answer_token_loss, collate
+from embodiedgpt.training.stages import apply_stage
+from embodiedgpt.training.trainer import Trainer, build_model
+
+CAPTIONS = [
+    "a robot arm reaches for the red cup on the wooden table",
+    "the gripper opens the top drawer of the white cabinet",
+    "a green apple lies in a bowl next to the sink",
+    "the kettle stands on the left burner of the stove",
+]
+
+
+def matmul_peak(dtype: torch.dtype, size: int = 2048, repeats: int = 10) -> float:
+    """FLOP/s of a square matrix product, best of `repeats`."""
+    a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * size**3 / best
+
+
+def write_data(root: Path, count: int) -> str:
+    rng = np.random.default_rng(0)
+    (root / "images").mkdir(parents=True)
+    rows = []
+    for i in range(count):
+        Image.fromarray(rng.integers(0, 255, (160, 160, 3), dtype=np.uint8)).save(root / "images" / f"{i}.png")
+        rows.append(f'{{"image": "{i}.png", "caption": "{CAPTIONS[i % len(CAPTIONS)]}"}}\n')
+    (root / "pairs.jsonl").write_text("".join(rows))
+    return f"image-text:{root / 'pairs.jsonl'},root={root / 'images'}"
+
+
+def flops_per_step(config: TrainConfig) -> int:
+    """Counted on one global batch (all micro-batches) of the same data and model."""
+    sources = config.sources
+    records = [s.records() for s in sources]
+    model = build_model(config, lambda: [m.content for rs in records for r in rs for m in r.conversation])
+    apply_stage(model, config.stage)
+    assert model.processor is not None
+    data = StageData(sources, records, model.processor, seed=0, val_fraction=0.0, augmentation=None)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        for batch in collate(data.train_examples(0, config.batch_size, 0, 1).examples, model.processor):
+            labels = batch.pop("labels")
+            answer_token_loss(model(**batch).logits, labels).backward()
+    return counter.get_total_flops()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--preset", default="demo")
+    parser.add_argument("--stage", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=12)
+    parser.add_argument("--batch", type=int, default=8)
+    args = parser.parse_args()
+    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = write_data(Path(tmp) / "data", 4 * args.batch)
+        base = {"stage": args.stage, "preset": args.preset, "data": [spec], "steps": args.steps}
+        base |= {"batch_size": args.batch, "micro_batch_size": args.batch, "val_fraction": 0.0, "log_every": 1}
+        base |= {"tensorboard": False, "save_every": 10_000}
+        flops = flops_per_step(TrainConfig(**base, out=str(Path(tmp) / "count")))
+        for precision in ("fp32", "bf16"):
+            config = TrainConfig(**base, precision=precision, out=str(Path(tmp) / precision))
+            history = Trainer(config, progress=False).run().history["train"][2:]  # the first steps warm up
+            samples = statistics.median(r["samples_per_s"] for r in history)
+            tokens = statistics.median(r["tokens_per_s"] for r in history)
+            achieved = flops * samples / args.batch
+            rows.append((precision, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
+    print(f"stage {args.stage} of the {args.preset!r} preset, batch {args.batch}, {args.steps} steps on this CPU")
+    print(
+        f"{flops / 1e9:.1f} GFLOP per step (FlopCounterMode); matmul peak fp32 {peaks['fp32'] / 1e12:.2f} "
+        f"TFLOP/s, bf16 {peaks['bf16'] / 1e12:.2f} TFLOP/s (measured now)\n"
+    )
+    print("| precision | samples/s | tokens/s | achieved TFLOP/s | MFU vs bf16 peak | MFU vs own-dtype peak |")
+    print("|---|---|---|---|---|---|")
+    for precision, samples, tokens, achieved, mfu_bf16, mfu_own in rows:
+        print(
+            f"| {precision} | {samples:.2f} | {tokens:.0f} | {achieved / 1e12:.3f} | {100 * mfu_bf16:.1f} % | "
+            f"{100 * mfu_own:.1f} % |"
+        )
+    print(f"\nbf16 / fp32 speed-up: {rows[1][1] / rows[0][1]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
