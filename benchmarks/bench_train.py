@@ -1,7 +1,7 @@
 """Training throughput of one stage of the `demo` preset on this CPU, fp32 against bf16 autocast, and the model
 FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak measured in the same run.
 
-    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 12] [--batch 8]
+    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32]
 
 FLOPs per step are counted by torch's FlopCounterMode on a real training step (forward and backward of the frozen
 and the trained parts, as they run), not estimated from the parameter count.
@@ -66,9 +66,9 @@ def flops_per_step(config: TrainConfig) -> int:
     data = StageData(sources, records, model.processor, seed=0, val_fraction=0.0, augmentation=None)
     counter = FlopCounterMode(display=False)
     with counter:
-        for batch in collate(data.train_examples(0, config.batch_size, 0, 1).examples, model.processor):
-            labels = batch.pop("labels")
-            answer_token_loss(model(**batch).logits, labels).backward()
+        batch = collate(data.train_examples(0, config.batch_size, 0, 1).examples, model.processor)
+        labels = batch.pop("labels")
+        answer_token_loss(model(**batch).logits, labels).backward()
     return counter.get_total_flops()
 
 
@@ -76,8 +76,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--preset", default="demo")
     parser.add_argument("--stage", type=int, default=1)
-    parser.add_argument("--steps", type=int, default=12)
-    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=8)
+    parser.add_argument("--batch", type=int, default=32)
     args = parser.parse_args()
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     rows = []
@@ -87,26 +87,32 @@ def main() -> None:
         base |= {"batch_size": args.batch, "micro_batch_size": args.batch, "val_fraction": 0.0, "log_every": 1}
         base |= {"tensorboard": False, "save_every": 10_000}
         flops = flops_per_step(TrainConfig(**base, out=str(Path(tmp) / "count")))
-        for precision in ("fp32", "bf16"):
-            config = TrainConfig(**base, precision=precision, out=str(Path(tmp) / precision))
+        frozen_bf16 = {"vision.dtype": "bfloat16", "language.dtype": "bfloat16"}
+        for precision, name, model in (
+            ("fp32", "fp32", {}),
+            ("bf16", "bf16", {}),
+            ("bf16", "bf16 + frozen bf16", frozen_bf16),
+        ):
+            config = TrainConfig(**base, precision=precision, model=model, out=str(Path(tmp) / name))
             history = Trainer(config, progress=False).run().history["train"][2:]  # the first steps warm up
             samples = statistics.median(r["samples_per_s"] for r in history)
             tokens = statistics.median(r["tokens_per_s"] for r in history)
             achieved = flops * samples / args.batch
-            rows.append((precision, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
+            rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
     print(f"stage {args.stage} of the {args.preset!r} preset, batch {args.batch}, {args.steps} steps on this CPU")
     print(
         f"{flops / 1e9:.1f} GFLOP per step (FlopCounterMode); matmul peak fp32 {peaks['fp32'] / 1e12:.2f} "
         f"TFLOP/s, bf16 {peaks['bf16'] / 1e12:.2f} TFLOP/s (measured now)\n"
     )
-    print("| precision | samples/s | tokens/s | achieved TFLOP/s | MFU vs bf16 peak | MFU vs own-dtype peak |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| precision | samples/s | vs fp32 | tokens/s | achieved TFLOP/s | MFU vs bf16 peak | MFU vs own-dtype peak |"
+    )
+    print("|---|---|---|---|---|---|---|")
     for precision, samples, tokens, achieved, mfu_bf16, mfu_own in rows:
         print(
-            f"| {precision} | {samples:.2f} | {tokens:.0f} | {achieved / 1e12:.3f} | {100 * mfu_bf16:.1f} % | "
-            f"{100 * mfu_own:.1f} % |"
+            f"| {precision} | {samples:.2f} | {samples / rows[0][1]:.2f}x | {tokens:.0f} | {achieved / 1e12:.3f} | "
+            f"{100 * mfu_bf16:.1f} % | {100 * mfu_own:.1f} % |"
         )
-    print(f"\nbf16 / fp32 speed-up: {rows[1][1] / rows[0][1]:.2f}x")
 
 
 if __name__ == "__main__":

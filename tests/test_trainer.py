@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -44,6 +45,12 @@ def _config(world: dict[str, str], out: Path, **overrides) -> TrainConfig:
     return TrainConfig(**settings)
 
 
+def _assert_same_weights(got: dict, want: dict) -> None:
+    assert set(got) == set(want)
+    for name, tensor in want.items():
+        torch.testing.assert_close(got[name], tensor, rtol=1e-4, atol=1e-6)
+
+
 def _losses(result) -> list[float]:
     return [row["loss"] for row in result.history["train"]]
 
@@ -81,22 +88,32 @@ def test_a_finished_run_is_not_overwritten_and_resume_refuses_changed_settings(w
         Trainer(_config(world, tmp_path / "run", steps=2, batch_size=8), progress=False).run(resume=True)
 
 
-def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(world, tmp_path):
+@pytest.mark.slow
+@pytest.mark.parametrize("strategy", ["ddp", "fsdp"])
+def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(world, tmp_path, strategy):
+    """Stage 0 trains all of the LLM: under FSDP each LLaMA layer is sharded over the two processes."""
     common = ["--stage", "0", "--steps", "3", "--batch-size", "4", "--micro-batch-size", "2", "--quiet"]
     data = ["--data", world["0"], "--data", world["1"], "--set", "tensorboard=false", "--set", "val_fraction=0"]
+    common += [*data, "--set", f"strategy={strategy}", "--set", "save_every=2"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    single = [sys.executable, "-m", "embodiedgpt.cli", "train", "--out", str(tmp_path / "one"), *common, *data]
+    single = [sys.executable, "-m", "embodiedgpt.cli", "train", "--out", str(tmp_path / "one"), *common]
     subprocess.run(single, check=True, env=env, capture_output=True, timeout=300)
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
-    double = [*torchrun, "-m", "embodiedgpt.cli", "train", "--out", str(tmp_path / "two"), *common, *data]
+    double = [*torchrun, "-m", "embodiedgpt.cli", "train", "--out", str(tmp_path / "two"), *common]
     done = subprocess.run(double, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     runs = [json.loads((tmp_path / name / "metrics.json").read_text())["train"] for name in ("one", "two")]
     assert [r["loss"] for r in runs[1]] == pytest.approx([r["loss"] for r in runs[0]], rel=1e-5)
     one, two = (load_file(str(tmp_path / name / "final/delta.safetensors")) for name in ("one", "two"))
-    for name, tensor in one.items():
-        torch.testing.assert_close(two[name], tensor, rtol=1e-4, atol=1e-6)
+    assert set(one) == set(two) and any(name.startswith("language_model.") for name in one)
+    _assert_same_weights(two, one)
     assert json.loads((tmp_path / "two/run.json").read_text())["world_size"] == 2
+    # the two-process checkpoint of step 2 holds whole tensors: one process resumes from it to the same end
+    shutil.rmtree(tmp_path / "two/checkpoints/step-00000003")
+    shutil.rmtree(tmp_path / "two/final")
+    resumed = subprocess.run([*single[:5], str(tmp_path / "two"), *common, "--resume"], env=env, timeout=300)
+    assert resumed.returncode == 0
+    _assert_same_weights(load_file(str(tmp_path / "two/final/delta.safetensors")), one)
 
 
 def test_bad_records_stop_the_run_or_are_skipped_and_listed(world, tmp_path):

@@ -42,7 +42,7 @@ def test_each_stage_trains_exactly_its_modules(make_model, stage, expected):
 
 def test_stage_delta_holds_only_the_trained_tensors(make_model):
     model = make_model()
-    delta = stage_delta(model, 2)
+    delta = stage_delta(model.state_dict(), 2)
     assert (
         set(delta)
         == set(trainable_parameter_names(model, 2))

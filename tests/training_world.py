@@ -26,12 +26,15 @@ PLANS = (
 QUESTION = "What is in the scene?"
 
 
+COLOURS = ((220, 40, 40), (40, 200, 40), (40, 40, 220), (200, 200, 200))
+
+
 def scene(index: int, size: int = 40, shift: int = 0) -> np.ndarray:
-    """(size, size, 3) uint8: a colour and a bright band that differ per scene."""
-    image = np.full((size, size, 3), 30, np.uint8)
-    image[..., index % 3] = 90 + 40 * index
+    """(size, size, 3) uint8: a colour of its own and a dark band at its own height (moved down by `shift`)."""
+    image = np.empty((size, size, 3), np.uint8)
+    image[:] = COLOURS[index % len(COLOURS)]
     row = (index * size // 4 + shift) % size
-    image[row : row + size // 4] = 255
+    image[row : row + size // 4] = 10
     return image
 
 

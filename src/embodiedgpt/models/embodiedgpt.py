@@ -12,11 +12,12 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
-from safetensors.torch import load_file, save_model
+from safetensors.torch import load_file, save_file, save_model
 from torch import nn
 from transformers.modeling_outputs import CausalLMOutputWithPast
 
@@ -36,6 +37,20 @@ def _dtype(name: str) -> torch.dtype:
     dtype = getattr(torch, name)
     assert isinstance(dtype, torch.dtype)
     return dtype
+
+
+@dataclass
+class VisualGroup:
+    """The images (or clips) of some rows of a batch, so that one forward can mix images, clips and text."""
+
+    rows: torch.Tensor  # (G,) indices into the batch
+    pixel_values: torch.Tensor  # (G, 3, H, W) or (G, T, 3, H, W)
+    former_input_ids: torch.Tensor | None = None
+    former_attention_mask: torch.Tensor | None = None
+
+    def to(self, device: torch.device) -> VisualGroup:
+        move = [None if t is None else t.to(device) for t in (self.former_input_ids, self.former_attention_mask)]
+        return VisualGroup(self.rows.to(device), self.pixel_values.to(device), *move)
 
 
 class EmbodiedGPTForConditionalGeneration(nn.Module):
@@ -102,16 +117,21 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
     def _placeholder_mask(self, input_ids: torch.Tensor) -> torch.Tensor:
         return (input_ids == self.config.image_token_id) | (input_ids == self.config.video_token_id)
 
-    def embed_inputs(self, input_ids: torch.Tensor, visual_prompts: torch.Tensor | None) -> torch.Tensor:
-        """Token embeddings with z' scattered into the placeholder positions: (B, S, D')."""
+    def embed_inputs(
+        self, input_ids: torch.Tensor, visual_prompts: torch.Tensor | None, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Token embeddings with z' scattered into the placeholder positions: (B, S, D'). With `rows`, the prompts
+        belong to those rows only and every other row must be text alone."""
         vocab = self.config.language.vocab_size
         if int(input_ids.max()) >= vocab or int(input_ids.min()) < 0:
             raise ValueError(f"input_ids must lie in [0, {vocab}); the tokenizer does not fit this model")
         embeds = self.language_model.get_input_embeddings()(input_ids)
         mask = self._placeholder_mask(input_ids)
         counts = mask.sum(dim=1)
-        expected = 0 if visual_prompts is None else visual_prompts.shape[1]
+        width = 0 if visual_prompts is None else visual_prompts.shape[1]
+        visual_rows = set(range(len(counts))) if rows is None else set(rows.tolist())
         for row, count in enumerate(counts.tolist()):
+            expected = width if row in visual_rows else 0
             if count != expected:
                 raise ValueError(
                     f"sample {row} has {count} visual placeholder tokens but {expected} were expected "
@@ -120,7 +140,19 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
                 )
         if visual_prompts is None:
             return embeds
-        return embeds.masked_scatter(mask.unsqueeze(-1), visual_prompts.to(embeds.dtype))
+        if rows is None:
+            return embeds.masked_scatter(mask.unsqueeze(-1), visual_prompts.to(embeds.dtype))
+        placed = embeds[rows].masked_scatter(mask[rows].unsqueeze(-1), visual_prompts.to(embeds.dtype))
+        return embeds.index_put((rows,), placed)
+
+    def embed_groups(self, input_ids: torch.Tensor, groups: Sequence[VisualGroup]) -> torch.Tensor:
+        """Embeddings of a batch whose rows carry images, clips or nothing: each group has its own visual pass,
+        then one scatter (every group yields num_query_tokens prompts per row)."""
+        if not groups:
+            return self.embed_inputs(input_ids, None)
+        prompts = [self.visual_prompts(g.pixel_values, g.former_input_ids, g.former_attention_mask) for g in groups]
+        rows = torch.cat([g.rows for g in groups])
+        return self.embed_inputs(input_ids, torch.cat([p.to(prompts[0].dtype) for p in prompts]), rows)
 
     def _prepare(
         self,
@@ -144,9 +176,16 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         labels: torch.Tensor | None = None,
         former_input_ids: torch.Tensor | None = None,
         former_attention_mask: torch.Tensor | None = None,
+        visual_groups: Sequence[VisualGroup] | None = None,
     ) -> CausalLMOutputWithPast:
-        """Logits, and the next-token loss on `labels` (placeholder positions are always masked out)."""
-        embeds = self._prepare(input_ids, pixel_values, former_input_ids, former_attention_mask)
+        """Logits, and the next-token loss on `labels` (placeholder positions are always masked out). A batch that
+        mixes modalities gives its visual inputs as `visual_groups` instead of `pixel_values`."""
+        if visual_groups is not None:
+            if pixel_values is not None:
+                raise ValueError("give pixel_values or visual_groups, not both")
+            embeds = self.embed_groups(input_ids, visual_groups)
+        else:
+            embeds = self._prepare(input_ids, pixel_values, former_input_ids, former_attention_mask)
         if labels is not None:
             labels = labels.masked_fill(self._placeholder_mask(input_ids), -100)
         return self.language_model(inputs_embeds=embeds, attention_mask=attention_mask, labels=labels)
@@ -233,12 +272,17 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         return self.processor
 
     # --- persistence ---------------------------------------------------------------------------------------------
-    def save_pretrained(self, directory: str | Path) -> None:
-        """config.json + model.safetensors (+ the processor's files when one is attached)."""
+    def save_pretrained(self, directory: str | Path, state: dict[str, torch.Tensor] | None = None) -> None:
+        """config.json + model.safetensors (+ the processor's files when one is attached). `state` gives the
+        tensors when the module's own are not whole (a sharded model gathers them first)."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         self.config.save(directory / CONFIG_NAME)
-        save_model(self, str(directory / WEIGHTS_NAME), metadata={"format": "pt"})
+        if state is None:
+            save_model(self, str(directory / WEIGHTS_NAME), metadata={"format": "pt"})
+        else:
+            tensors = {k: v.contiguous() for k, v in state.items() if not self._is_tied(k)}
+            save_file(tensors, str(directory / WEIGHTS_NAME), metadata={"format": "pt"})
         if self.processor is not None:
             self.processor.save_pretrained(directory)
 

@@ -46,6 +46,7 @@ class TrainConfig:
     on_bad_record: str = "raise"  # or "skip": the record is left out of its batch and listed in skipped.jsonl
     tensorboard: bool = True
     wandb_project: str | None = None
+    strategy: str = "ddp"  # with several processes: "ddp" (whole model per rank) or "fsdp" (sharded, e.g. 7B)
     inflate_video_patch: bool = True  # stage 3: re-inflate the Conv3D from the (loaded) 2D patch weights
 
     def __post_init__(self) -> None:
@@ -62,6 +63,10 @@ class TrainConfig:
                 problems.append(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if self.precision not in PRECISIONS:
             problems.append(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.strategy not in ("ddp", "fsdp"):
+            problems.append(f"strategy must be 'ddp' or 'fsdp', got {self.strategy!r}")
+        if self.strategy == "fsdp" and self.on_bad_record == "skip":
+            problems.append("on_bad_record='skip' cannot run under strategy='fsdp' (ranks must run equal batches)")
         if self.on_bad_record not in ("raise", "skip"):
             problems.append(f"on_bad_record must be 'raise' or 'skip', got {self.on_bad_record!r}")
         if not 0 <= self.val_fraction < 1:

@@ -7,6 +7,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,6 +16,7 @@ from embodiedgpt.data.examples import Augmentation, Example, ExampleError, encod
 from embodiedgpt.data.mixture import WeightedMixture
 from embodiedgpt.data.records import Record
 from embodiedgpt.data.sources import DataSource
+from embodiedgpt.models.embodiedgpt import VisualGroup
 from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 
 
@@ -97,19 +99,23 @@ def record_texts(records: list[list[Record]]) -> list[str]:
     return [m.content for source in records for r in source for m in r.conversation]
 
 
-def collate(examples: Sequence[Example], processor: EmbodiedGPTProcessor) -> list[dict[str, torch.Tensor]]:
-    """Model inputs, one batch per modality present (images, clips, text), padded on the right."""
-    groups: dict[str | None, list[Example]] = {}
-    for example in examples:
-        groups.setdefault(example.modality, []).append(example)
-    batches = []
-    for modality, group in groups.items():
-        batch = processor.pad([{"input_ids": e.input_ids, "labels": e.labels} for e in group], "right")
-        if modality is not None:
-            batch["pixel_values"] = torch.stack([e.pixels for e in group])  # type: ignore[misc]
-            batch.update(processor.encode_former_text([e.former_text for e in group]))
-        batches.append(batch)
-    return batches
+def collate(examples: Sequence[Example], processor: EmbodiedGPTProcessor) -> dict[str, Any]:
+    """Model inputs of one forward, padded on the right; the images and the clips each form a visual group."""
+    batch: dict[str, Any] = processor.pad([{"input_ids": e.input_ids, "labels": e.labels} for e in examples], "right")
+    groups = []
+    for modality in ("image", "video"):
+        rows = [i for i, e in enumerate(examples) if e.modality == modality]
+        if rows:
+            former = processor.encode_former_text([examples[i].former_text for i in rows])
+            pixels = torch.stack([examples[i].pixels for i in rows])  # type: ignore[misc]
+            ids, mask = former["former_input_ids"], former["former_attention_mask"]
+            groups.append(VisualGroup(torch.tensor(rows), pixels, ids, mask))
+    batch["visual_groups"] = groups
+    return batch
+
+
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: [g.to(device) for g in v] if k == "visual_groups" else v.to(device) for k, v in batch.items()}
 
 
 def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:

@@ -29,8 +29,9 @@ class Distributed:
             dist.all_reduce(value, op=dist.ReduceOp.SUM)
         return value
 
-    def sum_gradients(self, parameters: Iterable[torch.nn.Parameter]) -> None:
-        """Sum the gradients of all processes in one flat buffer per dtype (a missing gradient counts as zero)."""
+    def sum_gradients(self, parameters: Iterable[torch.nn.Parameter], scale: float = 1.0) -> None:
+        """Sum the gradients of all processes (times `scale`) in one flat buffer per dtype (a missing gradient
+        counts as zero)."""
         if self.world_size == 1:
             return
         by_dtype: dict[torch.dtype, list[torch.nn.Parameter]] = {}
@@ -41,11 +42,32 @@ class Distributed:
         for group in by_dtype.values():
             flat = torch.cat([p.grad.reshape(-1) for p in group])  # type: ignore[union-attr]
             dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+            if scale != 1.0:
+                flat *= scale
             offset = 0
             for p in group:
                 size = p.numel()
                 p.grad.copy_(flat[offset : offset + size].view_as(p))  # type: ignore[union-attr]
                 offset += size
+
+    def clip_grad_norm(self, parameters: Iterable[torch.nn.Parameter], max_norm: float) -> float:
+        """Scale the gradients to a global L2 norm of at most `max_norm` (0: measure only); returns the norm before.
+        FSDP gradients are shards (DTensors): their squares are summed over ranks, the rest counted once."""
+        from torch.distributed.tensor import DTensor
+
+        sharded = torch.zeros((), dtype=torch.float64)
+        whole = torch.zeros((), dtype=torch.float64)
+        grads = [p.grad for p in parameters if p.grad is not None]
+        for grad in grads:
+            if isinstance(grad, DTensor):
+                sharded += grad.to_local().double().pow(2).sum().cpu()
+            else:
+                whole += grad.double().pow(2).sum().cpu()
+        norm = float((self.all_sum(sharded) + whole).sqrt())
+        if max_norm > 0 and norm > max_norm:
+            for grad in grads:
+                grad.mul_(max_norm / (norm + 1e-6))
+        return norm
 
     def barrier(self) -> None:
         if self.world_size > 1:

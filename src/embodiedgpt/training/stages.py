@@ -9,7 +9,7 @@ parameters are saved as the stage's delta.
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Mapping
 
 import torch
 
@@ -46,7 +46,6 @@ def apply_stage(model: torch.nn.Module, stage: int) -> list[str]:
     return sorted(names)
 
 
-def stage_delta(model: torch.nn.Module, stage: int) -> dict[str, Any]:
-    """The state of the stage's trained parameters only: what a stage checkpoint stores."""
-    names = set(trainable_parameter_names(model, stage))
-    return {name: tensor.detach().clone() for name, tensor in model.state_dict().items() if name in names}
+def stage_delta(state: Mapping[str, torch.Tensor], stage: int) -> dict[str, torch.Tensor]:
+    """The stage's trained tensors of a model state: what a stage checkpoint stores."""
+    return {name: tensor for name, tensor in state.items() if trains_in_stage(name, stage)}

@@ -38,13 +38,16 @@ from embodiedgpt.training.data import (
     collate,
     count_answer_tokens,
     record_texts,
+    to_device,
 )
 from embodiedgpt.training.distributed import Distributed, init_distributed
 from embodiedgpt.training.logs import RunLogger, plot_losses
 from embodiedgpt.training.optim import build_optimizer, build_schedule
+from embodiedgpt.training.sharding import full_model_state, full_optimizer_state, load_full_state, shard
 from embodiedgpt.training.stages import apply_stage, stage_delta
 
 AUTOCAST = {"bf16": torch.bfloat16, "fp16": torch.float16}
+RESUME_INVARIANTS = ("stage", "batch_size", "seed", "data", "preset", "init", "strategy")
 
 
 @dataclass
@@ -86,6 +89,9 @@ class Trainer:
         self.out = Path(config.out)
         self.progress = progress
         self.accumulation = config.accumulation_steps(self.dist.world_size)
+        self.sharded = False
+        self.summed: list[torch.nn.Parameter] = []
+        self.loss_scale = float(self.dist.world_size) if config.strategy == "fsdp" else 1.0
 
     # --- set-up --------------------------------------------------------------------------------------------------
     def _latest_checkpoint(self, resume: bool) -> Path | None:
@@ -129,6 +135,10 @@ class Trainer:
         for parameter in parameters:  # fp32 master weights even beside a half-precision frozen model
             parameter.data = parameter.data.float()
         model.to(dist.device).train()
+        self.sharded = config.strategy == "fsdp" and dist.world_size > 1
+        # the parameters whose gradients this loop sums over ranks itself (FSDP reduces the rest)
+        self.summed = [p for p in (shard(model) if self.sharded else parameters) if p.requires_grad]
+        parameters = [p for p in model.parameters() if p.requires_grad]  # FSDP replaces them with DTensors
         optimizer = build_optimizer(model, config.optim)
         schedule = build_schedule(optimizer, config.steps, config.optim)
         scaler = torch.amp.GradScaler(dist.device.type, enabled=config.precision == "fp16")
@@ -212,19 +222,17 @@ class Trainer:
         loss_sum = torch.zeros((), dtype=torch.float64)
         seen_tokens = 0
         for chunk in _chunks(examples, config.micro_batch_size):
-            for batch in collate(chunk, processor):
-                batch = {k: v.to(self.dist.device) for k, v in batch.items()}
-                labels = batch.pop("labels")
-                with self._autocast():
-                    logits = model(**batch).logits
-                loss = answer_token_loss(logits, labels)
-                scaler.scale(loss / norm).backward()
-                loss_sum += loss.detach().double().cpu()
-                seen_tokens += int(batch["attention_mask"].sum())
-        dist.sum_gradients(parameters)
+            batch = to_device(collate(chunk, processor), self.dist.device)
+            labels = batch.pop("labels")
+            with self._autocast():
+                logits = model(**batch).logits
+            loss = answer_token_loss(logits, labels)
+            scaler.scale(loss * self.loss_scale / norm).backward()
+            loss_sum += loss.detach().double().cpu()
+            seen_tokens += int(batch["attention_mask"].sum())
+        dist.sum_gradients(self.summed, 1.0 / self.loss_scale)
         scaler.unscale_(optimizer)
-        if config.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
+        grad_norm = dist.clip_grad_norm(parameters, config.max_grad_norm)
         lr = optimizer.param_groups[0]["lr"]
         scaler.step(optimizer)
         scaler.update()
@@ -236,6 +244,7 @@ class Trainer:
         return {
             "loss": loss_value,
             "lr": lr,
+            "grad_norm": grad_norm,
             "tokens_per_s": tokens_per_s,
             "samples_per_s": config.batch_size / elapsed,
         }
@@ -251,12 +260,11 @@ class Trainer:
         total = torch.zeros(2, dtype=torch.float64)
         model.eval()
         for chunk in _chunks(self.val_batch.examples, self.config.micro_batch_size):
-            for batch in collate(chunk, processor):
-                batch = {k: v.to(self.dist.device) for k, v in batch.items()}
-                labels = batch.pop("labels")
-                with self._autocast():
-                    logits = model(**batch).logits
-                total += torch.tensor([answer_token_loss(logits, labels).item(), float((labels != -100).sum())])
+            batch = to_device(collate(chunk, processor), self.dist.device)
+            labels = batch.pop("labels")
+            with self._autocast():
+                logits = model(**batch).logits
+            total += torch.tensor([answer_token_loss(logits, labels).item(), float((labels != -100).sum())])
         model.train()
         total = self.dist.all_sum(total)
         return None if total[1] == 0 else float(total[0] / total[1])
@@ -270,17 +278,17 @@ class Trainer:
         scaler: torch.amp.GradScaler,
         state: dict[str, Any],
     ) -> None:
+        delta = stage_delta(full_model_state(model), self.config.stage)  # collectives: every rank takes part
+        optimizer_state = full_optimizer_state(model, optimizer)
         if self.dist.is_main:
             trainer = {
-                "optimizer": optimizer.state_dict(),
+                "optimizer": optimizer_state,
                 "scheduler": schedule.state_dict(),
                 "scaler": scaler.state_dict(),
                 "rng_torch": torch.get_rng_state(),
             }
             payload = {**state, "position": state["step"] * self.config.batch_size, "config": self.config.to_dict()}
-            save_checkpoint(
-                self.out, state["step"], stage_delta(model, self.config.stage), trainer, payload, self.config.keep_last
-            )
+            save_checkpoint(self.out, state["step"], delta, trainer, payload, self.config.keep_last)
         self.dist.barrier()
 
     def _restore(
@@ -296,12 +304,11 @@ class Trainer:
         changed = {
             k: (saved.get(k), v)
             for k, v in self.config.to_dict().items()
-            if k in ("stage", "batch_size", "seed", "data", "preset", "init") and saved.get(k) != v
+            if k in RESUME_INVARIANTS and saved.get(k) != v
         }
         if changed:
             raise ValueError(f"cannot resume {checkpoint}: the run's settings changed {json.dumps(changed)}")
-        model.load_state_dict(delta, strict=False)
-        optimizer.load_state_dict(trainer["optimizer"])
+        load_full_state(model, optimizer, delta, trainer["optimizer"])
         schedule.load_state_dict(trainer["scheduler"])
         scaler.load_state_dict(trainer["scaler"])
         torch.set_rng_state(trainer["rng_torch"])
@@ -322,13 +329,11 @@ class Trainer:
 
     def _finish(self, model: EmbodiedGPTForConditionalGeneration, logger: RunLogger) -> Path:
         final = self.out / "final"
+        state = full_model_state(model)
         if self.dist.is_main:
-            model.eval()
-            model.save_pretrained(final)
-            save_file(
-                {k: v.contiguous().cpu() for k, v in stage_delta(model, self.config.stage).items()},
-                str(final / "delta.safetensors"),
-            )
+            model.save_pretrained(final, state)
+            delta = stage_delta(state, self.config.stage)
+            save_file({k: v.contiguous() for k, v in delta.items()}, str(final / "delta.safetensors"))
             logger.save_history()
             plot_losses(logger.history, self.out / "loss.png", f"stage {self.config.stage}")
         logger.close()
