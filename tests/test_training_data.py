@@ -157,3 +157,40 @@ def test_encode_example_labels_only_the_answer(tmp_path, processor):
     missing = Record([Message("assistant", "x")], tmp_path / "gone.png", "pairs:2")
     with pytest.raises(ExampleError, match="pairs:2: image not found"):
         encode_example(missing, 0, processor, augmentation=None, seed=0)
+
+
+def test_a_mixed_batch_forward_equals_each_example_alone(tmp_path, model, processor):
+    """Images, clips and text in one forward (visual groups) give each row the logits it gets alone."""
+    from embodiedgpt.training.data import collate
+
+    Image.fromarray(np.full((20, 24, 3), 90, np.uint8)).save(tmp_path / "a.png")
+    np.save(tmp_path / "c.npy", np.random.default_rng(0).integers(0, 255, (8, 3, 20, 20), dtype=np.uint8))
+    records = [
+        Record([Message("human", "What is it?"), Message("assistant", "a cup")], None, "text"),
+        Record([Message("assistant", "a red cup")], tmp_path / "a.png", "image"),
+        Record([Message("assistant", "Task: t")], None, "video", {"kind": "egocot"}, tmp_path / "c.npy"),
+    ]
+    examples = [encode_example(r, i, processor, augmentation=None, seed=0) for i, r in enumerate(records)]
+    batch = collate(examples, processor)
+    assert [len(g.rows) for g in batch["visual_groups"]] == [1, 1]
+    labels = batch.pop("labels")
+    with torch.no_grad():
+        together = model(**batch).logits
+        for row, example in enumerate(examples):
+            alone = collate([example], processor)
+            alone.pop("labels")
+            length = len(example.input_ids)
+            torch.testing.assert_close(together[row, :length], model(**alone).logits[0], rtol=1e-4, atol=1e-5)
+    assert labels.shape == batch["input_ids"].shape
+
+
+def test_crop_boxes_stay_inside_and_cover_the_scale_range():
+    rng = np.random.default_rng(0)
+    augmentation = Augmentation()
+    fractions = []
+    for _ in range(500):
+        top, left, h, w = augmentation.crop_box(60, 72, rng)
+        assert 0 <= top and top + h <= 60 and 0 <= left and left + w <= 72
+        fractions.append(h * w / (60 * 72))
+    assert 0.45 < min(fractions) < 0.6 and max(fractions) > 0.9
+    assert Augmentation(scale=(5.0, 6.0)).crop_box(60, 90, rng) == (0, 5, 60, 80)  # impossible: centred, ratio 4/3
