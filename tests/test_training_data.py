@@ -190,7 +190,7 @@ def test_crop_boxes_stay_inside_and_cover_the_scale_range():
     fractions = []
     for _ in range(500):
         top, left, h, w = augmentation.crop_box(60, 72, rng)
-        assert 0 <= top and top + h <= 60 and 0 <= left and left + w <= 72
+        assert top >= 0 and top + h <= 60 and left >= 0 and left + w <= 72
         fractions.append(h * w / (60 * 72))
     assert 0.45 < min(fractions) < 0.6 and max(fractions) > 0.9
     assert Augmentation(scale=(5.0, 6.0)).crop_box(60, 90, rng) == (0, 5, 60, 80)  # impossible: centred, ratio 4/3
