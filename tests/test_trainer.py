@@ -167,3 +167,21 @@ def test_cli_reads_a_toml_config_overrides_it_and_reports_errors(world, tmp_path
     assert "already holds a training run" in capsys.readouterr().err
     assert main(["train", "--config", str(tmp_path / "none.toml")]) == 2
     assert "training config file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("stage", range(4))
+def test_the_shipped_stage_configs_resolve(stage):
+    path = Path(__file__).parents[1] / "configs" / "train" / f"stage{stage}.toml"
+    config = resolve(TrainConfig.load(path), {})
+    assert config.stage == stage and config.sources and config.optim.betas == (0.9, 0.98)
+
+
+def test_half_precision_frozen_towers_train_under_autocast_only(world, tmp_path):
+    half = {"vision.dtype": "bfloat16", "language.dtype": "bfloat16"}
+    settings = {"stage": 2, "data": [world["2"]], "steps": 3, "model": half, "val_fraction": 0.0}
+    with pytest.raises(ValueError, match=r"language.dtype=bfloat16: train it with precision bf16"):
+        Trainer(_config(world, tmp_path / "fp32", **settings), progress=False).run()
+    result = Trainer(_config(world, tmp_path / "bf16", precision="bf16", **settings), progress=False).run()
+    assert all(torch.isfinite(torch.tensor(r["loss"])) for r in result.history["train"])
+    delta = load_file(str(result.final / "delta.safetensors"))
+    assert {t.dtype for t in delta.values()} == {torch.float32}  # fp32 master weights of the trained parts

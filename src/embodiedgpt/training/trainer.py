@@ -119,6 +119,7 @@ class Trainer:
         model = build_model(config, lambda: record_texts(records))
         processor = model.processor
         assert processor is not None
+        _check_precision(model, config.precision)
         data = StageData(
             sources,
             records,
@@ -339,6 +340,17 @@ class Trainer:
         logger.close()
         self.dist.barrier()
         return final
+
+
+def _check_precision(model: EmbodiedGPTForConditionalGeneration, precision: str) -> None:
+    """Half-precision frozen towers (the paper's set-up) meet fp32 trained weights only under autocast."""
+    half = [
+        f"{n}.dtype={d}"
+        for n, d in (("vision", model.config.vision.dtype), ("language", model.config.language.dtype))
+        if d != "float32"
+    ]
+    if half and precision == "fp32":
+        raise ValueError(f"the model has {', '.join(half)}: train it with precision bf16 or fp16 (autocast)")
 
 
 def _chunks(items: list[Example], size: int) -> Iterator[list[Example]]:
