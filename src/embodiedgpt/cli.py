@@ -364,6 +364,57 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- closed-loop control --------------------------------------------------------------------------------------------
+def _names(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(","))
+    if not all(names):
+        raise ValueError(f"{text!r}: expected a comma-separated list without empty entries")
+    return names
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(","))
+    except ValueError as error:
+        raise ValueError(f"{text!r}: expected comma-separated integers such as 10,25") from error
+
+
+def cmd_control_benchmark(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from embodiedgpt.control.bc import BCConfig
+    from embodiedgpt.control.benchmark import preset, run_benchmark
+    from embodiedgpt.control.report import benchmark_table
+    from embodiedgpt.models.policy import PolicyConfig
+
+    config = preset(args.preset, args.suite)
+    changes: dict[str, Any] = {"model": args.model, "caption_model": args.caption_model}
+    for name in ("seeds", "episodes", "size", "horizon", "num_envs", "precision", "pooling"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
+    for name in ("tasks", "variants", "views"):
+        if getattr(args, name):
+            changes[name] = _names(getattr(args, name))
+    if args.demos:
+        changes["demos"] = _ints(args.demos)
+    bc = config.bc
+    if args.steps or args.eval_every:
+        bc = BCConfig(steps=args.steps or bc.steps, eval_every=args.eval_every or bc.eval_every, lr=bc.lr)
+    policy = config.policy
+    if args.resnet or args.loss:
+        policy = PolicyConfig(**{**policy.__dict__, "resnet_path": args.resnet or policy.resnet_path,
+                                 "loss": args.loss or policy.loss})  # fmt: skip
+    config = replace(config, bc=bc, policy=policy, **changes)
+    report = run_benchmark(config, args.out, progress=not args.quiet)
+    if report["cells"]:
+        print(benchmark_table(report["cells"], config.suite)[0])
+    for name, why in report["skipped"].items():
+        print(f"skipped {name}: {why}")
+    print(f"global features: {report['global_encoder']}")
+    print(f"results {args.out}/results.json; table {args.out}/table.md; plots {args.out}/success_*.png")
+    return 0
+
+
 # --- parser ----------------------------------------------------------------------------------------------------------
 def _add_preset(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
@@ -502,6 +553,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any training setting; model.* too")
     p.set_defaults(handler=cmd_train)
+
+    control = sub.add_parser("control", help="closed-loop control: behaviour cloning and the paper's protocol")
+    p = control.add_subparsers(dest="action", required=True).add_parser(
+        "benchmark", help="train and evaluate every variant x task x view x demos x seed cell (resumable)"
+    )
+    p.add_argument("--suite", choices=["metaworld", "kitchen"], required=True)
+    p.add_argument("--preset", choices=["paper", "quick"], default="paper")
+    p.add_argument("--tasks", help="comma-separated (default: the paper's five of the suite)")
+    p.add_argument("--variants", help="comma-separated: embodiedgpt,no-closed-loop,no-cot,blip2,r3m")
+    p.add_argument("--demos", help="numbers of demonstrations, e.g. 10,25")
+    p.add_argument("--views", help="cameras, e.g. left,right")
+    p.add_argument("--seeds", type=int)
+    p.add_argument("--episodes", type=int, help="evaluation episodes at each evaluation")
+    p.add_argument("--model", help="the EmbodiedGPT model folder (embodiedgpt, no-closed-loop)")
+    p.add_argument("--caption-model", help="a captions-only model folder (no-cot, blip2)")
+    p.add_argument("--resnet", help="a local transformers ResNet-50 folder (default: random weights, said so)")
+    p.add_argument("--loss", choices=["gaussian", "mse"])
+    p.add_argument("--steps", type=int, help="behaviour-cloning steps")
+    p.add_argument("--eval-every", type=int)
+    p.add_argument("--size", type=int)
+    p.add_argument("--horizon", type=int)
+    p.add_argument("--num-envs", type=int)
+    p.add_argument("--precision", choices=["fp32", "bf16"])
+    p.add_argument("--pooling", choices=["flatten", "mean"])
+    p.add_argument("--out", default="runs/control")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(handler=cmd_control_benchmark)
 
     p = sub.add_parser("demo", help="the main job (currently: the model-core walkthrough)")
     p.add_argument("--out", default="runs/demo")

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from embodiedgpt.control.evaluate import EvalResult
+from embodiedgpt.fileio import write_text_atomic
 
 
 def success_table(results: Sequence[EvalResult]) -> str:
@@ -21,27 +26,109 @@ def success_table(results: Sequence[EvalResult]) -> str:
 
 def success_bar_chart(results: Sequence[EvalResult], path: str | Path, title: str = "Success rate") -> Path:
     """Grouped bars: tasks along x, one bar per camera, success rate in percent."""
+    series: dict[str, dict[str, float]] = {}
+    for r in results:
+        series.setdefault(r.camera, {})[r.task] = 100 * r.success_rate
+    return grouped_bars(list(dict.fromkeys(r.task for r in results)), series, path, title, "camera")
+
+
+def grouped_bars(
+    groups: list[str],
+    series: dict[str, dict[str, float]],
+    path: str | Path,
+    title: str,
+    legend: str,
+    errors: dict[str, dict[str, float]] | None = None,
+) -> Path:
+    """Bars of `series[name][group]` (percent), one cluster per group, with optional error bars."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = list(dict.fromkeys(r.task for r in results))
-    cameras = list(dict.fromkeys(r.camera for r in results))
-    width = 0.8 / max(1, len(cameras))
-    figure, axes = plt.subplots(figsize=(max(4.0, 1.6 * len(tasks)), 3.2))
-    for k, camera in enumerate(cameras):
-        rates = {r.task: 100 * r.success_rate for r in results if r.camera == camera}
-        xs = [i + (k - (len(cameras) - 1) / 2) * width for i in range(len(tasks))]
-        axes.bar(xs, [rates.get(t, 0.0) for t in tasks], width, label=camera)
-    axes.set_xticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], rotation=20, ha="right")
+    width = 0.8 / max(1, len(series))
+    figure, axes = plt.subplots(figsize=(max(4.0, 1.2 * len(groups) * max(1, len(series)) ** 0.5), 3.4))
+    for k, (name, values) in enumerate(series.items()):
+        xs = [i + (k - (len(series) - 1) / 2) * width for i in range(len(groups))]
+        spread = [errors[name].get(g, 0.0) for g in groups] if errors else None
+        axes.bar(xs, [values.get(g, 0.0) for g in groups], width, yerr=spread, capsize=2, label=name)
+    axes.set_xticks(range(len(groups)), [g.removesuffix("-v3") for g in groups], rotation=20, ha="right")
     axes.set_ylabel("success (%)")
     axes.set_ylim(0, 105)
     axes.set_title(title)
-    axes.legend(title="camera", fontsize="small")
+    axes.legend(title=legend, fontsize="small")
     figure.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)
     plt.close(figure)
     return path
+
+
+def benchmark_table(rows: list[dict[str, Any]], suite: str) -> tuple[str, str]:
+    """The paper's Table 2 layout: a row per variant, a column per number of demonstrations, each cell the mean
+    +- std (percent) of the best success over tasks x views x seeds; the final success in brackets. (Markdown, CSV)"""
+    demos = sorted({r["demos"] for r in rows})
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    best, final = summarise(rows, "best_success"), summarise(rows, "final_success")
+    header = "| method | " + " | ".join(f"{suite} ({n} demos)" for n in demos) + " |"
+    lines = [header, "|---|" + "---|" * len(demos)]
+    csv = ["method,demos,best_mean,best_std,final_mean,final_std,cells"]
+    for name in variants:
+        cells = []
+        for n in demos:
+            if (name, n) not in best:
+                cells.append("-")
+                continue
+            (bm, bs, count), (fm, fs, _) = best[(name, n)], final[(name, n)]
+            cells.append(f"{100 * bm:.1f} ± {100 * bs:.1f} ({100 * fm:.1f})")
+            csv.append(f"{name},{n},{bm:.4f},{bs:.4f},{fm:.4f},{fs:.4f},{count}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n", "\n".join(csv) + "\n"
+
+
+def summarise(rows: list[dict[str, Any]], key: str) -> dict[tuple[str, int], tuple[float, float, int]]:
+    """(variant, demos) -> (mean, std, count) of `key` over tasks x views x seeds."""
+    groups: dict[tuple[str, int], list[float]] = {}
+    for row in rows:
+        groups.setdefault((row["variant"], row["demos"]), []).append(row[key])
+    return {k: (float(np.mean(v)), float(np.std(v)), len(v)) for k, v in groups.items()}
+
+
+def write_benchmark_report(report: dict[str, Any], out: Path) -> None:
+    """table.md, table.csv, success_<suite>_<n>demos.png per number of demonstrations (figures 5-6: a cluster per
+    task, a bar per variant, the mean and std over views and seeds), and the rollouts of the best and worst cell."""
+    rows, suite = report["cells"], report["config"]["suite"]
+    if not rows:
+        return
+    markdown, csv = benchmark_table(rows, suite)
+    notes = [f"- skipped {name}: {why}" for name, why in report.get("skipped", {}).items()]
+    write_text_atomic(out / "table.md", markdown + ("\n" + "\n".join(notes) + "\n" if notes else ""))
+    write_text_atomic(out / "table.csv", csv)
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    for n in sorted({r["demos"] for r in rows}):
+        chosen = [r for r in rows if r["demos"] == n]
+        means: dict[str, dict[str, float]] = {}
+        spread: dict[str, dict[str, float]] = {}
+        for name in dict.fromkeys(r["variant"] for r in chosen):
+            for task in tasks:
+                values = [100 * r["best_success"] for r in chosen if r["variant"] == name and r["task"] == task]
+                if values:
+                    means.setdefault(name, {})[task] = float(np.mean(values))
+                    spread.setdefault(name, {})[task] = float(np.std(values))
+        title = f"{suite}: success with {n} demonstrations"
+        grouped_bars(tasks, means, out / f"success_{suite}_{n}demos.png", title, "method", spread)
+    ranked = sorted(rows, key=lambda r: r["best_success"])
+    for label, row in (("worst", ranked[0]), ("best", ranked[-1])):
+        video = _first_video(out, row)
+        if video is not None:
+            (out / "videos").mkdir(exist_ok=True)
+            shutil.copyfile(video, out / "videos" / f"{label}.mp4")
+
+
+def _first_video(out: Path, row: dict[str, Any]) -> Path | None:
+    folder = (
+        out / "cells" / row["variant"] / row["task"] / row["view"] / f"demos-{row['demos']}" / f"seed-{row['seed']}"
+    )
+    videos = sorted((folder / "eval").glob("*.mp4"))
+    return videos[0] if videos else None

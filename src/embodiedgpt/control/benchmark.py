@@ -1,0 +1,194 @@
+"""The paper's control protocol (section 4.3, after R3M): for every variant x task x view x number of
+demonstrations x seed, behaviour cloning on that many expert demonstrations, then success rate over fresh resets.
+Cell by cell, resumable: a cell with its result.json is never run again.
+
+    OUT/demos/<task>/                 the expert demonstrations (recorded once, all views, resumable)
+    OUT/cache/<task>/<fingerprint>/   per-episode features of one variant and view
+    OUT/cells/<variant>/<task>/<view>/demos-<n>/seed-<s>/   result.json, policy/, eval/ (its final rollouts)
+    OUT/table.md, table.csv, results.json, success_<suite>.png, videos/{best,worst}.mp4
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from embodiedgpt.control.bc import (
+    BCConfig,
+    ClosedLoopPolicy,
+    demonstration_features,
+    fingerprint,
+    save_policy,
+    train_policy,
+)
+from embodiedgpt.control.evaluate import evaluate
+from embodiedgpt.control.features import FeatureExtractor, Pooling, variant
+from embodiedgpt.control.record import RecordConfig, record
+from embodiedgpt.control.report import write_benchmark_report
+from embodiedgpt.data.lerobot import EpisodeDataset
+from embodiedgpt.envs import PAPER_TASKS
+from embodiedgpt.fileio import write_text_atomic
+from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
+from embodiedgpt.runinfo import run_environment
+
+EVAL_SEED = 10_000  # evaluation resets never reuse a recording seed (those count up from 0)
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    suite: str
+    tasks: tuple[str, ...]
+    model: str | None = None  # the EmbodiedGPT folder (embodiedgpt, no-closed-loop)
+    caption_model: str | None = None  # a captions-only folder (no-cot, blip2)
+    variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "no-cot", "blip2", "r3m")
+    demos: tuple[int, ...] = (10, 25)
+    views: tuple[str, ...] = ("left", "right")
+    seeds: int = 5
+    episodes: int = 50  # evaluation episodes at each evaluation
+    size: int = 224
+    horizon: int | None = None  # None: the suite's (Meta-World 500, kitchen 50 / 80)
+    num_envs: int = 2
+    precision: str = "fp32"  # of the frozen encoders: fp32 or bf16
+    pooling: str = "flatten"
+    plan_tokens: int = 96
+    bc: BCConfig = field(default_factory=BCConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    def __post_init__(self) -> None:
+        for name in self.variants:
+            variant(name)
+        if not self.tasks or not self.demos or not self.views or self.seeds < 1 or self.episodes < 1:
+            raise ValueError("benchmark needs tasks, demos, views, seeds >= 1 and episodes >= 1")
+        if self.pooling not in ("flatten", "mean"):
+            raise ValueError(f"pooling {self.pooling!r}: expected flatten or mean")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision {self.precision!r}: expected fp32 or bf16")
+
+
+def preset(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
+    """`paper`: the full protocol; `quick`: two tasks, one view and seed, a few demonstrations, minutes on CPU."""
+    tasks = PAPER_TASKS[suite]
+    if name == "paper":
+        config = BenchmarkConfig(suite, tuple(tasks))
+    elif name == "quick":
+        config = BenchmarkConfig(
+            suite, tuple(tasks[:2]), demos=(5,), views=("left",), seeds=1, episodes=4, size=64, plan_tokens=32,
+            bc=BCConfig(steps=400, eval_every=200), policy=PolicyConfig(resnet_image_size=64),
+        )  # fmt: skip
+    else:
+        raise ValueError(f"benchmark preset {name!r}: expected 'paper' or 'quick'")
+    return replace(config, **overrides)
+
+
+@dataclass
+class Cell:
+    variant: str
+    task: str
+    view: str
+    demos: int
+    seed: int
+
+    def path(self, out: Path) -> Path:
+        return out / "cells" / self.variant / self.task / self.view / f"demos-{self.demos}" / f"seed-{self.seed}"
+
+
+def cells(config: BenchmarkConfig) -> list[Cell]:
+    return [
+        Cell(v, t, view, n, s)
+        for v in config.variants
+        for t in config.tasks
+        for view in config.views
+        for n in config.demos
+        for s in range(config.seeds)
+    ]
+
+
+def _extractor(config: BenchmarkConfig, name: str) -> tuple[FeatureExtractor | None, str]:
+    """The variant's feature extractor, or None and why it cannot run."""
+    from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+
+    spec = variant(name)
+    folder = config.caption_model if spec.caption_model else config.model
+    if spec.uses_former and folder is None:
+        flag = "--caption-model" if spec.caption_model else "--model"
+        return None, f"variant {name} needs {flag} (a saved EmbodiedGPT folder)"
+    model = EmbodiedGPTForConditionalGeneration.from_pretrained(folder) if spec.uses_former and folder else None
+    dtype = torch.bfloat16 if config.precision == "bf16" else torch.float32
+    encoder = GlobalEncoder(config.policy)
+    pooling: Pooling = "mean" if config.pooling == "mean" else "flatten"
+    return FeatureExtractor(name, encoder, model, pooling=pooling, dtype=dtype, plan_tokens=config.plan_tokens), ""
+
+
+def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
+    """Runs every missing cell, then writes the tables, plots, videos and results.json; returns the results."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "config.json", json.dumps(_jsonable(config), indent=2) + "\n")
+    datasets = {task: _demonstrations(config, task, out, progress) for task in config.tasks}
+    skipped: dict[str, str] = {}
+    todo = [c for c in cells(config) if not (c.path(out) / "result.json").is_file()]
+    extractors: dict[str, FeatureExtractor | None] = {}
+    for cell in tqdm(todo, desc="cells", disable=not progress):
+        if cell.variant not in extractors:
+            extractors[cell.variant], why = _extractor(config, cell.variant)
+            if why:
+                skipped[cell.variant] = why
+        extractor = extractors[cell.variant]
+        if extractor is not None:
+            _run_cell(config, cell, extractor, datasets[cell.task], out, progress)
+    results = [json.loads((c.path(out) / "result.json").read_text()) for c in cells(config)
+               if (c.path(out) / "result.json").is_file()]  # fmt: skip
+    encoder = (
+        f"ResNet from {config.policy.resnet_path}"
+        if config.policy.resnet_path
+        else f"a randomly initialised {config.policy.resnet_layout} (no pretrained weights given: --resnet DIR)"
+    )
+    report = {"config": _jsonable(config), "environment": run_environment(), "global_encoder": encoder}
+    report |= {"skipped": skipped, "cells": results}
+    write_text_atomic(out / "results.json", json.dumps(report, indent=2) + "\n")
+    write_benchmark_report(report, out)
+    return report
+
+
+def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: bool) -> EpisodeDataset:
+    folder = out / "demos" / task
+    record_config = RecordConfig(config.suite, task, episodes=max(config.demos), cameras=config.views, size=config.size)
+    record(record_config, folder, progress=progress)
+    return EpisodeDataset(folder)
+
+
+def _run_cell(
+    config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, dataset: EpisodeDataset, out: Path, progress: bool
+) -> None:
+    identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(config.policy)}
+    cache = out / "cache" / cell.task / fingerprint(extractor, cell.view, identity)
+    demos = demonstration_features(dataset, list(range(cell.demos)), cell.view, extractor, cache, progress=progress)
+    directory = cell.path(out)
+    seed = EVAL_SEED + 1000 * cell.seed
+
+    def evaluate_head(head: PolicyHead, videos: Path | None = None) -> float:
+        policy = ClosedLoopPolicy(extractor, head, cell.view)
+        result = evaluate(
+            policy, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
+            num_envs=config.num_envs, out=videos, max_videos=1, horizon=config.horizon, progress=False,
+        )  # fmt: skip
+        return result.success_rate
+
+    bc = replace(config.bc, seed=cell.seed)
+    head, result = train_policy(demos, bc, config.policy, evaluate_head, progress=progress)
+    shutil.rmtree(directory / "eval", ignore_errors=True)
+    best_rollouts = evaluate_head(head, directory / "eval")  # the best head's rollouts, videos kept
+    save_policy(directory / "policy", head, {"variant": cell.variant, "camera": cell.view, "task": cell.task})
+    row = asdict(cell) | result.to_dict() | {"rerun_success": best_rollouts, "plans": demos.texts[:3]}
+    row["folder"] = str(directory.relative_to(out))
+    write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done
+
+
+def _jsonable(config: BenchmarkConfig) -> dict[str, Any]:
+    return json.loads(json.dumps(asdict(config), default=str))

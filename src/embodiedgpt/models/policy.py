@@ -1,0 +1,125 @@
+"""The low-level policy of section 3.2: a = g(z_instance, z_global, proprioception).
+
+    z_global    ResNet-50 (transformers' ResNetModel, ImageNet layout) with global average pooling: (B, 2048)
+    z_instance  the Embodied-former's queries read with the plan (control/features.py): (B, N x D) or (B, D)
+    g           BatchNorm over the input, an MLP (256, 256) with ReLU, the last layer scaled by 0.01 (R3M's head);
+                Gaussian (mean and log-std, trained by negative log-likelihood) or deterministic (MSE, R3M)
+
+Actions live in [-1, 1] (both suites); the policy acts with the clipped mean.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+LOSSES = ("gaussian", "mse")
+RESNET_LAYOUTS: dict[str, dict[str, Any]] = {
+    "resnet50": {"layer_type": "bottleneck", "depths": [3, 4, 6, 3], "hidden_sizes": [256, 512, 1024, 2048]},
+    # a small stand-in for tests and CPU smoke runs (never for reported numbers)
+    "tiny": {"layer_type": "basic", "depths": [1, 1], "hidden_sizes": [16, 32], "embedding_size": 16},
+}
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class PolicyConfig:
+    resnet_path: str | None = None  # a local transformers ResNet folder (e.g. microsoft/resnet-50 downloaded)
+    resnet_layout: str = "resnet50"  # built with random weights when resnet_path is None
+    resnet_image_size: int = 224
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    loss: str = "gaussian"
+    log_std_bounds: tuple[float, float] = (-5.0, 1.0)
+
+    def __post_init__(self) -> None:
+        self.hidden_sizes = tuple(self.hidden_sizes)
+        self.log_std_bounds = tuple(self.log_std_bounds)  # type: ignore[assignment]
+        if self.loss not in LOSSES:
+            raise ValueError(f"policy loss {self.loss!r}: expected one of {LOSSES}")
+        if self.resnet_path is None and self.resnet_layout not in RESNET_LAYOUTS:
+            raise ValueError(f"resnet_layout {self.resnet_layout!r}: expected one of {sorted(RESNET_LAYOUTS)}")
+
+
+class GlobalEncoder(nn.Module):
+    """z_global: the pooled ResNet features of an image (B, 3, H, W) uint8 or float in [0, 1] -> (B, C)."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        from transformers import ResNetConfig, ResNetModel
+
+        self.pretrained = config.resnet_path is not None
+        if config.resnet_path is not None:
+            path = Path(config.resnet_path)
+            if not (path / "config.json").is_file():
+                raise FileNotFoundError(f"resnet_path {path} is not a transformers ResNet folder (no config.json)")
+            self.resnet = ResNetModel.from_pretrained(path, local_files_only=True)
+        else:
+            self.resnet = ResNetModel(ResNetConfig(**RESNET_LAYOUTS[config.resnet_layout]))
+        self.image_size = config.resnet_image_size
+        self.mean: torch.Tensor
+        self.std: torch.Tensor
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def dim(self) -> int:
+        sizes = self.resnet.config.hidden_sizes
+        assert sizes is not None
+        return int(sizes[-1])
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        pixels = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
+        if pixels.shape[-2:] != (self.image_size, self.image_size):
+            size = (self.image_size, self.image_size)
+            pixels = nn.functional.interpolate(pixels, size=size, mode="bilinear", antialias=True, align_corners=False)
+        pixels = (pixels - self.mean) / self.std
+        dtype = next(self.resnet.parameters()).dtype
+        return self.resnet(pixels.to(dtype)).pooler_output.flatten(1).float()
+
+
+class PolicyHead(nn.Module):
+    """g: BatchNorm over [features, proprio], the MLP, and a Gaussian or deterministic output."""
+
+    def __init__(self, input_dim: int, action_dim: int, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.input_dim, self.action_dim = input_dim, action_dim
+        layers: list[nn.Module] = [nn.BatchNorm1d(input_dim)]
+        width = input_dim
+        for hidden in config.hidden_sizes:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        out = nn.Linear(width, action_dim * (2 if config.loss == "gaussian" else 1))
+        with torch.no_grad():  # R3M: small initial actions
+            out.weight.mul_(0.01)
+            out.bias.zero_()
+        self.net = nn.Sequential(*layers, out)
+
+    def forward(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(mean (B, A), log_std (B, A) or None)."""
+        out = self.net(inputs)
+        if self.config.loss == "mse":
+            return out, None
+        mean, log_std = out.chunk(2, dim=-1)
+        low, high = self.config.log_std_bounds
+        return mean, log_std.clamp(low, high)
+
+    def loss(self, inputs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Gaussian negative log-likelihood per action dimension (the paper's cross-entropy between the expert's
+        and the policy's action distributions), or the MSE."""
+        mean, log_std = self(inputs)
+        if log_std is None:
+            return nn.functional.mse_loss(mean, actions)
+        nll = 0.5 * ((actions - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)
+        return nll.mean()
+
+    @torch.no_grad()
+    def act(self, inputs: torch.Tensor) -> torch.Tensor:
+        mean, _ = self(inputs)
+        return mean.clamp(-1.0, 1.0)
