@@ -194,7 +194,7 @@ class ClosedLoopPolicy:
         if images.ndim == 3:  # a single observation
             return self.select_action({k: np.asarray(v)[None] for k, v in obs.items()})[0]
         replan = self.replan_every is not None and self.steps % self.replan_every == 0
-        if self.texts is None or replan:
+        if self.texts is None or replan or len(self.texts) != len(images):
             tasks = np.asarray(obs["task"]).reshape(-1)
             self.texts = [self.extractor.text_for(images[i], str(tasks[i])) for i in range(len(images))]
         self.steps += 1

@@ -1,0 +1,63 @@
+"""The protocol runner end to end on a tiny set-up: demonstrations, features, behaviour cloning, evaluation,
+tables, plots and videos that agree with results.json; a second run resumes and redoes nothing."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from embodiedgpt.cli import main
+from embodiedgpt.control.bc import BCConfig
+from embodiedgpt.control.benchmark import preset, run_benchmark
+from embodiedgpt.models.policy import PolicyConfig
+
+pytest.importorskip("metaworld")
+
+
+@pytest.mark.slow
+def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, model):
+    model.save_pretrained(tmp_path / "model")
+    config = preset(
+        "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"),
+        variants=("embodiedgpt", "no-cot", "r3m"), demos=(2,), seeds=2, episodes=2, horizon=40, num_envs=1,
+        plan_tokens=8, bc=BCConfig(steps=300, eval_every=150),
+        policy=PolicyConfig(resnet_layout="tiny", resnet_image_size=64),
+    )  # fmt: skip
+    out = tmp_path / "out"
+    report = run_benchmark(config, out, progress=False)
+    assert report["skipped"] == {"no-cot": "variant no-cot needs --caption-model (a saved EmbodiedGPT folder)"}
+    assert "randomly initialised tiny" in report["global_encoder"]
+    cells = report["cells"]
+    assert sorted((c["variant"], c["seed"]) for c in cells) == [("embodiedgpt", 0), ("embodiedgpt", 1), ("r3m", 0),
+                                                                ("r3m", 1)]  # fmt: skip
+    for cell in cells:
+        losses = [row["loss"] for row in cell["history"] if "loss" in row]
+        assert losses[-1] < losses[0]  # behaviour cloning fits the demonstrations
+        assert [row["step"] for row in cell["history"] if "success_rate" in row] == [150, 300]
+        assert cell["rerun_success"] == cell["best_success"]  # evaluation is deterministic under its seeds
+        assert (out / cell["folder"] / "policy/head.safetensors").is_file()
+    rows = {r["method"]: r for r in csv.DictReader((out / "table.csv").open())}
+    for name in ("embodiedgpt", "r3m"):
+        values = [c["best_success"] for c in cells if c["variant"] == name]
+        assert float(rows[name]["best_mean"]) == pytest.approx(np.mean(values), abs=1e-4)
+        assert int(rows[name]["cells"]) == 2
+        assert f"| {name} | {100 * np.mean(values):.1f} ±" in (out / "table.md").read_text()
+    assert "skipped no-cot" in (out / "table.md").read_text()
+    assert (out / "success_metaworld_2demos.png").stat().st_size > 0
+    assert (out / "videos/best.mp4").stat().st_size > 0 and (out / "videos/worst.mp4").is_file()
+    assert json.loads((out / "results.json").read_text())["cells"] == cells
+
+    stamps = {c["folder"]: (out / c["folder"] / "result.json").stat().st_mtime_ns for c in cells}
+    again = run_benchmark(config, out, progress=False)  # resumes: every cell is done already
+    assert again["cells"] == cells
+    assert stamps == {c["folder"]: (out / c["folder"] / "result.json").stat().st_mtime_ns for c in cells}
+
+
+def test_the_cli_names_bad_protocol_settings(capsys):
+    assert main(["control", "benchmark", "--suite", "metaworld", "--demos", "ten"]) == 2
+    assert "expected comma-separated integers" in capsys.readouterr().err
+    assert main(["control", "benchmark", "--suite", "kitchen", "--variants", "embodiedgpt,oracle"]) == 2
+    assert "variant 'oracle'" in capsys.readouterr().err
