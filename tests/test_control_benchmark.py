@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from safetensors.torch import load_file
 
 from embodiedgpt.cli import main
 from embodiedgpt.control.bc import BCConfig
@@ -50,6 +52,8 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
     assert (out / "videos/best.mp4").stat().st_size > 0 and (out / "videos/worst.mp4").is_file()
     assert json.loads((out / "results.json").read_text())["cells"] == cells
 
+    with pytest.raises(ValueError, match="holds a benchmark with other episodes"):
+        run_benchmark(replace(config, episodes=3), out, progress=False)
     stamps = {c["folder"]: (out / c["folder"] / "result.json").stat().st_mtime_ns for c in cells}
     again = run_benchmark(config, out, progress=False)  # resumes: every cell is done already
     assert again["cells"] == cells
@@ -61,3 +65,18 @@ def test_the_cli_names_bad_protocol_settings(capsys):
     assert "expected comma-separated integers" in capsys.readouterr().err
     assert main(["control", "benchmark", "--suite", "kitchen", "--variants", "embodiedgpt,oracle"]) == 2
     assert "variant 'oracle'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_fine_tuned_cell_saves_its_queries(tmp_path, model):
+    model.save_pretrained(tmp_path / "model")
+    config = preset(
+        "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"), variants=("embodiedgpt",),
+        demos=(1,), episodes=1, horizon=20, num_envs=1, plan_tokens=4, finetune="queries",
+        bc=BCConfig(steps=100, eval_every=100), policy=PolicyConfig(resnet_layout="tiny", resnet_image_size=64),
+    )  # fmt: skip
+    report = run_benchmark(config, tmp_path / "out", progress=False)
+    folder = tmp_path / "out" / report["cells"][0]["folder"]
+    assert json.loads((folder / "policy/policy.json").read_text())["finetune"] == "queries"
+    assert set(load_file(str(folder / "policy/instance.safetensors"))) == {"former.query_tokens"}
+    assert list((tmp_path / "out/cache/drawer-open-v3").glob("*/episode_000000_parts.safetensors"))

@@ -12,6 +12,7 @@ from embodiedgpt.control.bc import (
     BCConfig,
     ClosedLoopPolicy,
     Demonstrations,
+    load_policy,
     load_policy_head,
     save_policy,
     train_policy,
@@ -87,7 +88,7 @@ def _demos(count: int = 256, seed: int = 0) -> Demonstrations:
     features, state = torch.randn(count, 10, generator=rng), torch.randn(count, 3, generator=rng)
     weights = torch.randn(13, 4, generator=rng)
     action = torch.tanh(torch.cat([features, state], 1) @ weights / math.sqrt(13))
-    return Demonstrations(features, state, action, [None])
+    return Demonstrations(features, state, action, [None], torch.zeros(count, dtype=torch.long))
 
 
 def test_behaviour_cloning_fits_and_returns_the_best_evaluated_head(tmp_path):
@@ -140,3 +141,39 @@ def test_closed_loop_policy_plans_once_per_episode_or_every_k_steps(model):
     for _ in range(5):
         replanning.select_action(obs)
     assert extractor.plans == 5 + 2 * 3  # steps 0, 2, 4
+
+
+def test_fine_tuning_trains_a_copy_of_the_queries_and_leaves_the_model_alone(model, tmp_path):
+    extractor = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model)
+    images = _images(16)
+    observed = extractor.observe(images, [PLAN_A] * 16)
+    targets = torch.tanh(torch.randn(16, 4, generator=torch.Generator().manual_seed(0)))
+    demos = Demonstrations(
+        observed.global_features, torch.zeros(16, 4), targets, [PLAN_A, PLAN_B],
+        torch.tensor([0] * 8 + [1] * 8), observed.tokens.half(),
+    )  # fmt: skip
+    before = model.former.query_tokens.detach().clone()
+    instance = extractor.instance.trainable_copy("queries")
+    assert [n for n, p in instance.named_parameters() if p.requires_grad] == ["former.query_tokens"]
+    config = BCConfig(steps=200, eval_every=200, batch_size=8)
+    head, _ = train_policy(demos, config, PolicyConfig(loss="mse"), None, instance=instance, extractor=extractor,
+                           progress=False)  # fmt: skip
+    assert not torch.equal(instance.former.query_tokens, before)
+    torch.testing.assert_close(model.former.query_tokens, before)  # the shared model is untouched
+    obs = {image_key("left"): images[:2], OBS_STATE: np.zeros((2, 4), np.float32), "task": np.array(["t", "t"])}
+    tuned = ClosedLoopPolicy(extractor, head, "left", instance=instance).select_action(obs)
+    frozen = ClosedLoopPolicy(extractor, head, "left").select_action(obs)
+    assert tuned.shape == (2, 4) and not np.allclose(tuned, frozen)
+    save_policy(tmp_path / "tuned", head, {"variant": "embodiedgpt", "camera": "left", "finetune": "queries"}, instance)
+    np.testing.assert_allclose(load_policy(tmp_path / "tuned", extractor).select_action(obs), tuned, rtol=1e-5)
+    with pytest.raises(ValueError, match="trained on embodiedgpt features, not r3m"):
+        load_policy(tmp_path / "tuned", FeatureExtractor("r3m", GlobalEncoder(TINY)))
+    with_projection = extractor.instance.trainable_copy("queries+projection")
+    assert with_projection.projection is None  # this extractor reads z, not z'
+    projected = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model, projected=True)
+    assert projected.dim == model.config.former.num_query_tokens * model.config.language.hidden_size + 32
+    trainable = {n for n, p in projected.instance.trainable_copy("queries+projection").named_parameters()
+                 if p.requires_grad}  # fmt: skip
+    assert trainable == {"former.query_tokens", "projection.weight", "projection.bias"}
+    with pytest.raises(ValueError, match="fine-tuning needs the demonstrations' visual tokens"):
+        train_policy(demos, config, PolicyConfig(), None, progress=False)

@@ -388,8 +388,8 @@ def cmd_control_benchmark(args: argparse.Namespace) -> int:
     from embodiedgpt.models.policy import PolicyConfig
 
     config = preset(args.preset, args.suite)
-    changes: dict[str, Any] = {"model": args.model, "caption_model": args.caption_model}
-    for name in ("seeds", "episodes", "size", "horizon", "num_envs", "precision", "pooling"):
+    changes: dict[str, Any] = {"model": args.model, "caption_model": args.caption_model, "projected": args.projected}
+    for name in ("seeds", "episodes", "size", "horizon", "num_envs", "precision", "pooling", "finetune"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     for name in ("tasks", "variants", "views"):
@@ -577,6 +577,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-envs", type=int)
     p.add_argument("--precision", choices=["fp32", "bf16"])
     p.add_argument("--pooling", choices=["flatten", "mean"])
+    p.add_argument("--projected", action="store_true", help="z_instance after the language mapping layer (z')")
+    p.add_argument("--finetune", choices=["none", "queries", "queries+projection"], help="default: frozen")
     p.add_argument("--out", default="runs/control")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=cmd_control_benchmark)

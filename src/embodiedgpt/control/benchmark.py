@@ -28,7 +28,7 @@ from embodiedgpt.control.bc import (
     train_policy,
 )
 from embodiedgpt.control.evaluate import evaluate
-from embodiedgpt.control.features import FeatureExtractor, Pooling, variant
+from embodiedgpt.control.features import FINETUNE, FeatureExtractor, Pooling, variant
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.control.report import write_benchmark_report
 from embodiedgpt.data.lerobot import EpisodeDataset
@@ -37,6 +37,8 @@ from embodiedgpt.fileio import write_text_atomic
 from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
 from embodiedgpt.runinfo import run_environment
 
+# settings that only add cells, so a finished benchmark can be extended in place
+GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model")
 EVAL_SEED = 10_000  # evaluation resets never reuse a recording seed (those count up from 0)
 
 
@@ -56,6 +58,8 @@ class BenchmarkConfig:
     num_envs: int = 2
     precision: str = "fp32"  # of the frozen encoders: fp32 or bf16
     pooling: str = "flatten"
+    projected: bool = False  # z_instance after the language mapping layer (z') instead of the former's z
+    finetune: str = "none"  # or "queries" / "queries+projection": trained with the policy (frozen by default)
     plan_tokens: int = 96
     bc: BCConfig = field(default_factory=BCConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
@@ -65,6 +69,8 @@ class BenchmarkConfig:
             variant(name)
         if not self.tasks or not self.demos or not self.views or self.seeds < 1 or self.episodes < 1:
             raise ValueError("benchmark needs tasks, demos, views, seeds >= 1 and episodes >= 1")
+        if self.finetune not in FINETUNE:
+            raise ValueError(f"finetune {self.finetune!r}: expected one of {FINETUNE}")
         if self.pooling not in ("flatten", "mean"):
             raise ValueError(f"pooling {self.pooling!r}: expected flatten or mean")
         if self.precision not in ("fp32", "bf16"):
@@ -122,14 +128,21 @@ def _extractor(config: BenchmarkConfig, name: str) -> tuple[FeatureExtractor | N
     dtype = torch.bfloat16 if config.precision == "bf16" else torch.float32
     encoder = GlobalEncoder(config.policy)
     pooling: Pooling = "mean" if config.pooling == "mean" else "flatten"
-    return FeatureExtractor(name, encoder, model, pooling=pooling, dtype=dtype, plan_tokens=config.plan_tokens), ""
+    options = {"pooling": pooling, "dtype": dtype, "plan_tokens": config.plan_tokens, "projected": config.projected}
+    return FeatureExtractor(name, encoder, model, **options), ""  # type: ignore[arg-type]
 
 
 def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """Runs every missing cell, then writes the tables, plots, videos and results.json; returns the results."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "config.json", json.dumps(_jsonable(config), indent=2) + "\n")
+    settings = _jsonable(config)
+    if (out / "config.json").is_file():
+        before = json.loads((out / "config.json").read_text())
+        changed = sorted(k for k in settings if before.get(k) != settings[k] and k not in GROWABLE)
+        if changed:
+            raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
+    write_text_atomic(out / "config.json", json.dumps(settings, indent=2) + "\n")
     datasets = {task: _demonstrations(config, task, out, progress) for task in config.tasks}
     skipped: dict[str, str] = {}
     todo = [c for c in cells(config) if not (c.path(out) / "result.json").is_file()]
@@ -168,12 +181,15 @@ def _run_cell(
 ) -> None:
     identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(config.policy)}
     cache = out / "cache" / cell.task / fingerprint(extractor, cell.view, identity)
-    demos = demonstration_features(dataset, list(range(cell.demos)), cell.view, extractor, cache, progress=progress)
+    tune = config.finetune != "none" and extractor.instance is not None
+    episodes = list(range(cell.demos))
+    demos = demonstration_features(dataset, episodes, cell.view, extractor, cache, parts=tune, progress=progress)
+    instance = extractor.instance.trainable_copy(config.finetune) if tune and extractor.instance else None
     directory = cell.path(out)
     seed = EVAL_SEED + 1000 * cell.seed
 
     def evaluate_head(head: PolicyHead, videos: Path | None = None) -> float:
-        policy = ClosedLoopPolicy(extractor, head, cell.view)
+        policy = ClosedLoopPolicy(extractor, head, cell.view, instance=instance)
         result = evaluate(
             policy, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
             num_envs=config.num_envs, out=videos, max_videos=1, horizon=config.horizon, progress=False,
@@ -181,10 +197,18 @@ def _run_cell(
         return result.success_rate
 
     bc = replace(config.bc, seed=cell.seed)
-    head, result = train_policy(demos, bc, config.policy, evaluate_head, progress=progress)
+    head, result = train_policy(
+        demos, bc, config.policy, evaluate_head, instance=instance, extractor=extractor, progress=progress
+    )
     shutil.rmtree(directory / "eval", ignore_errors=True)
     best_rollouts = evaluate_head(head, directory / "eval")  # the best head's rollouts, videos kept
-    save_policy(directory / "policy", head, {"variant": cell.variant, "camera": cell.view, "task": cell.task})
+    info = {
+        "variant": cell.variant,
+        "camera": cell.view,
+        "task": cell.task,
+        "finetune": config.finetune if tune else "none",
+    }
+    save_policy(directory / "policy", head, info, instance)
     row = asdict(cell) | result.to_dict() | {"rerun_success": best_rollouts, "plans": demos.texts[:3]}
     row["folder"] = str(directory.relative_to(out))
     write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done

@@ -8,18 +8,22 @@
     r3m              - (no former: ResNet and proprio)     -
 
 features = [z_instance (N x D flattened, or the mean over queries), z_global (ResNet, pooled)]; the policy head
-adds proprioception. The plan is generated once per episode with the chain-of-thought prompt (Listing 1 plus the
-task) on the demonstration's keyframes or on the first observation, and cached.
+adds proprioception. With `projected`, z_instance is taken after the language mapping layer (z'). Frozen by
+default; the query tokens (and the mapping layer) can be fine-tuned with the policy on a copy (`trainable_copy`).
+The plan is generated once per episode with the chain-of-thought prompt (Listing 1 plus the task) on the
+demonstration's keyframes or on the first observation, and cached.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 import torch
+from torch import nn
 
 from embodiedgpt.inference import plan_prompt
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
@@ -56,6 +60,49 @@ def variant(name: str) -> Variant:
     return VARIANTS[name]
 
 
+FINETUNE = ("none", "queries", "queries+projection")
+
+
+class InstanceEncoder(nn.Module):
+    """z_instance from visual tokens and the former's text: the Embodied-former, and with `projection` the
+    language mapping layer after it (z' of the paper), pooled over the queries or flattened."""
+
+    def __init__(self, former: nn.Module, projection: nn.Linear | None, pooling: Pooling) -> None:
+        super().__init__()
+        self.former, self.projection, self.pooling = former, projection, pooling
+
+    def forward(
+        self, tokens: torch.Tensor, text_ids: torch.Tensor | None, text_mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        z = self.former(tokens, text_ids, text_mask)  # (B, N, D)
+        if self.projection is not None:
+            z = self.projection(z.to(self.projection.weight.dtype))  # (B, N, D')
+        z = z.float()
+        return z.flatten(1) if self.pooling == "flatten" else z.mean(1)
+
+    def trainable_copy(self, finetune: str) -> InstanceEncoder:
+        """A copy to fine-tune ("queries": the query tokens; "queries+projection": also the mapping layer), in fp32,
+        leaving the shared model untouched."""
+        if finetune not in FINETUNE[1:]:
+            raise ValueError(f"finetune {finetune!r}: expected one of {FINETUNE[1:]}")
+        copy_ = copy.deepcopy(self).float()
+        copy_.requires_grad_(False)
+        copy_.former.query_tokens.requires_grad_(True)
+        if copy_.projection is not None and finetune == "queries+projection":
+            copy_.projection.requires_grad_(True)
+        return copy_
+
+
+@dataclass
+class Observation:
+    """The parts the features are made of, for caching: the visual tokens, the former's text, z_global."""
+
+    tokens: torch.Tensor | None  # (B, L, Dv)
+    text_ids: torch.Tensor | None  # (B, S)
+    text_mask: torch.Tensor | None
+    global_features: torch.Tensor  # (B, G)
+
+
 class FeatureExtractor:
     """Images (B, H, W, 3) uint8 and one text per row -> features (B, F) float32, under one precision."""
 
@@ -68,6 +115,7 @@ class FeatureExtractor:
         pooling: Pooling = "flatten",
         dtype: torch.dtype = torch.float32,
         plan_tokens: int = 96,
+        projected: bool = False,
     ) -> None:
         self.variant = variant(variant_name)
         if self.variant.uses_former and (model is None or model.processor is None):
@@ -75,8 +123,13 @@ class FeatureExtractor:
         if pooling not in ("flatten", "mean"):
             raise ValueError(f"pooling {pooling!r}: expected 'flatten' or 'mean'")
         self.model = model.eval().to(dtype) if model is not None and self.variant.uses_former else None
+        self.instance = None
+        if self.model is not None:
+            projection = self.model.language_projection if projected else None
+            self.instance = InstanceEncoder(self.model.former, projection, pooling)
         self.global_encoder = global_encoder.eval().to(dtype)
         self.pooling = pooling
+        self.projected = projected
         self.dtype = dtype
         self.plan_tokens = plan_tokens
 
@@ -84,9 +137,9 @@ class FeatureExtractor:
     def dim(self) -> int:
         if self.model is None:
             return self.global_encoder.dim
-        former = self.model.config.former
-        queries = former.num_query_tokens if self.pooling == "flatten" else 1
-        return queries * former.hidden_size + self.global_encoder.dim
+        config = self.model.config
+        width = config.language.hidden_size if self.projected else config.former.hidden_size
+        return (config.former.num_query_tokens if self.pooling == "flatten" else 1) * width + self.global_encoder.dim
 
     @torch.no_grad()
     def plan(self, frames: np.ndarray, task: str) -> str:
@@ -111,16 +164,33 @@ class FeatureExtractor:
             return self.plan(frames, task)
         return task if self.variant.text == "task" else None
 
+    def encode_texts(self, texts: Sequence[str | None]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The former's text ids and mask for `texts` (None, None when the variant reads no text)."""
+        if self.model is None or self.variant.text is None:
+            return None, None
+        assert self.model.processor is not None
+        encoded = self.model.processor.encode_former_text([t or "" for t in texts])
+        return encoded["former_input_ids"], encoded["former_attention_mask"]
+
     @torch.no_grad()
-    def __call__(self, images: np.ndarray | torch.Tensor, texts: Sequence[str | None]) -> torch.Tensor:
+    def observe(self, images: np.ndarray | torch.Tensor, texts: Sequence[str | None]) -> Observation:
         batch = torch.as_tensor(np.asarray(images)).permute(0, 3, 1, 2)  # (B, 3, H, W) uint8
-        parts = []
+        tokens = None
         if self.model is not None:
             processor = self.model.processor
             assert processor is not None
-            pixels = processor.preprocess_images(list(batch)).to(self.dtype)
-            text = None if self.variant.text is None else [t or "" for t in texts]
-            z = self.model.instance_features(pixels, text).float()  # (B, N, D)
-            parts.append(z.flatten(1) if self.pooling == "flatten" else z.mean(1))
-        parts.append(self.global_encoder(batch))
-        return torch.cat(parts, dim=1)
+            tokens = self.model.encode_visual(processor.preprocess_images(list(batch)).to(self.dtype))
+        text_ids, text_mask = self.encode_texts(texts)
+        return Observation(tokens, text_ids, text_mask, self.global_encoder(batch))
+
+    def features(self, observation: Observation, instance: InstanceEncoder | None = None) -> torch.Tensor:
+        """[z_instance, z_global]; `instance` replaces the frozen encoder with a fine-tuned copy."""
+        encoder = instance if instance is not None else self.instance
+        if encoder is None or observation.tokens is None:
+            return observation.global_features
+        z = encoder(observation.tokens, observation.text_ids, observation.text_mask)
+        return torch.cat([z, observation.global_features], dim=1)
+
+    @torch.no_grad()
+    def __call__(self, images: np.ndarray | torch.Tensor, texts: Sequence[str | None]) -> torch.Tensor:
+        return self.features(self.observe(images, texts))
