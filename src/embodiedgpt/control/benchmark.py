@@ -81,7 +81,7 @@ def preset(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
     """`paper`: the full protocol; `quick`: two tasks, one view and seed, a few demonstrations, minutes on CPU."""
     tasks = PAPER_TASKS[suite]
     if name == "paper":
-        config = BenchmarkConfig(suite, tuple(tasks))
+        config = BenchmarkConfig(suite, tuple(tasks), episodes=100)  # section 4.3: 100 random evaluations
     elif name == "quick":
         config = BenchmarkConfig(
             suite, tuple(tasks[:2]), demos=(5,), views=("left",), seeds=1, episodes=4, size=64, plan_tokens=32,
