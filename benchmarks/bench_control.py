@@ -38,6 +38,8 @@ def model_for(preset: str):
                 "adapter.num_layers": 2,
                 "vision.dtype": "float32",
                 "language.dtype": "float32",
+                "image_token_id": 4,  # the ids of the project's own tokenizer (no LLaMA tokenizer here)
+                "video_token_id": 5,
             }
         )
     return new_model(config)
