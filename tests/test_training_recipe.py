@@ -102,3 +102,13 @@ def test_recipe_errors(make_model):
         parameter.requires_grad_(False)
     with pytest.raises(ValueError, match="no trainable parameters"):
         build_optimizer(model, OptimConfig())
+
+
+def test_extra_trainable_modules_join_the_stage(make_model):
+    model = make_model()
+    names = apply_stage(model, 1, ["vision", "language_model"])
+    assert any(n.startswith("vision.vit.") for n in names) and any(n.startswith("language_model.") for n in names)
+    assert "language_projection.weight" in names and not any(n.startswith("adapter.") for n in names)
+    assert set(stage_delta(model.state_dict(), 1, ["vision"])) >= {"vision.vit.embeddings.class_embedding"}
+    with pytest.raises(ValueError, match=r"extra trainable modules \['visoin'\] are not in the model"):
+        apply_stage(model, 1, ["visoin"])

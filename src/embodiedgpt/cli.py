@@ -11,7 +11,6 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from embodiedgpt.configs import PRESETS, EmbodiedGPTConfig
@@ -169,49 +168,14 @@ def _typed_lines(prompt: str) -> Iterator[str]:
 
 # --- demo ------------------------------------------------------------------------------------------------------------
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The model-core walkthrough; the trained end-to-end loop arrives with the demo issue."""
-    from embodiedgpt.factory import new_model
-    from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
-    from embodiedgpt.processing.plans import parse_plan
-    from embodiedgpt.processing.processor import Message
+    """The whole loop on a world the demo builds itself (see embodiedgpt/demo/pipeline.py)."""
+    from embodiedgpt.demo.pipeline import run_demo
 
     start = time.perf_counter()
-    out = Path(args.out)
-    print("EmbodiedGPT model-core demo. No pretrained weights exist on this machine and the training and")
-    print("control loop are not built yet, so this shows the architecture running, not a trained model.\n")
-    for preset in ("tiny", "demo", "paper"):
-        print(f"## Preset {preset!r} (built on the meta device)\n")
-        print(parameter_table(EmbodiedGPTConfig.from_preset(preset)) + "\n")
-
-    config = EmbodiedGPTConfig.from_preset("demo")
-    model = new_model(config, seed=args.seed)
-    model.save_pretrained(out / "model")
-    assert model.processor is not None
-    rng = np.random.default_rng(args.seed)
-    clip = rng.integers(0, 256, size=(8, config.vision.image_size, config.vision.image_size, 3), dtype=np.uint8)
-    pixels = model.processor.preprocess_videos([list(clip)])
-    tokens = model.encode_visual(pixels)
-    print(
-        f"video clip {tuple(pixels.shape)} -> visual tokens {tuple(tokens.shape)}; "
-        f"z_instance {tuple(model.instance_features(tokens, 'open the drawer').shape)}"
-    )
-    reply = respond(
-        model,
-        [Message("human", plan_prompt("open the drawer"))],
-        Visual(pixels, "video"),
-        GenerationOptions(max_new_tokens=24),
-    )
-    print(f"plan from the RANDOMLY INITIALISED demo model (expect noise): {reply!r}\n")
-    example = (
-        "Task: pick up a cup on the table\nPlan: grasp the handle of the cup with the gripper and lift it up "
-        "Actions: 1. grasp(handle of the cup, gripper) 2. lift up(cup)"
-    )
-    print("the paper's example plan, parsed:")
-    print(json.dumps(parse_plan(example).to_dict(), indent=2))
-    print(
-        f"\nsaved the random demo model to {out / 'model'}; try: embodiedgpt caption --model {out / 'model'} "
-        "--image IMAGE"
-    )
+    results = run_demo(args.preset, args.out, fresh=args.fresh, progress=not args.quiet, seed=args.seed)
+    print()
+    print(results["report"]["tables"])
+    print(f"report {results['report']['report']}; every number in {Path(args.out) / 'demo.json'}")
     print(f"elapsed {time.perf_counter() - start:.1f} s")
     return 0
 
@@ -583,9 +547,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=cmd_control_benchmark)
 
-    p = sub.add_parser("demo", help="the main job (currently: the model-core walkthrough)")
+    p = sub.add_parser("demo", help="the main job: the whole EmbodiedGPT loop on its own small world (resumable)")
     p.add_argument("--out", default="runs/demo")
+    p.add_argument("--preset", choices=["tiny", "demo", "large"], default="demo")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fresh", action="store_true", help="start over instead of reusing finished phases")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=cmd_demo)
     return parser
 

@@ -38,7 +38,7 @@ from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
 from embodiedgpt.runinfo import run_environment
 
 # settings that only add cells, so a finished benchmark can be extended in place
-GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model")
+GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model", "demos_dir")
 EVAL_SEED = 10_000  # evaluation resets never reuse a recording seed (those count up from 0)
 
 
@@ -61,6 +61,7 @@ class BenchmarkConfig:
     projected: bool = False  # z_instance after the language mapping layer (z') instead of the former's z
     finetune: str = "none"  # or "queries" / "queries+projection": trained with the policy (frozen by default)
     plan_tokens: int = 96
+    demos_dir: str | None = None  # <dir>/<task>: demonstrations recorded already (default: OUT/demos, recorded here)
     bc: BCConfig = field(default_factory=BCConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
@@ -170,6 +171,14 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = 
 
 
 def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: bool) -> EpisodeDataset:
+    if config.demos_dir is not None:
+        dataset = EpisodeDataset(Path(config.demos_dir) / task)
+        if len(dataset) < max(config.demos) or not set(config.views) <= set(dataset.spec.cameras):
+            raise ValueError(
+                f"{config.demos_dir}/{task} holds {len(dataset)} episodes with cameras {dataset.spec.cameras}; "
+                f"the benchmark needs {max(config.demos)} with {config.views}"
+            )
+        return dataset
     folder = out / "demos" / task
     record_config = RecordConfig(config.suite, task, episodes=max(config.demos), cameras=config.views, size=config.size)
     record(record_config, folder, progress=progress)

@@ -48,6 +48,7 @@ class TrainConfig:
     wandb_project: str | None = None
     strategy: str = "ddp"  # with several processes: "ddp" (whole model per rank) or "fsdp" (sharded, e.g. 7B)
     inflate_video_patch: bool = True  # stage 3: re-inflate the Conv3D from the (loaded) 2D patch weights
+    extra_trainable: list[str] = field(default_factory=list)  # module prefixes trained beyond the stage's own
 
     def __post_init__(self) -> None:
         self.betas = tuple(self.betas)  # type: ignore[assignment]

@@ -9,7 +9,7 @@ parameters are saved as the stage's delta.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 
@@ -26,26 +26,32 @@ def _check_stage(stage: int) -> None:
         raise ValueError(f"stage {stage!r}: expected one of {sorted(STAGE_MODULES)}")
 
 
-def trains_in_stage(name: str, stage: int) -> bool:
+def trains_in_stage(name: str, stage: int, extra: Sequence[str] = ()) -> bool:
+    """Whether parameter `name` trains in `stage`; `extra` adds module prefixes (the demo, which has no pretrained
+    towers to freeze, trains the vision encoder and the LLM too)."""
     _check_stage(stage)
-    return any(name == prefix or name.startswith(prefix + ".") for prefix in STAGE_MODULES[stage])
+    return any(name == prefix or name.startswith(prefix + ".") for prefix in (*STAGE_MODULES[stage], *extra))
 
 
-def trainable_parameter_names(model: torch.nn.Module, stage: int) -> list[str]:
-    names = [name for name, _ in model.named_parameters() if trains_in_stage(name, stage)]
+def trainable_parameter_names(model: torch.nn.Module, stage: int, extra: Sequence[str] = ()) -> list[str]:
+    names = [name for name, _ in model.named_parameters() if trains_in_stage(name, stage, extra)]
     if not names:
         raise ValueError(f"stage {stage}: the model has none of {STAGE_MODULES[stage]}")
+    known = {name for name, _ in model.named_parameters()}
+    unknown = [p for p in extra if not any(n == p or n.startswith(p + ".") for n in known)]
+    if unknown:
+        raise ValueError(f"extra trainable modules {unknown} are not in the model")
     return names
 
 
-def apply_stage(model: torch.nn.Module, stage: int) -> list[str]:
-    """Freeze everything but the stage's parameters; returns the trained names."""
-    names = set(trainable_parameter_names(model, stage))
+def apply_stage(model: torch.nn.Module, stage: int, extra: Sequence[str] = ()) -> list[str]:
+    """Freeze everything but the stage's parameters (and `extra`); returns the trained names."""
+    names = set(trainable_parameter_names(model, stage, extra))
     for name, parameter in model.named_parameters():
         parameter.requires_grad_(name in names)
     return sorted(names)
 
 
-def stage_delta(state: Mapping[str, torch.Tensor], stage: int) -> dict[str, torch.Tensor]:
+def stage_delta(state: Mapping[str, torch.Tensor], stage: int, extra: Sequence[str] = ()) -> dict[str, torch.Tensor]:
     """The stage's trained tensors of a model state: what a stage checkpoint stores."""
-    return {name: tensor for name, tensor in state.items() if trains_in_stage(name, stage)}
+    return {name: tensor for name, tensor in state.items() if trains_in_stage(name, stage, extra)}

@@ -47,7 +47,7 @@ from embodiedgpt.training.sharding import full_model_state, full_optimizer_state
 from embodiedgpt.training.stages import apply_stage, stage_delta
 
 AUTOCAST = {"bf16": torch.bfloat16, "fp16": torch.float16}
-RESUME_INVARIANTS = ("stage", "batch_size", "seed", "data", "preset", "init", "strategy")
+RESUME_INVARIANTS = ("stage", "batch_size", "seed", "data", "preset", "init", "strategy", "extra_trainable")
 
 
 @dataclass
@@ -131,7 +131,7 @@ class Trainer:
         )
         if config.stage == 3 and config.inflate_video_patch and checkpoint is None:
             model.vision.video_patch_embedding.inflate_from(model.vision.vit.embeddings.patch_embedding)
-        trained = apply_stage(model, config.stage)
+        trained = apply_stage(model, config.stage, config.extra_trainable)
         parameters = [p for _, p in model.named_parameters() if p.requires_grad]
         for parameter in parameters:  # fp32 master weights even beside a half-precision frozen model
             parameter.data = parameter.data.float()
@@ -279,7 +279,8 @@ class Trainer:
         scaler: torch.amp.GradScaler,
         state: dict[str, Any],
     ) -> None:
-        delta = stage_delta(full_model_state(model), self.config.stage)  # collectives: every rank takes part
+        # collectives: every rank takes part
+        delta = stage_delta(full_model_state(model), self.config.stage, self.config.extra_trainable)
         optimizer_state = full_optimizer_state(model, optimizer)
         if self.dist.is_main:
             trainer = {
@@ -333,7 +334,7 @@ class Trainer:
         state = full_model_state(model)
         if self.dist.is_main:
             model.save_pretrained(final, state)
-            delta = stage_delta(state, self.config.stage)
+            delta = stage_delta(state, self.config.stage, self.config.extra_trainable)
             save_file({k: v.contiguous() for k, v in delta.items()}, str(final / "delta.safetensors"))
             logger.save_history()
             plot_losses(logger.history, self.out / "loss.png", f"stage {self.config.stage}")

@@ -1,0 +1,299 @@
+"""`embodiedgpt demo`: the whole EmbodiedGPT loop on a world the demo builds itself, in phases that each leave their
+result in OUT/phases/<phase>.json (a rerun skips finished phases; every phase resumes its own partial work too).
+
+    record    scripted-expert demonstrations in Meta-World, two views, with each episode's ground-truth plan
+    egocot    EgoCOT and EgoVQA built from them by the project's builders (the expert's plans stand in for the LLM)
+    train     a tokenizer and the model from scratch with the project's trainer: captions (stage-1 style), then
+              chain-of-thought planning and VQA on the 8-keyframe clips (stage-3 style); the vision encoder and
+              the LLM train too, since no pretrained weights exist here
+    plans     plans for the held-out demonstration videos: task and action-sequence accuracy
+    control   the plan-queried policy by behaviour cloning on 10 and 25 demonstrations, beside the - closed-loop
+              ablation and the R3M-style baseline, evaluated on the same fresh resets
+    report    report.md, demo.json, loss and success plots, rollout GIFs
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from embodiedgpt.control.bc import BCConfig
+from embodiedgpt.control.record import RecordConfig, record
+from embodiedgpt.data.lerobot import EpisodeDataset
+from embodiedgpt.demo.world import (
+    ExpertPlanBackend,
+    caption_of,
+    recorded_plans,
+    video_uid,
+    write_episode_videos,
+    write_narrations,
+)
+from embodiedgpt.fileio import write_text_atomic
+
+PHASES = ("record", "egocot", "train", "plans", "control", "report")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    tasks: tuple[str, ...] = ("drawer-open-v3", "button-press-topdown-v3", "hammer-v3")
+    episodes: int = 25  # per task
+    held_out: int = 5  # per task: the last episodes, never seen by the model's training
+    views: tuple[str, ...] = ("left", "right")
+    size: int = 112
+    model_preset: str = "demo"
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    caption_steps: int = 300
+    plan_steps: int = 500
+    batch_size: int = 16
+    lr: float = 1e-3
+    plan_tokens: int = 64
+    bc_demos: tuple[int, ...] = (10, 25)
+    bc_steps: int = 2000
+    eval_episodes: int = 10
+    horizon: int = 150
+    control_view: str = "left"
+    variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "r3m")
+    resnet_layout: str = "resnet50"
+    precision: str = "bf16"  # of the frozen encoders in the control loop
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.held_out < self.episodes:
+            raise ValueError(f"held_out {self.held_out}: expected between 1 and episodes - 1 ({self.episodes - 1})")
+        if max(self.bc_demos) > self.episodes:
+            raise ValueError(f"bc_demos {self.bc_demos}: at most the {self.episodes} recorded episodes")
+        if self.control_view not in self.views:
+            raise ValueError(f"control_view {self.control_view!r} is not among the views {self.views}")
+
+
+PRESETS: dict[str, DemoConfig] = {
+    "demo": DemoConfig(),
+    "tiny": DemoConfig(
+        tasks=("drawer-open-v3", "button-press-topdown-v3"),
+        episodes=3,
+        held_out=1,
+        size=32,
+        model_preset="tiny",
+        caption_steps=20,
+        plan_steps=30,
+        batch_size=4,
+        plan_tokens=24,
+        bc_demos=(1, 2),
+        bc_steps=40,
+        eval_episodes=1,
+        horizon=20,
+        resnet_layout="tiny",
+        precision="fp32",
+    ),
+    "large": DemoConfig(
+        tasks=("drawer-open-v3", "button-press-topdown-v3", "hammer-v3", "assembly-v3", "bin-picking-v3"),
+        episodes=30,
+        size=224,
+        caption_steps=1500,
+        plan_steps=3000,
+        bc_steps=20_000,
+        eval_episodes=50,
+        horizon=500,
+    ),
+}
+
+
+class Demo:
+    def __init__(self, config: DemoConfig, out: str | Path, *, progress: bool = True, log: Callable = print) -> None:
+        self.config, self.out, self.progress, self.log = config, Path(out), progress, log
+
+    # --- bookkeeping ---------------------------------------------------------------------------------------------
+    def _phase_file(self, name: str) -> Path:
+        return self.out / "phases" / f"{name}.json"
+
+    def run(self) -> dict[str, Any]:
+        self.out.mkdir(parents=True, exist_ok=True)
+        settings = json.loads(json.dumps(asdict(self.config)))
+        saved = self.out / "demo_config.json"
+        if saved.is_file() and json.loads(saved.read_text()) != settings:
+            raise ValueError(f"{self.out} holds a demo with other settings; pass --fresh or choose another --out")
+        write_text_atomic(saved, json.dumps(settings, indent=2) + "\n")
+        results: dict[str, Any] = {}
+        for name in PHASES:
+            path = self._phase_file(name)
+            if path.is_file():
+                results[name] = json.loads(path.read_text())
+                self.log(f"[{name}] done before ({results[name]['elapsed_s']:.1f} s then): reused")
+                continue
+            self.log(f"[{name}] ...")
+            start = time.perf_counter()
+            result = getattr(self, f"_{name}")(results)
+            result["elapsed_s"] = time.perf_counter() - start
+            path.parent.mkdir(exist_ok=True)
+            write_text_atomic(path, json.dumps(result, indent=2) + "\n")
+            results[name] = result
+            self.log(f"[{name}] {result['elapsed_s']:.1f} s")
+        return results
+
+    # --- phases --------------------------------------------------------------------------------------------------
+    def _record(self, results: dict[str, Any]) -> dict[str, Any]:
+        c = self.config
+        jobs = [
+            (RecordConfig("metaworld", task, c.episodes, c.views, c.size, seed=c.seed), self.out / "demos" / task)
+            for task in c.tasks
+        ]
+        with ProcessPoolExecutor(min(2, len(jobs)), mp_context=get_context("spawn")) as pool:
+            list(pool.map(_record_job, jobs))
+        counts = {task: len(EpisodeDataset(self.out / "demos" / task)) for task in c.tasks}
+        return {"episodes": counts, "views": list(c.views), "size": c.size}
+
+    def _egocot(self, results: dict[str, Any]) -> dict[str, Any]:
+        from embodiedgpt.egocot.llm import SampleCache, Sampler
+        from embodiedgpt.egocot.pipeline import BuildConfig, Builder, Kind
+
+        c, world = self.config, self.out / "world"
+        splits: dict[str, list[tuple[str, str]]] = {"train": [], "heldout": []}
+        plans = {}
+        for task in c.tasks:
+            dataset = EpisodeDataset(self.out / "demos" / task)
+            text = dataset.episode(0, []).task
+            train = list(range(c.episodes - c.held_out))
+            plans[text] = [recorded_plans(dataset)[i] for i in train]
+            write_episode_videos(dataset, task, range(c.episodes), c.control_view, world / "videos")
+            splits["train"] += [(video_uid(task, i), text) for i in train]
+            splits["heldout"] += [(video_uid(task, i), text) for i in range(c.episodes - c.held_out, c.episodes)]
+        for split, entries in splits.items():
+            write_narrations(entries, world / f"narrations_{split}.json")
+        sampler = Sampler(ExpertPlanBackend(plans), SampleCache(world / "llm_cache"), concurrency=1)
+        manifests = {}
+        builds: tuple[tuple[Kind, str], ...] = (("egocot", "train"), ("egovqa", "train"), ("egocot", "heldout"))
+        for kind, split in builds:
+            build = BuildConfig(
+                str(world / f"narrations_{split}.json"),
+                str(world / "videos"),
+                str(world / f"{kind}_{split}"),
+                kind=kind,
+                alpha=1.0,
+                size=c.size,
+            )
+            manifests[f"{kind}_{split}"] = Builder(build, sampler).run(progress=self.progress).counts
+        _caption_images(world / "egocot_train", world / "captions")
+        return {"builds": manifests, "captions": len(list((world / "captions" / "images").glob("*.png")))}
+
+    def _train(self, results: dict[str, Any]) -> dict[str, Any]:
+        from embodiedgpt.training.config import TrainConfig
+        from embodiedgpt.training.trainer import Trainer
+
+        c, world, train_dir = self.config, self.out / "world", self.out / "train"
+        common: dict[str, Any] = {
+            "batch_size": c.batch_size,
+            "micro_batch_size": c.batch_size,
+            "lr": c.lr,
+            "seed": c.seed,
+            "val_fraction": 0.1,
+            "eval_every": 100,
+            "save_every": 100,
+            "tensorboard": False,
+            "max_grad_norm": 1.0,
+        }
+        stage1 = TrainConfig(
+            stage=1,
+            out=str(train_dir / "captions"),
+            preset=c.model_preset,
+            model=dict(c.model_overrides),
+            data=[f"image-text:{world / 'captions' / 'pairs.jsonl'},root={world / 'captions' / 'images'}"],
+            steps=c.caption_steps,
+            extra_trainable=["vision", "language_model"],
+            **common,
+        )
+        first = Trainer(stage1, progress=self.progress).run(resume=True)
+        stage3 = TrainConfig(
+            stage=3,
+            out=str(train_dir / "plans"),
+            init=str(first.final),
+            data=[f"egocot-shards:{world / 'egocot_train'}", f"egocot-shards:{world / 'egovqa_train'},weight=0.5"],
+            steps=c.plan_steps,
+            extra_trainable=["vision", "former", "language_model"],
+            **common,
+        )
+        second = Trainer(stage3, progress=self.progress).run(resume=True)
+        model_dir = self.out / "model"
+        shutil.rmtree(model_dir, ignore_errors=True)
+        shutil.copytree(second.final, model_dir)
+        losses = {
+            name: [row["loss"] for row in result.history.get("train", [])]
+            for name, result in (("captions", first), ("plans", second))
+        }
+        val = {name: result.history.get("val", []) for name, result in (("captions", first), ("plans", second))}
+        return {"model": str(model_dir), "train_loss": losses, "val_loss": val}
+
+    def _plans(self, results: dict[str, Any]) -> dict[str, Any]:
+        from embodiedgpt.demo.planning import evaluate_plans
+
+        return evaluate_plans(self.out / "model", self.out / "world" / "egocot_heldout", self.config.plan_tokens)
+
+    def _control(self, results: dict[str, Any]) -> dict[str, Any]:
+        from embodiedgpt.control.benchmark import BenchmarkConfig, run_benchmark
+        from embodiedgpt.models.policy import PolicyConfig
+
+        c = self.config
+        config = BenchmarkConfig(
+            "metaworld",
+            c.tasks,
+            model=str(self.out / "model"),
+            variants=c.variants,
+            demos=c.bc_demos,
+            views=(c.control_view,),
+            seeds=1,
+            episodes=c.eval_episodes,
+            size=c.size,
+            horizon=c.horizon,
+            precision=c.precision,
+            plan_tokens=c.plan_tokens,
+            demos_dir=str(self.out / "demos"),
+            bc=BCConfig(steps=c.bc_steps, eval_every=max(1, c.bc_steps // 2), seed=c.seed),
+            policy=PolicyConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.size),
+        )
+        report = run_benchmark(config, self.out / "control", progress=self.progress)
+        return {"cells": report["cells"], "skipped": report["skipped"], "global_encoder": report["global_encoder"]}
+
+    def _report(self, results: dict[str, Any]) -> dict[str, Any]:
+        from embodiedgpt.demo.report import write_report
+
+        return write_report(results, self.config, self.out)
+
+
+def _record_job(job: tuple[RecordConfig, Path]) -> None:
+    record(job[0], job[1], progress=False)
+
+
+def _caption_images(egocot: Path, out: Path) -> None:
+    """Stage-1 style pairs: the first, middle and last keyframe of every training clip, with its caption."""
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    rows = []
+    for shard in sorted(egocot.glob("records-*.jsonl")):
+        for line in shard.read_text().splitlines():
+            record_ = json.loads(line)
+            clip = np.load(egocot / "clips" / record_["image"])  # (8, 3, H, W) uint8
+            for k in (0, len(clip) // 2, len(clip) - 1):
+                name = f"{Path(record_['image']).stem}_{k}.png"
+                if not (out / "images" / name).is_file():
+                    Image.fromarray(clip[k].transpose(1, 2, 0)).save(out / "images" / name)
+                rows.append({"image": name, "caption": f"a robot arm about to {record_['caption'].split(' ', 1)[1]}"})
+    write_text_atomic(out / "pairs.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def run_demo(preset: str, out: str | Path, *, fresh: bool = False, progress: bool = True, **overrides: Any) -> dict:
+    if preset not in PRESETS:
+        raise ValueError(f"demo preset {preset!r}: expected one of {sorted(PRESETS)}")
+    if fresh:
+        shutil.rmtree(out, ignore_errors=True)
+    return Demo(replace(PRESETS[preset], **overrides), out, progress=progress).run()
+
+
+__all__ = ["PHASES", "PRESETS", "Demo", "DemoConfig", "caption_of", "run_demo"]

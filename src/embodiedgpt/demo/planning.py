@@ -1,0 +1,83 @@
+"""Planning on held-out demonstration videos: the model sees the 8 keyframes and Listing 1 (no task given), and
+its plan is read with the project's parser and compared with the expert's."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+from embodiedgpt.processing.plans import Plan, PlanParseError, parse_plan
+from embodiedgpt.processing.processor import Message
+from embodiedgpt.processing.prompts import COT_PRETRAIN_PROMPT
+
+
+def _same_task(got: Plan, want: Plan) -> bool:
+    return got.task.strip().lower().rstrip(".") == want.task.strip().lower().rstrip(".")
+
+
+def _same_actions(got: Plan, want: Plan) -> bool:
+    return [str(a) for a in got.actions] == [str(a) for a in want.actions]
+
+
+@torch.no_grad()
+def evaluate_plans(model_dir: Path, build: Path, max_new_tokens: int, progress: bool = True) -> dict[str, Any]:
+    """Task accuracy and action-sequence accuracy over every record of an EgoCOT build folder, with examples."""
+    model = EmbodiedGPTForConditionalGeneration.from_pretrained(model_dir)
+    processor = model.processor
+    assert processor is not None
+    rows = [
+        json.loads(line) for shard in sorted(build.glob("records-*.jsonl")) for line in shard.read_text().splitlines()
+    ]
+    if not rows:
+        raise ValueError(f"{build} holds no records to plan for")
+    results = []
+    for row in tqdm(rows, desc="plans (held out)", disable=not progress):
+        clip = np.load(build / "clips" / row["image"]).transpose(0, 2, 3, 1)  # (8, H, W, 3)
+        inputs = processor([[Message("human", COT_PRETRAIN_PROMPT)]], videos=[list(clip)])
+        ids = model.generate(
+            inputs["input_ids"],
+            inputs["attention_mask"],
+            inputs["pixel_values"],
+            inputs.get("former_input_ids"),
+            inputs.get("former_attention_mask"),
+            max_new_tokens=max_new_tokens,
+        )
+        text = processor.decode(ids[0])
+        expected = parse_plan(row["plan_text"])
+        try:
+            got = parse_plan(text)
+            parsed = True
+        except PlanParseError:
+            got, parsed = Plan(), False
+        results.append(
+            {
+                "video": row["video_uid"],
+                "expected": row["plan_text"],
+                "generated": text,
+                "parsed": parsed,
+                "task_correct": parsed and _same_task(got, expected),
+                "actions_correct": parsed and _same_actions(got, expected),
+            }
+        )
+    per_task: dict[str, dict[str, float]] = {}
+    for task in sorted({parse_plan(r["expected"]).task for r in results}):
+        mine = [r for r in results if parse_plan(r["expected"]).task == task]
+        per_task[task] = {
+            "count": len(mine),
+            "task_accuracy": float(np.mean([r["task_correct"] for r in mine])),
+            "action_accuracy": float(np.mean([r["actions_correct"] for r in mine])),
+        }
+    return {
+        "count": len(results),
+        "parsed": float(np.mean([r["parsed"] for r in results])),
+        "task_accuracy": float(np.mean([r["task_correct"] for r in results])),
+        "action_accuracy": float(np.mean([r["actions_correct"] for r in results])),
+        "per_task": per_task,
+        "plans": results,
+    }
