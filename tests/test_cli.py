@@ -131,14 +131,6 @@ def test_empty_prompts_and_missing_model_are_reported(model_dir, image_file, tmp
     assert "unknown config key 'vision.width'" in capsys.readouterr().err
 
 
-@pytest.mark.slow
-def test_demo_runs_and_saves_a_loadable_model(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path)]) == 0
-    out = capsys.readouterr().out
-    assert "RANDOMLY INITIALISED" in out and '"verb": "lift up"' in out
-    assert (tmp_path / "model" / "model.safetensors").is_file()
-
-
 def test_chat_reads_turns_from_stdin_until_exit(model_dir, image_file, monkeypatch, capsys):
     import io
 

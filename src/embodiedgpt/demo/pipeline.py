@@ -59,10 +59,12 @@ class DemoConfig:
     plan_tokens: int = 64
     bc_demos: tuple[int, ...] = (10, 25)
     bc_steps: int = 2000
+    bc_eval_every: int | None = 1000  # None: only at the end
     eval_episodes: int = 10
     horizon: int = 150
     control_view: str = "left"
     variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "r3m")
+    control_tasks: tuple[str, ...] | None = None  # default: all the tasks
     resnet_layout: str = "resnet50"
     precision: str = "bf16"  # of the frozen encoders in the control loop
     seed: int = 0
@@ -90,8 +92,10 @@ PRESETS: dict[str, DemoConfig] = {
         plan_tokens=24,
         bc_demos=(1, 2),
         bc_steps=40,
+        bc_eval_every=None,
         eval_episodes=1,
         horizon=20,
+        control_tasks=("drawer-open-v3",),
         resnet_layout="tiny",
         precision="fp32",
     ),
@@ -244,7 +248,7 @@ class Demo:
         c = self.config
         config = BenchmarkConfig(
             "metaworld",
-            c.tasks,
+            c.control_tasks or c.tasks,
             model=str(self.out / "model"),
             variants=c.variants,
             demos=c.bc_demos,
@@ -256,7 +260,7 @@ class Demo:
             precision=c.precision,
             plan_tokens=c.plan_tokens,
             demos_dir=str(self.out / "demos"),
-            bc=BCConfig(steps=c.bc_steps, eval_every=max(1, c.bc_steps // 2), seed=c.seed),
+            bc=BCConfig(steps=c.bc_steps, eval_every=c.bc_eval_every or c.bc_steps, seed=c.seed),
             policy=PolicyConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.size),
         )
         report = run_benchmark(config, self.out / "control", progress=self.progress)

@@ -1,0 +1,66 @@
+"""`embodiedgpt demo` at the tiny preset: every phase leaves its artefacts, the report's numbers are demo.json's,
+and a rerun reuses the finished phases."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import replace
+
+import pytest
+
+from embodiedgpt.cli import main
+from embodiedgpt.demo.pipeline import PHASES, PRESETS, Demo
+from embodiedgpt.demo.world import ExpertPlanBackend
+from embodiedgpt.egocot.generation import egocot_request, egovqa_request, parse_cot, parse_qa
+from embodiedgpt.egocot.llm import Sampling
+from embodiedgpt.processing.plans import Action, Plan
+
+pytest.importorskip("metaworld")
+
+
+def test_the_expert_backend_answers_the_builders_prompts_in_their_formats():
+    plan = Plan("open the drawer", "reach it and pull it.", [Action("reach", ["drawer handle"]), Action("pull")])
+    backend = ExpertPlanBackend({"open the drawer": [plan]})
+    reply = backend.complete(egocot_request("C open the drawer"), Sampling(), 3)
+    assert parse_cot(reply, "C open the drawer") == plan
+    pairs = parse_qa(backend.complete(egovqa_request("C open the drawer"), Sampling(), 0))
+    assert pairs[1] == ("Which object does the robot handle first?", "The drawer handle.")
+    with pytest.raises(KeyError, match="no expert plan for the caption 'C fly'"):
+        backend.complete(egocot_request("C fly"), Sampling(), 0)
+
+
+@pytest.mark.slow
+def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--preset", "tiny", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    for phase in PHASES:
+        assert (out / "phases" / f"{phase}.json").is_file()
+    summary = json.loads((out / "demo.json").read_text())
+    assert summary["record"]["episodes"] == {"drawer-open-v3": 3, "button-press-topdown-v3": 3}
+    assert summary["egocot"]["builds"]["egocot_heldout"]["records"] == 2  # one held-out video per task
+    assert (out / "model/config.json").is_file() and list((out / "world/egocot_train/clips").glob("*.npy"))
+    assert all(len(losses) > 1 for losses in summary["train"]["train_loss"].values())
+    report = (out / "report.md").read_text()
+    plans = summary["plans"]
+    assert f"task accuracy {100 * plans['task_accuracy']:.1f} %" in report
+    assert f"action-sequence accuracy {100 * plans['action_accuracy']:.1f} %" in report
+    cells = summary["control"]["cells"]
+    assert {(c["variant"], c["demos"]) for c in cells} == {
+        (v, n) for v in ("embodiedgpt", "no-closed-loop", "r3m") for n in (1, 2)
+    }
+    for variant in ("embodiedgpt", "r3m"):
+        row = re.search(rf"^\| {variant} \| (.+) \|$", report, re.M)
+        assert row is not None
+        values = [c["best_success"] for c in cells if c["variant"] == variant and c["demos"] == 1]
+        assert row.group(1).startswith(f"{100 * sum(values) / len(values):.1f} ±")
+    for name in ("loss.png", "success_metaworld_1demos.png", "rollout_best.gif", "rollout_worst.gif"):
+        assert (out / name).stat().st_size > 0, name
+    assert "## Closed-loop control" in printed and "elapsed" in printed
+
+    logs: list[str] = []
+    again = Demo(PRESETS["tiny"], out, progress=False, log=logs.append).run()
+    assert all("reused" in line for line in logs) and again["plans"] == plans
+    with pytest.raises(ValueError, match="holds a demo with other settings"):
+        Demo(replace(PRESETS["tiny"], bc_steps=41), out, progress=False).run()
