@@ -39,7 +39,8 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
         losses = [row["loss"] for row in cell["history"] if "loss" in row]
         assert losses[-1] < losses[0]  # behaviour cloning fits the demonstrations
         assert [row["step"] for row in cell["history"] if "success_rate" in row] == [150, 300]
-        assert cell["rerun_success"] == cell["best_success"]  # evaluation is deterministic under its seeds
+        best = json.loads((out / cell["folder"] / "eval/eval_info.json").read_text())["success_rate"]
+        assert best == cell["best_success"]  # the kept rollouts are the best evaluation's
         assert (out / cell["folder"] / "policy/head.safetensors").is_file()
     rows = {r["method"]: r for r in csv.DictReader((out / "table.csv").open())}
     for name in ("embodiedgpt", "r3m"):

@@ -197,11 +197,15 @@ def _run_cell(
     directory = cell.path(out)
     seed = EVAL_SEED + 1000 * cell.seed
 
-    def evaluate_head(head: PolicyHead, videos: Path | None = None) -> float:
+    shutil.rmtree(directory / "evals", ignore_errors=True)
+    rollouts: list[Path] = []  # one folder of videos per evaluation, in order
+
+    def evaluate_head(head: PolicyHead) -> float:
         policy = ClosedLoopPolicy(extractor, head, cell.view, instance=instance)
+        rollouts.append(directory / "evals" / f"{len(rollouts):03d}")
         result = evaluate(
             policy, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
-            num_envs=config.num_envs, out=videos, max_videos=1, horizon=config.horizon, progress=False,
+            num_envs=config.num_envs, out=rollouts[-1], max_videos=1, horizon=config.horizon, progress=False,
         )  # fmt: skip
         return result.success_rate
 
@@ -209,8 +213,10 @@ def _run_cell(
     head, result = train_policy(
         demos, bc, config.policy, evaluate_head, instance=instance, extractor=extractor, progress=progress
     )
+    evaluated = [row["step"] for row in result.history if "success_rate" in row]
     shutil.rmtree(directory / "eval", ignore_errors=True)
-    best_rollouts = evaluate_head(head, directory / "eval")  # the best head's rollouts, videos kept
+    rollouts[evaluated.index(result.best_step)].rename(directory / "eval")  # the saved (best) head's rollouts
+    shutil.rmtree(directory / "evals")
     info = {
         "variant": cell.variant,
         "camera": cell.view,
@@ -218,7 +224,7 @@ def _run_cell(
         "finetune": config.finetune if tune else "none",
     }
     save_policy(directory / "policy", head, info, instance)
-    row = asdict(cell) | result.to_dict() | {"rerun_success": best_rollouts, "plans": demos.texts[:3]}
+    row = asdict(cell) | result.to_dict() | {"plans": demos.texts[:3]}
     row["folder"] = str(directory.relative_to(out))
     write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done
 

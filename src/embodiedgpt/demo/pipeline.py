@@ -52,8 +52,8 @@ class DemoConfig:
     size: int = 112
     model_preset: str = "demo"
     model_overrides: dict[str, Any] = field(default_factory=dict)
-    caption_steps: int = 300
-    plan_steps: int = 500
+    caption_steps: int = 100
+    plan_steps: int = 300
     batch_size: int = 16
     lr: float = 1e-3
     plan_tokens: int = 64
