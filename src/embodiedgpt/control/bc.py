@@ -244,9 +244,12 @@ class ClosedLoopPolicy:
         camera: str,
         replan_every: int | None = None,
         instance: InstanceEncoder | None = None,
+        task_text: str | None = None,
     ) -> None:
         self.extractor, self.head, self.camera, self.replan_every = extractor, head.eval(), camera, replan_every
         self.instance = instance  # a fine-tuned copy of the extractor's instance encoder, if any
+        self.task_text = task_text  # the task to plan for; default: the observation's `task` (not every vector
+        # env carries text through its shared memory)
         self.reset()
 
     def reset(self) -> None:
@@ -260,8 +263,14 @@ class ClosedLoopPolicy:
             return self.select_action({k: np.asarray(v)[None] for k, v in obs.items()})[0]
         replan = self.replan_every is not None and self.steps % self.replan_every == 0
         if self.texts is None or replan or len(self.texts) != len(images):
-            tasks = np.asarray(obs["task"]).reshape(-1)
-            self.texts = [self.extractor.text_for(images[i], str(tasks[i])) for i in range(len(images))]
+            tasks = (
+                [self.task_text] * len(images)
+                if self.task_text
+                else [str(t) for t in np.asarray(obs["task"]).reshape(-1)]
+            )
+            if not all(t.strip() for t in tasks):
+                raise ValueError("the observation carries no task text: give ClosedLoopPolicy(task_text=...)")
+            self.texts = [self.extractor.text_for(images[i], tasks[i]) for i in range(len(images))]
         self.steps += 1
         with torch.no_grad():
             features = self.extractor.features(self.extractor.observe(images, self.texts), self.instance)

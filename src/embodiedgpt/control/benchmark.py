@@ -196,12 +196,13 @@ def _run_cell(
     instance = extractor.instance.trainable_copy(config.finetune) if tune and extractor.instance else None
     directory = cell.path(out)
     seed = EVAL_SEED + 1000 * cell.seed
+    task_text = dataset.episode(0, []).task
 
     shutil.rmtree(directory / "evals", ignore_errors=True)
     rollouts: list[Path] = []  # one folder of videos per evaluation, in order
 
     def evaluate_head(head: PolicyHead) -> float:
-        policy = ClosedLoopPolicy(extractor, head, cell.view, instance=instance)
+        policy = ClosedLoopPolicy(extractor, head, cell.view, instance=instance, task_text=task_text)
         rollouts.append(directory / "evals" / f"{len(rollouts):03d}")
         result = evaluate(
             policy, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,

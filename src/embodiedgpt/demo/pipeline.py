@@ -52,19 +52,20 @@ class DemoConfig:
     size: int = 112
     model_preset: str = "demo"
     model_overrides: dict[str, Any] = field(default_factory=dict)
-    caption_steps: int = 100
-    plan_steps: int = 300
+    caption_steps: int = 200
+    plan_steps: int = 120
     batch_size: int = 16
     lr: float = 1e-3
-    plan_tokens: int = 64
+    plan_tokens: int = 128
     bc_demos: tuple[int, ...] = (10, 25)
-    bc_steps: int = 2000
-    bc_eval_every: int | None = 1000  # None: only at the end
+    bc_steps: int = 1000
+    bc_eval_every: int | None = None  # None: only at the end (then the best is the final)
     eval_episodes: int = 10
-    horizon: int = 150
+    horizon: int = 120
     control_view: str = "left"
     variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "r3m")
-    control_tasks: tuple[str, ...] | None = None  # default: all the tasks
+    control_tasks: tuple[str, ...] | None = ("drawer-open-v3", "button-press-topdown-v3")  # None: all tasks
+    resnet_size: int = 64  # z_global's input size (ResNet-50's cost falls with the square of it)
     resnet_layout: str = "resnet50"
     precision: str = "bf16"  # of the frozen encoders in the control loop
     seed: int = 0
@@ -96,6 +97,7 @@ PRESETS: dict[str, DemoConfig] = {
         eval_episodes=1,
         horizon=20,
         control_tasks=("drawer-open-v3",),
+        resnet_size=32,
         resnet_layout="tiny",
         precision="fp32",
     ),
@@ -106,8 +108,11 @@ PRESETS: dict[str, DemoConfig] = {
         caption_steps=1500,
         plan_steps=3000,
         bc_steps=20_000,
+        bc_eval_every=1000,
         eval_episodes=50,
         horizon=500,
+        control_tasks=None,
+        resnet_size=224,
     ),
 }
 
@@ -222,7 +227,7 @@ class Demo:
             init=str(first.final),
             data=[f"egocot-shards:{world / 'egocot_train'}", f"egocot-shards:{world / 'egovqa_train'},weight=0.5"],
             steps=c.plan_steps,
-            extra_trainable=["vision", "former", "language_model"],
+            extra_trainable=["vision", "language_model"],  # the former keeps its stage-1 reading, as in the paper
             **common,
         )
         second = Trainer(stage3, progress=self.progress).run(resume=True)
@@ -261,7 +266,7 @@ class Demo:
             plan_tokens=c.plan_tokens,
             demos_dir=str(self.out / "demos"),
             bc=BCConfig(steps=c.bc_steps, eval_every=c.bc_eval_every or c.bc_steps, seed=c.seed),
-            policy=PolicyConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.size),
+            policy=PolicyConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size),
         )
         report = run_benchmark(config, self.out / "control", progress=self.progress)
         return {"cells": report["cells"], "skipped": report["skipped"], "global_encoder": report["global_encoder"]}
