@@ -53,14 +53,14 @@ class DemoConfig:
     model_preset: str = "demo"
     model_overrides: dict[str, Any] = field(default_factory=dict)
     caption_steps: int = 200
-    plan_steps: int = 120
+    plan_steps: int = 100
     batch_size: int = 16
     lr: float = 1e-3
     plan_tokens: int = 128
     bc_demos: tuple[int, ...] = (10, 25)
     bc_steps: int = 1000
     bc_eval_every: int | None = None  # None: only at the end (then the best is the final)
-    eval_episodes: int = 10
+    eval_episodes: int = 8
     horizon: int = 120
     control_view: str = "left"
     variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "r3m")

@@ -54,10 +54,14 @@ def control_verdict(rows: list[dict[str, Any]]) -> list[str]:
             continue
         others = {name: m for (name, n), m in means.items() if n == demos and name != "embodiedgpt"}
         beaten = [name for name, m in others.items() if ours > m]
+        behind = [name for name, m in others.items() if ours <= m]
+        verdict = f"it beats {', '.join(beaten)}" if beaten else "it beats neither"
+        if behind:
+            verdict += f"{' but not ' if beaten else ': '}{', '.join(behind)}"
+        majority = "" if ours > 0.5 else ", and it does not succeed on a majority of them"
         lines.append(
-            f"With {demos} demonstrations the closed-loop policy succeeds on {100 * ours:.1f} % of the held-out "
-            f"resets (best checkpoint); it beats {', '.join(beaten) or 'none'} of {', '.join(others) or '-'}"
-            f"{'' if ours > 0.5 else ', and does not reach a majority of successes'}."
+            f"With {demos} demonstrations the closed-loop policy succeeds on {100 * ours:.1f} % of the fresh "
+            f"resets; {verdict}{majority}."
         )
     return lines
 
