@@ -1,5 +1,5 @@
 """`embodiedgpt demo` at the tiny preset: every phase leaves its artefacts, the report's numbers are demo.json's,
-and a rerun reuses the finished phases."""
+a second run with the same seed measures the same numbers, and a rerun reuses the finished phases."""
 
 from __future__ import annotations
 
@@ -58,6 +58,11 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     for name in ("loss.png", "success_metaworld_1demos.png", "rollout_best.gif", "rollout_worst.gif"):
         assert (out / name).stat().st_size > 0, name
     assert "## Closed-loop control" in printed and "elapsed" in printed
+
+    twin = Demo(PRESETS["tiny"], tmp_path / "twin", progress=False, log=lambda _: None).run()  # same seed
+    assert twin["train"]["train_loss"] == summary["train"]["train_loss"]
+    assert twin["plans"]["plans"] == plans["plans"]
+    assert [c["best_success"] for c in twin["control"]["cells"]] == [c["best_success"] for c in cells]
 
     logs: list[str] = []
     again = Demo(PRESETS["tiny"], out, progress=False, log=logs.append).run()
