@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from embodiedgpt.inference import plan_prompt
+from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.models.policy import GlobalEncoder
 from embodiedgpt.processing.processor import Message
@@ -146,17 +146,13 @@ class FeatureExtractor:
         """The model's chain-of-thought plan for `task` from an image (H, W, 3) or keyframes (T, H, W, 3)."""
         assert self.model is not None and self.model.processor is not None
         processor = self.model.processor
-        visual = {"images": frames} if frames.ndim == 3 else {"videos": [list(frames)]}
-        inputs = processor([[Message("human", plan_prompt(task))]], **visual)
-        ids = self.model.generate(
-            inputs["input_ids"],
-            inputs["attention_mask"],
-            inputs["pixel_values"].to(self.dtype),
-            inputs.get("former_input_ids"),
-            inputs.get("former_attention_mask"),
-            max_new_tokens=self.plan_tokens,
-        )
-        return processor.decode(ids[0]) or task  # an empty generation falls back to the task itself
+        if frames.ndim == 3:
+            visual = Visual(processor.preprocess_images(frames), "image")
+        else:
+            visual = Visual(processor.preprocess_videos([list(frames)]), "video")
+        conversation = [Message("human", plan_prompt(task))]
+        reply = respond(self.model, conversation, visual, GenerationOptions(max_new_tokens=self.plan_tokens))
+        return reply or task  # an empty generation falls back to the task itself
 
     def text_for(self, frames: np.ndarray, task: str) -> str | None:
         """What the former reads for an episode of `task` (frames: keyframes or the first observation)."""

@@ -32,7 +32,6 @@ from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.demo.world import (
     ExpertPlanBackend,
-    caption_of,
     recorded_plans,
     video_uid,
     write_episode_videos,
@@ -305,4 +304,4 @@ def run_demo(preset: str, out: str | Path, *, fresh: bool = False, progress: boo
     return Demo(replace(PRESETS[preset], **overrides), out, progress=progress).run()
 
 
-__all__ = ["PHASES", "PRESETS", "Demo", "DemoConfig", "caption_of", "run_demo"]
+__all__ = ["PHASES", "PRESETS", "Demo", "DemoConfig", "run_demo"]

@@ -11,10 +11,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing.plans import Plan, PlanParseError, parse_plan
 from embodiedgpt.processing.processor import Message
-from embodiedgpt.processing.prompts import COT_PRETRAIN_PROMPT
 
 
 def _same_task(got: Plan, want: Plan) -> bool:
@@ -36,19 +36,12 @@ def evaluate_plans(model_dir: Path, build: Path, max_new_tokens: int, progress: 
     ]
     if not rows:
         raise ValueError(f"{build} holds no records to plan for")
+    prompt = [Message("human", plan_prompt(None))]  # Listing 1 alone: the video must show the task
     results = []
     for row in tqdm(rows, desc="plans (held out)", disable=not progress):
         clip = np.load(build / "clips" / row["image"]).transpose(0, 2, 3, 1)  # (8, H, W, 3)
-        inputs = processor([[Message("human", COT_PRETRAIN_PROMPT)]], videos=[list(clip)])
-        ids = model.generate(
-            inputs["input_ids"],
-            inputs["attention_mask"],
-            inputs["pixel_values"],
-            inputs.get("former_input_ids"),
-            inputs.get("former_attention_mask"),
-            max_new_tokens=max_new_tokens,
-        )
-        text = processor.decode(ids[0])
+        visual = Visual(processor.preprocess_videos([list(clip)]), "video")
+        text = respond(model, prompt, visual, GenerationOptions(max_new_tokens=max_new_tokens))
         expected = parse_plan(row["plan_text"])
         try:
             got = parse_plan(text)

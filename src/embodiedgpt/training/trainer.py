@@ -89,7 +89,6 @@ class Trainer:
         self.out = Path(config.out)
         self.progress = progress
         self.accumulation = config.accumulation_steps(self.dist.world_size)
-        self.sharded = False
         self.summed: list[torch.nn.Parameter] = []
         self.loss_scale = float(self.dist.world_size) if config.strategy == "fsdp" else 1.0
 
@@ -136,9 +135,9 @@ class Trainer:
         for parameter in parameters:  # fp32 master weights even beside a half-precision frozen model
             parameter.data = parameter.data.float()
         model.to(dist.device).train()
-        self.sharded = config.strategy == "fsdp" and dist.world_size > 1
+        sharded = config.strategy == "fsdp" and dist.world_size > 1
         # the parameters whose gradients this loop sums over ranks itself (FSDP reduces the rest)
-        self.summed = [p for p in (shard(model) if self.sharded else parameters) if p.requires_grad]
+        self.summed = [p for p in (shard(model) if sharded else parameters) if p.requires_grad]
         parameters = [p for p in model.parameters() if p.requires_grad]  # FSDP replaces them with DTensors
         optimizer = build_optimizer(model, config.optim)
         schedule = build_schedule(optimizer, config.steps, config.optim)
