@@ -85,9 +85,9 @@ def test_stage_overfits_and_trains_only_its_parameters(chain, stage):
         before = EmbodiedGPTForConditionalGeneration.from_pretrained(previous).state_dict()
         frozen = [name for name in model.state_dict() if not trains_in_stage(name, stage)]
         assert frozen and all(torch.equal(model.state_dict()[name], before[name]) for name in frozen)
-    assert {next(p for p in STAGE_MODULES[stage] if n.startswith(p)) for n in result.trained} == set(
-        STAGE_MODULES[stage]
-    )
+    present = {p for p in STAGE_MODULES[stage] if any(n.startswith(p + ".") for n in model.state_dict())}
+    assert present == set(STAGE_MODULES[stage]) - {"level_tokens"}  # this model has no multi-level CLS prompts
+    assert {next(p for p in STAGE_MODULES[stage] if n.startswith(p)) for n in result.trained} == present
 
 
 @pytest.mark.slow

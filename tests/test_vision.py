@@ -31,7 +31,7 @@ def test_inflated_conv3d_reproduces_the_2d_patch_embedding(vision):
     frame = torch.randn(1, 3, 32, 32)
     clip = frame.unsqueeze(1).expand(1, 8, 3, 32, 32)
     patches_2d = vision.vit.embeddings.patch_embedding(frame).flatten(2).transpose(1, 2)  # (1, P, D)
-    patches_3d = vision.video_patch_embedding(clip)  # (1, 4, P, D)
+    patches_3d = vision.video_patch_embedding.patches(clip)  # (1, 4, P, D)
     for slot in range(4):
         torch.testing.assert_close(patches_3d[:, slot], patches_2d, atol=1e-5, rtol=1e-5)
 

@@ -14,7 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from embodiedgpt.fileio import read_json
+
 DTYPES = ("float32", "bfloat16", "float16")
+VIDEO_EMBEDDINGS = ("factorised", "joint")
 
 T = TypeVar("T")
 
@@ -41,12 +44,28 @@ class VisionConfig:
     feature_layer: int = -1
     num_frames: int = 8
     temporal_patch_size: int = 2
+    # "factorised": one CLS per temporal slot, the image's 2D positions plus a zero-initialised temporal embedding
+    # (a static clip encodes like its image). "joint": one CLS for the clip and 1 + T'P learned positions, the
+    # layout of the paper's released weights.
+    video_embedding: str = "factorised"
+    # Hidden-state indices (0: the embeddings, k: the output of layer k) whose CLS token, layer-normed and through
+    # an MLP, is prepended to the former's queries as extra visual prompts. Empty (off) by default; the release
+    # uses four (9/19/29/39 of ViT-g).
+    cls_layers: list[int] = field(default_factory=list)
     frozen: bool = True
     dtype: str = "float32"
 
     def validate(self) -> None:
         _check(
             self.hidden_size % self.num_attention_heads == 0, "vision.hidden_size must divide by num_attention_heads"
+        )
+        _check(
+            self.video_embedding in VIDEO_EMBEDDINGS,
+            f"vision.video_embedding must be one of {VIDEO_EMBEDDINGS}, got {self.video_embedding!r}",
+        )
+        _check(
+            all(0 <= k <= self.num_hidden_layers for k in self.cls_layers),
+            f"vision.cls_layers must lie in 0..{self.num_hidden_layers}, got {self.cls_layers}",
         )
         _check(self.image_size % self.patch_size == 0, "vision.image_size must be a multiple of vision.patch_size")
         _check(
@@ -85,6 +104,9 @@ class FormerConfig:
     layer_norm_eps: float = 1e-12
     pad_token_id: int = 0
     max_text_length: int = 128
+    # False: the former reads the pixels alone and any text given to it is not used (BLIP-2 and the paper's
+    # release have no text path); the closed loop then cannot condition on a plan.
+    text_input: bool = True
 
     def validate(self) -> None:
         _check(
@@ -165,7 +187,12 @@ class EmbodiedGPTConfig:
                 f"{name}={value} is outside the language vocabulary (size {self.language.vocab_size})",
             )
         _check(self.image_token_id != self.video_token_id, "image_token_id and video_token_id must differ")
-        _check(self.max_length >= self.former.num_query_tokens + 1, "max_length must leave room for the query tokens")
+        _check(self.max_length >= self.num_visual_prompts + 1, "max_length must leave room for the visual prompts")
+
+    @property
+    def num_visual_prompts(self) -> int:
+        """Soft prompts per image or clip: the former's queries plus one per `vision.cls_layers` entry."""
+        return self.former.num_query_tokens + len(self.vision.cls_layers)
 
     # --- serialisation -------------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -191,14 +218,7 @@ class EmbodiedGPTConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> EmbodiedGPTConfig:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file not found: {path}")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as error:
-            raise ValueError(f"{path} is not valid JSON: {error}") from error
-        return cls.from_dict(data)
+        return cls.from_dict(read_json(path, "config file"))
 
     # --- presets and overrides -----------------------------------------------------------------------------------
     @classmethod

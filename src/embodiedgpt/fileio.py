@@ -1,12 +1,15 @@
-"""Writing a file so that a reader (or a resumed run) sees the old version or the new one, never half of one."""
+"""Writing a file so that a reader (or a resumed run) sees the old version or the new one, never half of one;
+reading a JSON file with an error that names it."""
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 
 def temporary_sibling(path: Path) -> Path:
@@ -29,3 +32,14 @@ def atomic_write(path: str | Path) -> Iterator[Path]:
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_write(path) as tmp:
         tmp.write_text(text)
+
+
+def read_json(path: str | Path, what: str) -> Any:
+    """The parsed JSON of `path` (`what` names it in the errors: "config file", ...)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON: {error}") from error

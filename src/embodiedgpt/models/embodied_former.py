@@ -45,7 +45,10 @@ class EmbodiedFormer(nn.Module):
         text_ids: torch.Tensor | None = None,
         text_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """visual (B, L, Dv), text ids (B, S) or None -> z (B, N, D) at the query positions."""
+        """visual (B, L, Dv), text ids (B, S) or None -> z (B, N, D) at the query positions. A former without
+        text input (`text_input=False`, the BLIP-2 layout) reads the pixels alone, as it was trained to."""
+        if not self.config.text_input:
+            text_ids = text_mask = None
         batch = visual_tokens.shape[0]
         queries = self.query_tokens.expand(batch, -1, -1)
         mask = None

@@ -24,9 +24,11 @@ from transformers.modeling_outputs import CausalLMOutputWithPast
 from embodiedgpt.configs import EmbodiedGPTConfig
 from embodiedgpt.models.embodied_former import EmbodiedFormer
 from embodiedgpt.models.language import PrefixAdapter, build_language_model
+from embodiedgpt.models.level_tokens import LevelTokens
 from embodiedgpt.models.vision import VisionEncoder
 
 if TYPE_CHECKING:
+    from embodiedgpt.convert.report import ConversionReport
     from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 
 CONFIG_NAME = "config.json"
@@ -60,6 +62,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         self.config = config
         self.vision = VisionEncoder(config.vision)
         self.former = EmbodiedFormer(config.former, config.vision.hidden_size)
+        self.level_tokens = LevelTokens(config.vision, config.former.hidden_size) if config.vision.cls_layers else None
         self.language_projection = nn.Linear(config.former.hidden_size, config.language.hidden_size)
         self.language_model = build_language_model(config.language, load_pretrained=load_pretrained_llm)
         self.adapter = PrefixAdapter(config.adapter, config.language) if config.adapter.enabled else None
@@ -70,6 +73,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         self.vision.requires_grad_(not config.vision.frozen)
         self.language_model.requires_grad_(not config.language.frozen)
         self.processor: EmbodiedGPTProcessor | None = None
+        self.conversion_report: ConversionReport | None = None  # set by the from_<checkpoint> constructors
 
     # --- the visual path -----------------------------------------------------------------------------------------
     def encode_visual(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -86,6 +90,14 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             return visual
         return self.encode_visual(visual)
 
+    def _visual_features(self, visual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Visual tokens and, where the model has multi-level CLS prompts, those CLS tokens."""
+        if self.level_tokens is None:
+            return self._visual_tokens(visual), None
+        if visual.dim() == 3:
+            raise ValueError("precomputed visual tokens carry no per-layer CLS tokens; vision.cls_layers needs pixels")
+        return self.vision.encode(visual)
+
     def query(
         self, visual: torch.Tensor, text_ids: torch.Tensor | None = None, text_mask: torch.Tensor | None = None
     ) -> torch.Tensor:
@@ -96,8 +108,12 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
     def visual_prompts(
         self, visual: torch.Tensor, text_ids: torch.Tensor | None = None, text_mask: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """z' (B, N, D'): the soft visual prompts for the LLM."""
-        z = self.query(visual, text_ids, text_mask)
+        """z' (B, K + N, D'): the soft visual prompts for the LLM (K multi-level CLS prompts, then the queries)."""
+        tokens, levels = self._visual_features(visual)
+        z = self.former(tokens, text_ids, text_mask)
+        if self.level_tokens is not None:
+            assert levels is not None
+            z = torch.cat([self.level_tokens(levels).to(z.dtype), z], dim=1)
         return self.language_projection(z.to(self.language_projection.weight.dtype))
 
     def instance_features(self, visual: torch.Tensor, plan_text: str | Sequence[str] | None = None) -> torch.Tensor:
@@ -106,6 +122,8 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         tokens = self._visual_tokens(visual)
         if plan_text is None:
             return self.former(tokens)
+        if not self.config.former.text_input:
+            raise ValueError("this model's former reads no text (former.text_input=false): it cannot take a plan")
         texts = [plan_text] * tokens.shape[0] if isinstance(plan_text, str) else list(plan_text)
         if any(not t.strip() for t in texts):
             raise ValueError("plan_text is empty; pass None to query the former without text")
@@ -135,7 +153,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             if count != expected:
                 raise ValueError(
                     f"sample {row} has {count} visual placeholder tokens but {expected} were expected "
-                    f"({'no pixel_values given' if visual_prompts is None else 'former.num_query_tokens'}); "
+                    f"({'no pixel_values given' if visual_prompts is None else 'num_visual_prompts'}); "
                     "build input_ids with EmbodiedGPTProcessor so that <image>/<video> is expanded"
                 )
         if visual_prompts is None:
@@ -147,7 +165,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
 
     def embed_groups(self, input_ids: torch.Tensor, groups: Sequence[VisualGroup]) -> torch.Tensor:
         """Embeddings of a batch whose rows carry images, clips or nothing: each group has its own visual pass,
-        then one scatter (every group yields num_query_tokens prompts per row)."""
+        then one scatter (every group yields num_visual_prompts prompts per row)."""
         if not groups:
             return self.embed_inputs(input_ids, None)
         prompts = [self.visual_prompts(g.pixel_values, g.former_input_ids, g.former_attention_mask) for g in groups]
@@ -251,6 +269,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             "vision": self.vision.vit,
             "video_patch_embedding": self.vision.video_patch_embedding,
             "former": self.former,
+            **({"level_tokens": self.level_tokens} if self.level_tokens is not None else {}),
             "language_projection": self.language_projection,
             "language_model": self.language_model,
         }
@@ -306,6 +325,27 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             model.processor.check_compatible(config)
         model.eval()
         return model
+
+    @classmethod
+    def from_instructblip(
+        cls, source: str | Path, *, llm: str | Path | None = None, allow_partial: bool = False
+    ) -> EmbodiedGPTForConditionalGeneration:
+        """A model from a local InstructBLIP folder (Hugging Face layout), its LLM optionally replaced by the LLaMA
+        / Vicuna folder `llm`. The per-tensor report is `model.conversion_report`."""
+        return cls._converted("instructblip", source, llm=llm, allow_partial=allow_partial)
+
+    @classmethod
+    def from_release(cls, source: str | Path, *, allow_partial: bool = False) -> EmbodiedGPTForConditionalGeneration:
+        """A model from the paper's released weights (model type "husky")."""
+        return cls._converted("release", source, allow_partial=allow_partial)
+
+    @classmethod
+    def _converted(cls, kind: str, source: str | Path, **options: Any) -> EmbodiedGPTForConditionalGeneration:
+        from embodiedgpt.convert import convert
+
+        converted = convert(kind, source, **options)
+        converted.model.conversion_report = converted.report
+        return converted.model
 
     def load_state(self, state: dict[str, torch.Tensor], *, source: str) -> None:
         """Strict load with a readable report; tied weights may be stored once (safetensors de-duplicates)."""

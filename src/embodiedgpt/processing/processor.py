@@ -2,8 +2,9 @@
 
 Text follows a Human/Assistant chat template (the separators of the paper's release, "###", "Human:",
 "Assistant:"). A visual placeholder `<image>` or `<video>` in a human turn is expanded into `num_query_tokens`
-copies of its token, where the model scatters the projected queries z'. Labels are -100 everywhere but on the
-assistant's answers (and the end-of-sequence token after each), so only answers are learnt.
+copies of its token (one per visual prompt of the model: its queries, plus any multi-level CLS prompts), where the
+model scatters the projected prompts z'. Labels are -100 everywhere but on the assistant's answers (and the
+end-of-sequence token after each), so only answers are learnt.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ class EmbodiedGPTProcessor:
             tokenizer,
             former_tokenizer,
             image_size=config.vision.image_size,
-            num_query_tokens=config.former.num_query_tokens,
+            num_query_tokens=config.num_visual_prompts,
             num_frames=config.vision.num_frames,
             max_length=config.max_length,
             former_max_length=config.former.max_text_length,
@@ -133,8 +134,11 @@ class EmbodiedGPTProcessor:
             )
         if self.image_size != config.vision.image_size:
             problems.append(f"image_size {self.image_size} != vision.image_size {config.vision.image_size}")
-        if self.num_query_tokens != config.former.num_query_tokens:
-            problems.append(f"num_query_tokens {self.num_query_tokens} != former.num_query_tokens")
+        if self.num_query_tokens != config.num_visual_prompts:
+            problems.append(
+                f"num_query_tokens {self.num_query_tokens} != the model's {config.num_visual_prompts} visual prompts "
+                "(former.num_query_tokens + len(vision.cls_layers))"
+            )
         if problems:
             raise ValueError("processor does not fit the model: " + "; ".join(problems))
 

@@ -2,7 +2,8 @@
 parameters are saved as the stage's delta.
 
     stage 0  text-only instruction tuning of the LLaMA
-    stage 1  image-text alignment: the Embodied-former (queries included) and the language projection
+    stage 1  image-text alignment: the Embodied-former (queries included), the multi-level CLS prompts where the
+             model has them (`vision.cls_layers`), and the language projection
     stage 2  instruction tuning: the language projection and the prefix adapter
     stage 3  embodied chain of thought on video: the Conv3D video patch embedding, the projection, the adapter
 """
@@ -15,7 +16,7 @@ import torch
 
 STAGE_MODULES: dict[int, tuple[str, ...]] = {
     0: ("language_model",),
-    1: ("former", "language_projection"),
+    1: ("former", "level_tokens", "language_projection"),
     2: ("language_projection", "adapter"),
     3: ("vision.video_patch_embedding", "language_projection", "adapter"),
 }

@@ -129,7 +129,7 @@ class Trainer:
             skip_bad_records=config.on_bad_record == "skip",
         )
         if config.stage == 3 and config.inflate_video_patch and checkpoint is None:
-            model.vision.video_patch_embedding.inflate_from(model.vision.vit.embeddings.patch_embedding)
+            model.vision.video_patch_embedding.inflate_from(model.vision.vit.embeddings)
         trained = apply_stage(model, config.stage, config.extra_trainable)
         parameters = [p for _, p in model.named_parameters() if p.requires_grad]
         for parameter in parameters:  # fp32 master weights even beside a half-precision frozen model
