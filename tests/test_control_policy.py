@@ -177,3 +177,15 @@ def test_fine_tuning_trains_a_copy_of_the_queries_and_leaves_the_model_alone(mod
     assert trainable == {"former.query_tokens", "projection.weight", "projection.bias"}
     with pytest.raises(ValueError, match="fine-tuning needs the demonstrations' visual tokens"):
         train_policy(demos, config, PolicyConfig(), None, progress=False)
+
+
+def test_a_policy_on_a_random_global_encoder_reloads_with_that_encoder(tmp_path):
+    torch.manual_seed(0)
+    extractor = FeatureExtractor("r3m", GlobalEncoder(TINY))
+    head = PolicyHead(extractor.dim + 4, 3, PolicyConfig(hidden_sizes=(8,)))
+    save_policy(tmp_path / "p", head, {"variant": "r3m", "camera": "left"}, global_encoder=extractor.global_encoder)
+    obs = {image_key("left"): _images(), OBS_STATE: np.zeros((2, 4), np.float32), "task": np.array(["t", "t"])}
+    expected = ClosedLoopPolicy(extractor, head, "left").select_action(obs)
+    torch.manual_seed(1)  # another random ResNet: loading must replace its weights with the saved ones
+    elsewhere = FeatureExtractor("r3m", GlobalEncoder(TINY))
+    np.testing.assert_allclose(load_policy(tmp_path / "p", elsewhere).select_action(obs), expected, rtol=1e-5)

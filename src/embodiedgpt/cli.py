@@ -166,6 +166,144 @@ def _typed_lines(prompt: str) -> Iterator[str]:
             return
 
 
+# --- eval ------------------------------------------------------------------------------------------------------------
+def _eval_options(args: argparse.Namespace) -> Any:
+    from embodiedgpt.inference import GenerationOptions
+
+    return GenerationOptions(max_new_tokens=args.max_new_tokens) if args.max_new_tokens else None
+
+
+def _print_summary(out: str) -> None:
+    print((Path(out) / "table.md").read_text())
+    print(f"per-item results in {Path(out) / 'results.json'}")
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from embodiedgpt.evaluation import tasks
+    from embodiedgpt.evaluation.runner import model_specs
+
+    models, out = model_specs(args.model or []), Path(args.out)
+    common = {"limit": args.limit, "options": _eval_options(args), "progress": not args.quiet}
+    if args.task == "caption":
+        predictions = {k: Path(v) for k, v in model_specs(args.predictions or []).items()}
+        tasks.evaluate_captions(
+            models,
+            Path(args.annotations),
+            Path(args.images),
+            out,
+            predictions=predictions,
+            meteor=not args.no_meteor,
+            spice=args.spice,
+            **common,
+        )
+    elif args.task == "vqa":
+        tasks.evaluate_vqa(
+            models,
+            Path(args.questions),
+            Path(args.annotations),
+            Path(args.images),
+            out,
+            image_pattern=args.image_pattern,
+            **common,
+        )
+    elif args.task == "egovqa":
+        tasks.evaluate_egovqa(models, args.data, out, **common)
+    else:
+        tasks.evaluate_planning(models, args.data, out, with_task=args.with_task, **common)
+    _print_summary(args.out)
+    return 0
+
+
+def cmd_quality(args: argparse.Namespace) -> int:
+    from embodiedgpt.evaluation import quality
+
+    out = Path(args.out)
+    if args.action == "collect":
+        from embodiedgpt.evaluation.runner import model_specs
+        from embodiedgpt.evaluation.tasks import collect_quality_answers
+
+        collect_quality_answers(model_specs(args.model), Path(args.questions), out, progress=not args.quiet)
+        print(f"wrote {out}")
+        return 0
+    if args.action == "sheet":
+        written = quality.export_sheet(quality.load_items(args.answers), out, seed=args.seed)
+        print(f"rating sheet: {written['html']} (form) and {written['csv']}; keep {written['key']} to yourself")
+        return 0
+    if args.action == "import":
+        ratings, problems = quality.import_sheets(args.sheets, args.key)
+    else:
+        from embodiedgpt.egocot.llm import OpenAIChatBackend, SampleCache
+        from embodiedgpt.evaluation.judge import judge, ratings_of, write_judgements
+
+        backend = OpenAIChatBackend(args.base_url, args.judge_model)
+        judgements = judge(quality.load_items(args.answers), backend, SampleCache(out / "cache"))
+        write_judgements(judgements, out / "judge_raw.jsonl")
+        ratings, problems = ratings_of(judgements, args.judge_model)
+    for problem in problems:
+        print(f"problem: {problem}", file=sys.stderr)
+    quality.quality_report(quality.aggregate(ratings), ratings, problems, out)
+    _print_summary(args.out)
+    return 0
+
+
+# --- serve / webui ---------------------------------------------------------------------------------------------------
+TOKEN_VARIABLE = "EMBODIEDGPT_API_TOKEN"
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def server_token(host: str, no_auth: bool) -> str | None:
+    """The bearer token from the environment; serving beyond loopback without one needs --no-auth."""
+    import os
+
+    token = os.environ.get(TOKEN_VARIABLE) or None
+    if token is None and not no_auth and not _is_loopback(host):
+        raise ValueError(f"serving on {host} without a token: set {TOKEN_VARIABLE} (or pass --no-auth)")
+    return token
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from embodiedgpt.serving.actions import ActionServer
+    from embodiedgpt.serving.app import create_app
+    from embodiedgpt.serving.engine import Engine
+    from embodiedgpt.serving.inputs import Limits
+
+    token = server_token(args.host, args.no_auth)
+    engine = Engine.from_folder(args.model, device=args.device, max_waiting=args.queue)
+    actions = None
+    if args.policy:
+        batch = 1 if args.no_batching else args.max_batch
+        actions = ActionServer(engine, args.policy, max_batch=batch, queue_size=args.queue * 8)
+    root = Path(args.allow_local_images) if args.allow_local_images else None
+    limits = Limits(max_new_tokens=args.max_new_tokens, local_image_root=root)
+    app = create_app(engine, actions=actions, limits=limits, token=token)
+    print(f"serving {engine.name} on http://{args.host}:{args.port} (auth {'on' if token else 'off'})")
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    return 0
+
+
+def cmd_webui(args: argparse.Namespace) -> int:
+    from embodiedgpt.serving.engine import Engine
+    from embodiedgpt.serving.webui import build_demo
+
+    token = server_token(args.host, args.no_auth)  # with a token, Gradio asks for user "embodiedgpt" + the token
+    engine = Engine.from_folder(args.model, device=args.device)
+    auth = ("embodiedgpt", token) if token else None
+    build_demo(engine).launch(server_name=args.host, server_port=args.port, share=False, auth=auth)
+    return 0
+
+
 # --- convert ---------------------------------------------------------------------------------------------------------
 def cmd_convert(args: argparse.Namespace) -> int:
     from embodiedgpt.convert import convert, write
@@ -561,6 +699,81 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/control")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=cmd_control_benchmark)
+
+    evaluation = sub.add_parser("eval", help="captioning, VQA and planning metrics; the quality study")
+    tasks = evaluation.add_subparsers(dest="task", required=True)
+    for task, about in (
+        ("caption", "BLEU, METEOR, ROUGE-L, CIDEr(-D) on COCO-format references"),
+        ("vqa", "VQA accuracy on VQA v2 files"),
+        ("egovqa", "exact match on question-answer records (EgoVQA)"),
+        ("plan", "plan parse rate, (verb, argument) precision / recall / F1, exact match"),
+    ):
+        p = tasks.add_parser(task, help=about)
+        p.add_argument("--model", action="append", help="DIR or NAME=DIR (repeat to compare models)")
+        p.add_argument("--out", default=f"runs/eval-{task}")
+        p.add_argument("--limit", type=int, help="only the first N items")
+        p.add_argument("--max-new-tokens", type=int)
+        p.add_argument("--quiet", action="store_true")
+        p.set_defaults(handler=cmd_eval)
+        if task == "caption":
+            p.add_argument("--annotations", required=True, help="captions_val2014.json layout")
+            p.add_argument("--images", required=True)
+            p.add_argument("--predictions", action="append", help="NAME=FILE in the COCO results layout")
+            p.add_argument("--no-meteor", action="store_true")
+            p.add_argument("--spice", action="store_true", help="where Stanford CoreNLP's models are present")
+        elif task == "vqa":
+            p.add_argument("--questions", required=True)
+            p.add_argument("--annotations", required=True)
+            p.add_argument("--images", required=True)
+            p.add_argument("--image-pattern", default="COCO_val2014_{image_id:012d}.jpg")
+        else:
+            p.add_argument("--data", action="append", required=True, help="FORMAT:PATH, e.g. egocot-shards:runs/b")
+            if task == "plan":
+                p.add_argument("--with-task", action="store_true", help="give the reference task in the prompt")
+    p = tasks.add_parser("quality", help="the five-criterion study (Table 1): sheets for raters or an LLM judge")
+    steps = p.add_subparsers(dest="action", required=True)
+    q = steps.add_parser("collect", help="add models' answers to a questions file")
+    q.add_argument("--model", action="append", required=True, help="DIR or NAME=DIR")
+    q.add_argument("--questions", required=True, help='JSONL of {"item", "image", "question"}')
+    q.add_argument("--out", required=True, help="the answers JSONL to write")
+    q = steps.add_parser("sheet", help="an anonymised, shuffled rating sheet (HTML form + CSV) and its key")
+    q.add_argument("--answers", required=True)
+    q.add_argument("--out", default="runs/quality-sheet")
+    q.add_argument("--seed", type=int, default=0)
+    q = steps.add_parser("import", help="aggregate returned sheets into Table 1")
+    q.add_argument("--key", required=True)
+    q.add_argument("--sheets", nargs="+", required=True)
+    q.add_argument("--out", default="runs/quality")
+    q = steps.add_parser("judge", help="an LLM judge over an OpenAI-compatible endpoint (key from OPENAI_API_KEY)")
+    q.add_argument("--answers", required=True)
+    q.add_argument("--base-url", required=True)
+    q.add_argument("--judge-model", required=True)
+    q.add_argument("--out", default="runs/quality-judge")
+    for q in steps.choices.values():
+        q.add_argument("--quiet", action="store_true")
+        q.set_defaults(handler=cmd_quality)
+
+    p = sub.add_parser("serve", help="the REST API: OpenAI-compatible chat, /v1/plan, /v1/act (FastAPI + uvicorn)")
+    p.add_argument("--model", required=True)
+    p.add_argument("--policy", help="a saved policy folder, for /v1/act")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--allow-local-images", metavar="DIR", help="let image_url name local files under DIR")
+    p.add_argument("--max-new-tokens", type=int, default=512, help="the most tokens a request may ask for")
+    p.add_argument("--max-batch", type=int, default=16, help="act calls per forward pass")
+    p.add_argument("--no-batching", action="store_true")
+    p.add_argument("--queue", type=int, default=8, help="generation requests waiting at most (then 503)")
+    p.add_argument("--no-auth", action="store_true", help=f"serve beyond loopback without {TOKEN_VARIABLE}")
+    p.set_defaults(handler=cmd_serve)
+
+    p = sub.add_parser("webui", help="the Gradio web demo: chat about an image or video, plans as tables")
+    p.add_argument("--model", required=True)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=7860)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-auth", action="store_true", help=f"serve beyond loopback without {TOKEN_VARIABLE}")
+    p.set_defaults(handler=cmd_webui)
 
     p = sub.add_parser("convert", help="InstructBLIP / BLIP-2 / the paper's release weights into this layout")
     p.add_argument("source", choices=["instructblip", "blip2", "release"], help="the layout of SRC")

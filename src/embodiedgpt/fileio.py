@@ -43,3 +43,25 @@ def read_json(path: str | Path, what: str) -> Any:
         return json.loads(path.read_text())
     except json.JSONDecodeError as error:
         raise ValueError(f"{path} is not valid JSON: {error}") from error
+
+
+def read_jsonl(
+    path: str | Path, what: str, error: type[ValueError] = ValueError
+) -> Iterator[tuple[str, dict[str, Any]]]:
+    """("file:line", object) for each non-empty line of a JSONL file whose lines are objects with `what`;
+    a broken line raises `error` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"file not found: {path}")
+    with path.open() as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            where = f"{path}:{number}"
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as problem:
+                raise error(f"{where}: not JSON ({problem.msg})") from problem
+            if not isinstance(row, dict):
+                raise error(f"{where}: expected an object with {what}")
+            yield where, row

@@ -3,9 +3,10 @@ task (caption, VQA, plan, chat) and generate an answer."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 
@@ -31,6 +32,7 @@ class GenerationOptions:
     top_p: float = 0.9
     top_k: int = 20
     seed: int | None = None
+    stop: tuple[str, ...] = ()  # stop strings besides the template's "###"
 
 
 def load_visual(
@@ -64,23 +66,33 @@ def plan_prompt(task: str | None) -> str:
     return COT_PRETRAIN_PROMPT + (f"\nTask: {task.strip()}" if task else "")
 
 
-def respond(
+@dataclass
+class Reply:
+    text: str
+    prompt_tokens: int
+    completion_tokens: int
+    hit_length_limit: bool  # generation stopped at max_new_tokens rather than at an end or stop string
+
+
+def generate_reply(
     model: EmbodiedGPTForConditionalGeneration,
     conversation: list[Message],
-    visual: Visual,
+    visual: Visual | None,
     options: GenerationOptions,
-) -> str:
-    """The assistant's next reply to `conversation` (which ends with a human message)."""
+    streamer: Any = None,
+) -> Reply:
+    """The assistant's next reply to `conversation` (which ends with a human message), with token counts;
+    `streamer` (a transformers streamer) receives the tokens as they are made."""
     processor = model.processor
     if processor is None:
         raise ValueError("the model folder has no processor (tokenizers); it cannot read text")
-    inputs = processor([conversation], pixel_values=visual.pixels)
+    inputs = processor([conversation], pixel_values=None if visual is None else visual.pixels)
     device = next(model.parameters()).device
     inputs = {k: v.to(device) for k, v in inputs.items()}
     ids = model.generate(
         inputs["input_ids"],
         inputs["attention_mask"],
-        inputs["pixel_values"],
+        inputs.get("pixel_values"),
         inputs.get("former_input_ids"),
         inputs.get("former_attention_mask"),
         max_new_tokens=options.max_new_tokens,
@@ -89,6 +101,26 @@ def respond(
         top_p=options.top_p,
         top_k=options.top_k,
         seed=options.seed,
-        stop_strings=("###",),
+        stop_strings=("###", *options.stop),
+        streamer=streamer,
     )
-    return processor.decode(ids[0])
+    text = cut_at_stop(processor.decode(ids[0]), options.stop)
+    eos = processor.tokenizer.eos_token_id
+    ended = ids.shape[1] < options.max_new_tokens or (eos is not None and int(ids[0, -1]) == eos)
+    return Reply(text, int(inputs["input_ids"].shape[1]), int(ids.shape[1]), not ended)
+
+
+def cut_at_stop(text: str, stop: Sequence[str]) -> str:
+    """`text` up to the first of the `stop` strings (it is not included)."""
+    cut = min([i for i in (text.find(s) for s in stop if s) if i >= 0], default=len(text))
+    return text[:cut].rstrip()
+
+
+def respond(
+    model: EmbodiedGPTForConditionalGeneration,
+    conversation: list[Message],
+    visual: Visual | None,
+    options: GenerationOptions,
+) -> str:
+    """The assistant's next reply to `conversation` (which ends with a human message)."""
+    return generate_reply(model, conversation, visual, options).text

@@ -25,10 +25,11 @@ from embodiedgpt.control.features import FeatureExtractor, InstanceEncoder
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.fileio import atomic_write, write_text_atomic
 from embodiedgpt.keys import OBS_STATE, image_key
-from embodiedgpt.models.policy import PolicyConfig, PolicyHead
+from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
 from embodiedgpt.processing.video import keyframe_indices
 
 POLICY_FILE, HEAD_FILE, INSTANCE_FILE = "policy.json", "head.safetensors", "instance.safetensors"
+GLOBAL_FILE = "global_encoder.safetensors"  # only for a randomly initialised ResNet, which no folder can rebuild
 LOG_EVERY = 100
 
 
@@ -193,12 +194,19 @@ def train_policy(
 
 
 def save_policy(
-    directory: Path, head: PolicyHead, info: dict[str, Any], instance: InstanceEncoder | None = None
+    directory: Path,
+    head: PolicyHead,
+    info: dict[str, Any],
+    instance: InstanceEncoder | None = None,
+    global_encoder: GlobalEncoder | None = None,
 ) -> None:
-    """head.safetensors + policy.json (dimensions, policy config, and where the features came from), and the
-    fine-tuned tensors of the instance encoder in instance.safetensors when there are any."""
+    """head.safetensors + policy.json (dimensions, policy config, and where the features came from), the
+    fine-tuned tensors of the instance encoder in instance.safetensors when there are any, and the global encoder's
+    weights when they are random (a pretrained one is rebuilt from its folder)."""
     directory.mkdir(parents=True, exist_ok=True)
     save_file(head.state_dict(), str(directory / HEAD_FILE))
+    if global_encoder is not None and not global_encoder.pretrained:
+        save_file({k: v.contiguous() for k, v in global_encoder.state_dict().items()}, str(directory / GLOBAL_FILE))
     if instance is not None:
         tuned = {n: p.detach().contiguous() for n, p in instance.named_parameters() if p.requires_grad}
         save_file(tuned, str(directory / INSTANCE_FILE))
@@ -221,6 +229,8 @@ def load_policy(directory: Path, extractor: FeatureExtractor) -> ClosedLoopPolic
     head, info = load_policy_head(directory)
     if info.get("variant") not in (None, extractor.variant.name):
         raise ValueError(f"{directory} was trained on {info['variant']} features, not {extractor.variant.name}")
+    if (directory / GLOBAL_FILE).is_file():
+        extractor.global_encoder.load_state_dict(load_file(str(directory / GLOBAL_FILE)))
     instance = None
     if info.get("finetune", "none") != "none":
         if extractor.instance is None or not (directory / INSTANCE_FILE).is_file():

@@ -223,8 +223,10 @@ def _run_cell(
         "camera": cell.view,
         "task": cell.task,
         "finetune": config.finetune if tune else "none",
+        "pooling": extractor.pooling,
+        "projected": extractor.projected,
     }
-    save_policy(directory / "policy", head, info, instance)
+    save_policy(directory / "policy", head, info, instance, extractor.global_encoder)
     row = asdict(cell) | result.to_dict() | {"plans": demos.texts[:3]}
     row["folder"] = str(directory.relative_to(out))
     write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done

@@ -11,6 +11,7 @@ import numpy as np
 
 from embodiedgpt.control.evaluate import EvalResult
 from embodiedgpt.fileio import write_text_atomic
+from embodiedgpt.plots import grouped_bars
 
 
 def success_table(results: Sequence[EvalResult]) -> str:
@@ -30,39 +31,6 @@ def success_bar_chart(results: Sequence[EvalResult], path: str | Path, title: st
     for r in results:
         series.setdefault(r.camera, {})[r.task] = 100 * r.success_rate
     return grouped_bars(list(dict.fromkeys(r.task for r in results)), series, path, title, "camera")
-
-
-def grouped_bars(
-    groups: list[str],
-    series: dict[str, dict[str, float]],
-    path: str | Path,
-    title: str,
-    legend: str,
-    errors: dict[str, dict[str, float]] | None = None,
-) -> Path:
-    """Bars of `series[name][group]` (percent), one cluster per group, with optional error bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    width = 0.8 / max(1, len(series))
-    figure, axes = plt.subplots(figsize=(max(4.0, 1.2 * len(groups) * max(1, len(series)) ** 0.5), 3.4))
-    for k, (name, values) in enumerate(series.items()):
-        xs = [i + (k - (len(series) - 1) / 2) * width for i in range(len(groups))]
-        spread = [errors[name].get(g, 0.0) for g in groups] if errors else None
-        axes.bar(xs, [values.get(g, 0.0) for g in groups], width, yerr=spread, capsize=2, label=name)
-    axes.set_xticks(range(len(groups)), [g.removesuffix("-v3") for g in groups], rotation=20, ha="right")
-    axes.set_ylabel("success (%)")
-    axes.set_ylim(0, 105)
-    axes.set_title(title)
-    axes.legend(title=legend, fontsize="small")
-    figure.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
 
 
 def benchmark_table(rows: list[dict[str, Any]], suite: str) -> tuple[str, str]:

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from embodiedgpt.fileio import read_jsonl
 from embodiedgpt.processing.processor import Message
 
 Role = Literal["human", "assistant"]
@@ -103,18 +104,7 @@ def _jsonl(path: Path, what: str) -> Iterator[tuple[str, dict[str, Any]]]:
     """("file:line", object) for each non-empty line of a JSONL file."""
     if not path.is_file():
         raise FileNotFoundError(f"dataset file not found: {path}")
-    with path.open() as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
-            where = f"{path}:{number}"
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError as error:
-                raise RecordFormatError(f"{where}: not JSON ({error.msg})") from error
-            if not isinstance(row, dict):
-                raise RecordFormatError(f"{where}: expected an object with {what}")
-            yield where, row
+    return read_jsonl(path, what, RecordFormatError)
 
 
 def read_image_text_jsonl(path: str | Path, image_root: str | Path) -> Iterator[Record]:

@@ -11,9 +11,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from embodiedgpt.evaluation.planning import score_plan
 from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
-from embodiedgpt.processing.plans import Plan, PlanParseError, parse_plan
+from embodiedgpt.processing.plans import Plan, parse_plan
 from embodiedgpt.processing.processor import Message
 
 
@@ -21,13 +22,10 @@ def _same_task(got: Plan, want: Plan) -> bool:
     return got.task.strip().lower().rstrip(".") == want.task.strip().lower().rstrip(".")
 
 
-def _same_actions(got: Plan, want: Plan) -> bool:
-    return [str(a) for a in got.actions] == [str(a) for a in want.actions]
-
-
 @torch.no_grad()
 def evaluate_plans(model_dir: Path, build: Path, max_new_tokens: int, progress: bool = True) -> dict[str, Any]:
-    """Task accuracy and action-sequence accuracy over every record of an EgoCOT build folder, with examples."""
+    """Task accuracy, action-sequence accuracy and (verb, argument) F1 (`evaluation.planning`) over every record of
+    an EgoCOT build folder, with examples."""
     model = EmbodiedGPTForConditionalGeneration.from_pretrained(model_dir)
     processor = model.processor
     assert processor is not None
@@ -43,19 +41,16 @@ def evaluate_plans(model_dir: Path, build: Path, max_new_tokens: int, progress: 
         visual = Visual(processor.preprocess_videos([list(clip)]), "video")
         text = respond(model, prompt, visual, GenerationOptions(max_new_tokens=max_new_tokens))
         expected = parse_plan(row["plan_text"])
-        try:
-            got = parse_plan(text)
-            parsed = True
-        except PlanParseError:
-            got, parsed = Plan(), False
+        score = score_plan(text, expected)
         results.append(
             {
                 "video": row["video_uid"],
                 "expected": row["plan_text"],
                 "generated": text,
-                "parsed": parsed,
-                "task_correct": parsed and _same_task(got, expected),
-                "actions_correct": parsed and _same_actions(got, expected),
+                "parsed": score.parsed,
+                "task_correct": score.parsed and _same_task(parse_plan(text), expected),
+                "actions_correct": score.exact,
+                "action_f1": score.f1,
             }
         )
     per_task: dict[str, dict[str, float]] = {}
@@ -71,6 +66,7 @@ def evaluate_plans(model_dir: Path, build: Path, max_new_tokens: int, progress: 
         "parsed": float(np.mean([r["parsed"] for r in results])),
         "task_accuracy": float(np.mean([r["task_correct"] for r in results])),
         "action_accuracy": float(np.mean([r["actions_correct"] for r in results])),
+        "action_f1": float(np.mean([r["action_f1"] for r in results])),
         "per_task": per_task,
         "plans": results,
     }

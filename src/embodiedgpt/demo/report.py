@@ -118,7 +118,8 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
         "## Planning on held-out demonstration videos",
         "",
         f"{plans['count']} videos; parsed {100 * plans['parsed']:.1f} %; task accuracy "
-        f"{100 * plans['task_accuracy']:.1f} %; action-sequence accuracy {100 * plans['action_accuracy']:.1f} %.",
+        f"{100 * plans['task_accuracy']:.1f} %; action-sequence accuracy {100 * plans['action_accuracy']:.1f} %"
+        + (f"; (verb, argument) F1 {100 * plans['action_f1']:.1f} %." if "action_f1" in plans else "."),
         "",
         *per_task,
         "",

@@ -225,9 +225,11 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         stop_strings: Sequence[str] | None = None,
         use_cache: bool = True,
         seed: int | None = None,
+        streamer: Any = None,
     ) -> torch.Tensor:
         """New token ids (B, <= max_new_tokens). Greedy by default; sampling with temperature / top-p / top-k.
-        `stop_strings` needs an attached processor (for its tokenizer); `seed` makes sampling reproducible."""
+        `stop_strings` needs an attached processor (for its tokenizer); `seed` makes sampling reproducible;
+        `streamer` (a transformers streamer) receives the new tokens as they come."""
         if max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
         if do_sample and temperature <= 0:
@@ -248,6 +250,8 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             kwargs.update(eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id)
         if stop_strings:
             kwargs.update(stop_strings=list(stop_strings), tokenizer=self._require_processor("stop_strings").tokenizer)
+        if streamer is not None:
+            kwargs["streamer"] = streamer
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
                 torch.manual_seed(seed)

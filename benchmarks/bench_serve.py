@@ -1,0 +1,127 @@
+"""Requests per second and p50 / p99 latency of `POST /v1/act`, with and without request batching, at 1, 4 and
+16 concurrent clients, on the `demo` preset (a random model and policy head: speed does not depend on training).
+
+The server runs in its own process on loopback (uvicorn); each client is a thread with its own HTTP connection
+and session, sending json-numpy images at the demo's 112 px for `--seconds`. Run: python benchmarks/bench_serve.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+STATE_DIM = 4
+PLAN = "Plan: grasp the handle and pull it. Actions: 1. grasp(handle) 2. pull(handle)"
+
+
+def build(root: Path) -> tuple[Path, Path]:
+    from embodiedgpt import EmbodiedGPTConfig
+    from embodiedgpt.control.bc import save_policy
+    from embodiedgpt.control.features import FeatureExtractor
+    from embodiedgpt.factory import new_model
+    from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
+
+    model = new_model(EmbodiedGPTConfig.from_preset("demo"), seed=0)
+    model.save_pretrained(root / "model")
+    config = PolicyConfig(resnet_layout="tiny", resnet_image_size=112)
+    extractor = FeatureExtractor("embodiedgpt", GlobalEncoder(config), model)
+    head = PolicyHead(extractor.dim + STATE_DIM, 4, config)
+    info = {"variant": "embodiedgpt", "camera": "left", "pooling": "flatten", "projected": False}
+    save_policy(root / "policy", head, info, global_encoder=extractor.global_encoder)
+    return root / "model", root / "policy"
+
+
+def serve(model: str, policy: str, port: int, max_batch: int) -> None:
+    import torch
+    import uvicorn
+
+    from embodiedgpt.serving.actions import ActionServer
+    from embodiedgpt.serving.app import create_app
+    from embodiedgpt.serving.engine import Engine
+
+    torch.set_num_threads(1)  # the clients need the other core
+    engine = Engine.from_folder(model)
+    app = create_app(engine, actions=ActionServer(engine, policy, max_batch=max_batch, queue_size=256))
+    uvicorn.run(app, host="127.0.0.1", port=port, log_level="error")
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def measure(url: str, clients: int, seconds: float) -> tuple[float, float, float]:
+    from embodiedgpt.serving.inputs import array_to_json
+
+    rng = np.random.default_rng(0)
+    latencies: list[float] = []
+    lock = threading.Lock()
+
+    def run(index: int, until: float) -> None:
+        image = array_to_json(rng.integers(0, 255, (112, 112, 3), dtype=np.uint8))
+        body = {"session_id": f"c{index}", "observation": {"image": image, "state": [0.0] * STATE_DIM}}
+        with httpx.Client(base_url=url, timeout=60) as client:
+            first = client.post("/v1/act", json={**body, "task": "open the drawer", "plan": PLAN})
+            first.raise_for_status()
+            while time.monotonic() < until:
+                start = time.perf_counter()
+                client.post("/v1/act", json=body).raise_for_status()
+                with lock:
+                    latencies.append(time.perf_counter() - start)
+
+    until = time.monotonic() + seconds
+    threads = [threading.Thread(target=run, args=(i, until)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    p50, p99 = np.percentile(latencies, [50, 99])
+    return len(latencies) / seconds, 1000 * p50, 1000 * p99
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seconds", type=float, default=6.0)
+    parser.add_argument("--clients", default="1,4,16")
+    args = parser.parse_args()
+    counts = [int(c) for c in args.clients.split(",")]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        model, policy = build(Path(tmp))
+        for label, max_batch in (("batched (16)", 16), ("unbatched", 1)):
+            port = free_port()
+            process = mp.get_context("spawn").Process(target=serve, args=(str(model), str(policy), port, max_batch))
+            process.start()
+            url = f"http://127.0.0.1:{port}"
+            try:
+                for _ in range(600):
+                    try:
+                        if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                            break
+                    except httpx.TransportError:
+                        time.sleep(0.1)
+                for clients in counts:
+                    rows.append((label, clients, *measure(url, clients, args.seconds)))
+            finally:
+                process.terminate()
+                process.join()
+    print("| server | clients | requests/s | p50 (ms) | p99 (ms) |\n|---|---:|---:|---:|---:|")
+    for label, clients, rate, p50, p99 in rows:
+        print(f"| {label} | {clients} | {rate:.1f} | {p50:.1f} | {p99:.1f} |")
+    unbatched = {c: r for label, c, r, _, _ in rows if label == "unbatched"}
+    for label, clients, rate, _, _ in rows:
+        if label != "unbatched":
+            print(f"batched / unbatched at {clients} clients: {rate / unbatched[clients]:.2f}x requests/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,154 @@
+"""The model behind the server: one generation at a time (the lock), a bound on waiting requests (a full house
+answers 503 instead of queueing forever), and streaming through a transformers streamer."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+
+from embodiedgpt.inference import GenerationOptions, Reply, Visual, generate_reply, plan_prompt
+from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+from embodiedgpt.processing.plans import Plan, PlanParseError, parse_plan
+from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message
+
+
+class Busy(RuntimeError):
+    """Too many requests wait already; the client should retry after `retry_after` seconds."""
+
+    def __init__(self, what: str, retry_after: float = 1.0) -> None:
+        super().__init__(f"{what}: the server is busy, retry later")
+        self.retry_after = retry_after
+
+
+class Admission:
+    """At most `limit` requests inside (running or waiting); the next one is refused at once."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit, self.inside = limit, 0
+        self._lock = threading.Lock()
+
+    @contextmanager
+    def enter(self, what: str) -> Iterator[None]:
+        with self._lock:
+            if self.inside >= self.limit:
+                raise Busy(what)
+            self.inside += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self.inside -= 1
+
+
+class Engine:
+    def __init__(self, model: EmbodiedGPTForConditionalGeneration, name: str, *, max_waiting: int = 8) -> None:
+        if model.processor is None:
+            raise ValueError("the model has no processor (tokenizers): it cannot be served")
+        self.model, self.name = model.eval(), name
+        self.lock = threading.Lock()  # one generation at a time: the model is not re-entrant
+        self.admission = Admission(max_waiting)
+
+    @classmethod
+    def from_folder(cls, directory: str | Path, *, device: str = "cpu", max_waiting: int = 8) -> Engine:
+        model = EmbodiedGPTForConditionalGeneration.from_pretrained(directory).to(device)
+        return cls(model, Path(directory).name, max_waiting=max_waiting)
+
+    @property
+    def processor(self) -> EmbodiedGPTProcessor | None:
+        return self.model.processor
+
+    @contextmanager
+    def _system(self, system: str | None) -> Iterator[None]:
+        """A request's own system prompt, for its generation only (called under the lock)."""
+        processor = self.processor
+        assert processor is not None
+        previous = processor.system_prompt
+        processor.system_prompt = system if system is not None else previous
+        try:
+            yield
+        finally:
+            processor.system_prompt = previous
+
+    @torch.no_grad()
+    def reply(
+        self, conversation: list[Message], visual: Visual | None, options: GenerationOptions, system: str | None = None
+    ) -> Reply:
+        with self.admission.enter("generation"), self.lock, self._system(system):
+            return generate_reply(self.model, conversation, visual, options)
+
+    def stream(
+        self,
+        conversation: list[Message],
+        visual: Visual | None,
+        options: GenerationOptions,
+        system: str | None = None,
+    ) -> Iterator[str | Reply]:
+        """Text pieces as they are generated, then the whole Reply. Admission is checked before the first piece."""
+        from transformers import TextIteratorStreamer
+
+        assert self.processor is not None
+        admission = self.admission.enter("generation")
+        admission.__enter__()  # raises Busy here, before the response starts
+        streamer = TextIteratorStreamer(self.processor.tokenizer, skip_prompt=False, skip_special_tokens=True)
+        result: list[Reply | BaseException] = []
+
+        def run() -> None:
+            try:
+                with self.lock, self._system(system), torch.no_grad():
+                    result.append(generate_reply(self.model, conversation, visual, options, streamer))
+            except BaseException as error:  # handed to the consumer below
+                result.append(error)
+                streamer.end()
+
+        def pieces() -> Iterator[str | Reply]:
+            try:
+                thread = threading.Thread(target=run, daemon=True)
+                thread.start()
+                yield from streamed_text(streamer, options.stop)
+                thread.join()
+                if isinstance(result[0], BaseException):
+                    raise result[0]
+                yield result[0]
+            finally:
+                admission.__exit__(None, None, None)
+
+        return pieces()
+
+    def plan(self, visual: Visual, task: str, options: GenerationOptions) -> tuple[str, Plan | None, str | None]:
+        """The chain-of-thought plan for `task`, and its parse (or why it did not parse)."""
+        reply = self.reply([Message("human", plan_prompt(task))], visual, options)
+        try:
+            return reply.text, parse_plan(reply.text), None
+        except PlanParseError as error:
+            return reply.text, None, str(error)
+
+
+def streamed_text(streamer: Iterator[str], stop: tuple[str, ...]) -> Iterator[str]:
+    """The streamer's text up to the template's separators and the stop strings, held back while a stop string
+    may still be forming, so no piece of one is ever sent."""
+    from embodiedgpt.processing.processor import STOP_STRINGS
+
+    stops = [s for s in (*STOP_STRINGS, *stop) if s]
+    sent, text = 0, ""
+    for piece in streamer:
+        text = (text + piece).lstrip()  # the reply starts after "Assistant:"; its leading space is not sent
+        cut = min([i for i in (text.find(s) for s in stops) if i >= 0], default=-1)
+        if cut >= 0:
+            final = text[:cut].rstrip()
+            if len(final) > sent:
+                yield final[sent:]
+            for _ in streamer:  # drain: generation stops by itself at the stop string
+                pass
+            return
+        hold = max((len(s) - 1 for s in stops), default=0)
+        safe = len(text) - hold
+        if safe > sent:
+            yield text[sent:safe]
+            sent = safe
+    rest = text.rstrip()
+    if len(rest) > sent:
+        yield rest[sent:]

@@ -1,0 +1,115 @@
+"""Decoding what clients send: images as data URLs, allowed local paths, PNG/JPEG bytes in base64, or arrays in
+the json-numpy layout ({"__numpy__": base64, "dtype": "|u1", "shape": [H, W, 3]}) or as nested lists; every
+failure is a `BadInput` that names the field and what was expected."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+
+class BadInput(ValueError):
+    """A request field that cannot be used; the message names the field (answered with 400)."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_image_side: int = 4096
+    max_frames: int = 64
+    max_new_tokens: int = 512
+    max_body_bytes: int = 32 * 2**20
+    local_image_root: Path | None = None  # local paths allowed under this folder; None: no local paths
+
+
+def _decode_picture(data: bytes, where: str, limits: Limits) -> np.ndarray:
+    try:
+        image = Image.open(io.BytesIO(data))
+        width, height = image.size  # read from the header, before any pixel is decoded
+    except Exception as error:
+        raise BadInput(f"{where}: not a readable PNG / JPEG / WebP image ({error})") from error
+    if max(width, height) > limits.max_image_side:
+        raise BadInput(f"{where}: {width}x{height} pixels; at most {limits.max_image_side} per side")
+    try:
+        return np.asarray(image.convert("RGB"))
+    except Exception as error:
+        raise BadInput(f"{where}: the image data is broken ({error})") from error
+
+
+def _b64(text: str, where: str) -> bytes:
+    try:
+        return base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError) as error:
+        raise BadInput(f"{where}: not valid base64 ({error})") from error
+
+
+def image_from_url(url: str, where: str, limits: Limits) -> np.ndarray:
+    """An OpenAI `image_url`: a data URL, or a local path (plain or file://) when local images are allowed."""
+    if url.startswith("data:"):
+        header, _, payload = url.partition(",")
+        if ";base64" not in header or not payload:
+            raise BadInput(f"{where}: a data URL must be 'data:image/...;base64,<data>'")
+        return _decode_picture(_b64(payload, where), where, limits)
+    if url.startswith(("http://", "https://")):
+        raise BadInput(f"{where}: remote URLs are not fetched; send the image as a data URL")
+    root = limits.local_image_root
+    if root is None:
+        raise BadInput(f"{where}: local image paths are off (start the server with --allow-local-images DIR)")
+    path = Path(url.removeprefix("file://")).expanduser().resolve()
+    if not path.is_relative_to(root.resolve()):
+        raise BadInput(f"{where}: {path} is outside the allowed folder {root}")
+    if not path.is_file():
+        raise BadInput(f"{where}: no file {path}")
+    return _decode_picture(path.read_bytes(), where, limits)
+
+
+def array_from_json(value: Any, where: str) -> np.ndarray:
+    """A json-numpy object or a nested list -> an array."""
+    if isinstance(value, dict) and "__numpy__" in value:
+        try:
+            dtype = np.dtype(value["dtype"])
+            shape = tuple(int(n) for n in value["shape"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise BadInput(f"{where}: a json-numpy array needs 'dtype' and 'shape' ({error})") from error
+        if dtype.kind not in "buif":
+            raise BadInput(f"{where}: dtype {dtype} is not numeric")
+        data = _b64(str(value["__numpy__"]), where)
+        if len(data) != dtype.itemsize * int(np.prod(shape)):
+            raise BadInput(f"{where}: {len(data)} bytes do not fill shape {list(shape)} of {dtype}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    try:
+        array = np.asarray(value)
+    except ValueError as error:
+        raise BadInput(f"{where}: a ragged nested list ({error})") from error
+    if array.dtype.kind not in "buif":
+        raise BadInput(f"{where}: expected numbers, got {array.dtype}")
+    return array
+
+
+def array_to_json(array: np.ndarray) -> dict[str, Any]:
+    """The json-numpy layout, for clients."""
+    array = np.ascontiguousarray(array)
+    return {"__numpy__": base64.b64encode(array.tobytes()).decode(), "dtype": array.dtype.str, "shape": array.shape}
+
+
+def observation_image(value: Any, where: str, limits: Limits) -> np.ndarray:
+    """An observation image: a json-numpy / nested-list (H, W, 3) array, or a base64 PNG / JPEG string."""
+    if isinstance(value, str):
+        data = value.partition(",")[2] if value.startswith("data:") else value
+        return _decode_picture(_b64(data, where), where, limits)
+    array = array_from_json(value, where)
+    if array.ndim != 3 or array.shape[-1] != 3:
+        raise BadInput(f"{where}: shape {list(array.shape)}; expected (H, W, 3)")
+    if max(array.shape[:2]) > limits.max_image_side:
+        raise BadInput(f"{where}: {array.shape[1]}x{array.shape[0]} pixels; at most {limits.max_image_side} per side")
+    if array.dtype != np.uint8:
+        if array.min() < 0 or array.max() > 255:
+            raise BadInput(f"{where}: values must lie in 0..255 (uint8 RGB)")
+        array = array.astype(np.uint8)
+    return array

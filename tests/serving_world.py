@@ -1,0 +1,40 @@
+"""A tiny served world for the serving tests and the benchmark: a model folder, a policy on its features, images."""
+
+from __future__ import annotations
+
+import base64
+import io
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from embodiedgpt import EmbodiedGPTConfig
+from embodiedgpt.control.bc import save_policy
+from embodiedgpt.control.features import FeatureExtractor
+from embodiedgpt.factory import new_model
+from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
+
+STATE_DIM, ACTION_DIM = 4, 3
+
+
+def image(seed: int = 0, size: int = 32) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (size, size, 3), dtype=np.uint8)
+
+
+def png_data_url(array: np.ndarray) -> str:
+    buffer = io.BytesIO()
+    Image.fromarray(array).save(buffer, "PNG")
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def make_world(root: Path, preset: str = "tiny", seed: int = 0) -> tuple[Path, Path]:
+    """(model folder, policy folder): a random `preset` model and a random policy head on its features."""
+    model = new_model(EmbodiedGPTConfig.from_preset(preset), seed=seed)
+    model.save_pretrained(root / "model")
+    config = PolicyConfig(resnet_layout="tiny", resnet_image_size=32, hidden_sizes=(16,))
+    extractor = FeatureExtractor("embodiedgpt", GlobalEncoder(config), model)
+    head = PolicyHead(extractor.dim + STATE_DIM, ACTION_DIM, config)
+    info = {"variant": "embodiedgpt", "camera": "left", "pooling": "flatten", "projected": False}
+    save_policy(root / "policy", head, info, global_encoder=extractor.global_encoder)
+    return root / "model", root / "policy"
