@@ -2,7 +2,8 @@
 `act` calls of all sessions go through one batched forward pass (features, then the policy head).
 
 The batcher takes requests from a bounded queue: it waits for the first one, then up to `wait_s` for more, up to
-`max_batch`; a full queue refuses new requests at once (503 with Retry-After), so nothing hangs."""
+`max_batch`, but only for as many as are in flight (submitted and not answered), so a lone robot never waits; a
+full queue refuses new requests at once (503 with Retry-After), so nothing hangs."""
 
 from __future__ import annotations
 
@@ -74,6 +75,8 @@ class ActionServer:
         self.max_sessions = max_sessions
         self._sessions_lock = threading.Lock()
         self.batches: list[int] = []  # sizes of the batches run (for tests and the benchmark)
+        self.in_flight = 0
+        self._flight_lock = threading.Lock()
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, daemon=True)
         self._worker.start()
@@ -109,11 +112,19 @@ class ActionServer:
         if state.shape != (self.state_dim,):
             raise BadInput(f"observation.state has {state.size} values; this policy expects {self.state_dim}")
         future: Future = Future()
+        with self._flight_lock:
+            self.in_flight += 1  # before the worker can see the request
+        future.add_done_callback(self._landed)
         try:
             self.queue.put_nowait(_Request(image, text, state.astype(np.float32), future))
         except queue.Full:
+            future.cancel()  # lands it
             raise Busy("act", retry_after=0.05) from None
         return future
+
+    def _landed(self, _: Future) -> None:
+        with self._flight_lock:
+            self.in_flight -= 1
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -123,7 +134,7 @@ class ActionServer:
                 continue
             batch = [first]
             deadline = time.monotonic() + self.wait_s
-            while len(batch) < self.max_batch:
+            while len(batch) < min(self.max_batch, self.in_flight):
                 remaining = deadline - time.monotonic()
                 try:
                     batch.append(
