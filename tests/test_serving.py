@@ -312,3 +312,14 @@ def test_serve_command_refuses_an_open_public_server(monkeypatch, capsys, tmp_pa
     assert "without a token: set EMBODIEDGPT_API_TOKEN" in capsys.readouterr().err
     assert main(["serve", "--model", str(tmp_path / "none")]) == 2
     assert "not a saved EmbodiedGPT model" in capsys.readouterr().err
+
+
+def test_a_missing_serving_package_names_the_extra(monkeypatch, capsys, tmp_path):
+    import importlib.util
+
+    from embodiedgpt.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "gradio" else real(name, *a))
+    assert main(["webui", "--model", str(tmp_path)]) == 2
+    assert "gradio is not installed: pip install 'embodiedgpt[serve]'" in capsys.readouterr().err

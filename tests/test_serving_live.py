@@ -103,7 +103,7 @@ def test_schemathesis_finds_no_server_error(served):
     assert not failures, "\n".join(failures)
 
 
-def test_concurrent_clients_get_no_errors_under_load(served, tmp_path):
+def test_concurrent_clients_get_no_errors_under_load(served, tmp_path, record_property):
     picture = image(7).tolist()
     latencies: list[float] = []
     problems: list[str] = []
@@ -137,6 +137,9 @@ def test_concurrent_clients_get_no_errors_under_load(served, tmp_path):
     assert len(latencies) >= 8
     p50, p99 = np.percentile(latencies, [50, 99])
     (tmp_path / "load.json").write_text(json.dumps({"requests": len(latencies), "p50_s": p50, "p99_s": p99}))
+    record_property("act_requests", len(latencies))  # in the JUnit report, beside the printed line
+    record_property("act_p50_ms", round(1000 * p50, 1))
+    record_property("act_p99_ms", round(1000 * p99, 1))
     print(f"load test: {len(latencies)} act requests from 8 clients, p50 {1000 * p50:.1f} ms, p99 {1000 * p99:.1f} ms")
     assert p99 < 30
 

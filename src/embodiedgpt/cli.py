@@ -271,7 +271,16 @@ def server_token(host: str, no_auth: bool) -> str | None:
     return token
 
 
+def _need(module: str, extra: str) -> None:
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        raise ImportError(f"{module} is not installed: pip install 'embodiedgpt[{extra}]'")
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
+    _need("fastapi", "serve")
+    _need("uvicorn", "serve")
     import uvicorn
 
     from embodiedgpt.serving.actions import ActionServer
@@ -294,6 +303,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_webui(args: argparse.Namespace) -> int:
+    _need("gradio", "serve")
     from embodiedgpt.serving.engine import Engine
     from embodiedgpt.serving.webui import build_demo
 
