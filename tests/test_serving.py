@@ -323,3 +323,15 @@ def test_a_missing_serving_package_names_the_extra(monkeypatch, capsys, tmp_path
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "gradio" else real(name, *a))
     assert main(["webui", "--model", str(tmp_path)]) == 2
     assert "gradio is not installed: pip install 'embodiedgpt[serve]'" in capsys.readouterr().err
+
+
+def test_stop_strings_cut_the_served_answer(world):
+    client = world["client"]
+    whole = chat(client, "Describe the scene.", max_tokens=16).json()["choices"][0]["message"]["content"]
+    assert len(whole) >= 4, whole  # greedy: the same text every time
+    stop = whole[len(whole) // 2 :][:2]
+    cut = chat(client, "Describe the scene.", max_tokens=16, stop=[stop]).json()["choices"][0]["message"]["content"]
+    assert cut == whole[: whole.find(stop)].rstrip()
+    streamed = chat(client, "Describe the scene.", max_tokens=16, stop=stop, stream=True).text
+    pieces = [json.loads(line[6:]) for line in streamed.splitlines() if line.startswith("data: {")]
+    assert "".join(p["choices"][0]["delta"].get("content", "") for p in pieces) == cut
