@@ -3,6 +3,7 @@ It talks to the same Engine as the REST server, so both serve one model with one
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,7 @@ def _conversation(history: list[dict[str, Any]], message: str) -> list[Message]:
 
 
 def build_demo(engine: Engine, *, max_new_tokens: int = 128) -> Any:
+    os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")  # no calls home from a lab machine
     import gradio as gr
 
     def chat(message: str, history: list[dict[str, Any]], image: np.ndarray | None, video: str | None) -> Any:
@@ -80,7 +82,7 @@ def build_demo(engine: Engine, *, max_new_tokens: int = 128) -> Any:
 
     examples = Path(tempfile.mkdtemp(prefix="embodiedgpt-webui-"))
     scene = example_scene(examples / "table.png")
-    with gr.Blocks(title=TITLE) as demo:
+    with gr.Blocks(title=TITLE, analytics_enabled=False) as demo:
         gr.Markdown(f"# {TITLE}\nUpload an image or a video, chat about it, or ask for a step-by-step plan.")
         with gr.Row():
             with gr.Column(scale=1):
