@@ -49,9 +49,10 @@ _CHECKED_FIELDS = ("hidden_size", "num_hidden_layers", "num_attention_heads", "n
 
 
 def build_language_model(config: LanguageConfig, *, load_pretrained: bool = True) -> LlamaForCausalLM:
-    """A LlamaForCausalLM: from `config.pretrained_path` (a local HF folder) when set and asked for, else fresh."""
+    """A LlamaForCausalLM: from `config.pretrained_path` (a local HF folder) when set and asked for, else fresh,
+    built directly in `config.dtype` (a 7B model in half precision never holds a float32 copy)."""
     if not (config.pretrained_path and load_pretrained):
-        return LlamaForCausalLM(hf_language_config(config))
+        return LlamaForCausalLM._from_config(hf_language_config(config), dtype=getattr(torch, config.dtype))
     path = Path(config.pretrained_path)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"language.pretrained_path {path} is not a Hugging Face model folder (no config.json)")

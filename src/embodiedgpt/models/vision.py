@@ -102,7 +102,7 @@ class VisionEncoder(nn.Module):
     def __init__(self, config: VisionConfig) -> None:
         super().__init__()
         self.config = config
-        self.vit = Blip2VisionModel(hf_vision_config(config))
+        self.vit = Blip2VisionModel._from_config(hf_vision_config(config), dtype=getattr(torch, config.dtype))
         self.video_patch_embedding = VIDEO_EMBEDDINGS[config.video_embedding](config)
         self.video_patch_embedding.inflate_from(self.vit.embeddings)
 
