@@ -137,3 +137,9 @@ def test_plan_pairs_precision_recall_and_exact_match():
     assert summary["parse_rate"] == pytest.approx(2 / 3)
     assert summary["precision"] == pytest.approx(5 / 6) and summary["recall"] == pytest.approx(5 / 9)
     assert summary["exact_match"] == pytest.approx(1 / 3)
+
+
+def test_cider_on_one_image_says_why_it_is_zero():
+    scores = score_captions(REFERENCES, {1: PREDICTIONS[1]}, meteor=False)
+    assert scores.corpus["CIDEr"] == 0.0 and "single image" in scores.notes[0]
+    assert not score_captions(REFERENCES, PREDICTIONS, meteor=False).notes

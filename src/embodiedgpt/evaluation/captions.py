@@ -69,6 +69,7 @@ class CaptionScores:
     per_item: dict[Any, dict[str, float]]  # item -> metric -> its own score
     skipped: dict[str, str] = field(default_factory=dict)  # metric -> why it did not run
     tokenizer: str = "ptb-java"
+    notes: list[str] = field(default_factory=list)
 
 
 def score_captions(
@@ -130,7 +131,10 @@ def score_captions(
 
         total, items = Spice().compute_score(gts, res)
         record("SPICE", total, [item["All"]["f"] for item in items])
-    return CaptionScores(corpus, per_item, skipped, "ptb-java" if use_java else "python-ptb-style (no Java)")
+    notes = []
+    if len(keys) == 1:  # idf = log(#images) - log(df) is 0 for every n-gram of a one-image corpus
+        notes.append("CIDEr-D is 0 on a single image: its document frequencies need a corpus of several")
+    return CaptionScores(corpus, per_item, skipped, "ptb-java" if use_java else "python-ptb-style (no Java)", notes)
 
 
 def load_coco_captions(path: str | Path) -> tuple[dict[int, str], dict[int, list[str]]]:

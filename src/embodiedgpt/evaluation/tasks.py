@@ -69,6 +69,7 @@ def evaluate_captions(
             **scores.corpus,
             "skipped": scores.skipped,
             "tokenizer": scores.tokenizer,
+            "notes": scores.notes,
         }
         for image_id, values in scores.per_item.items():
             row = per_image.setdefault(image_id, {"image_id": image_id, "references": references[image_id]})
@@ -77,6 +78,7 @@ def evaluate_captions(
     corpus = {name: {m: row[m] for m in metrics if m in row} for name, row in summary.items()}
     skipped = {m: why for row in summary.values() for m, why in row["skipped"].items()}
     notes = [f"{m} skipped: {why}" for m, why in skipped.items()]
+    notes += sorted({note for row in summary.values() for note in row["notes"]})
     notes.append(f"tokenizer: {next(iter(summary.values()))['tokenizer']}; scores x 100")
     shown = [m for m in ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr") if m in metrics]
     write_report(
