@@ -256,9 +256,12 @@ def test_a_full_server_answers_503_with_retry_after(world, tmp_path):
     engine.admission.inside = engine.admission.limit  # every generation slot taken
     try:
         response = chat(client, "hi")
+        streamed = chat(client, "hi", stream=True)  # refused before the stream starts, not inside it
     finally:
         engine.admission.inside = 0
     assert response.status_code == 503 and response.headers["retry-after"] == "1"
+    assert streamed.status_code == 503 and streamed.json()["error"]["type"] == "server_busy"
+    assert chat(client, "hi", stream=True).status_code == 200  # the slot was given back
     small = ActionServer(engine, world["root"] / "policy", queue_size=2)
     try:
         with engine.lock, pytest.raises(Busy):  # the worker holds one batch at most; the queue fills up

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import torch
@@ -91,8 +91,8 @@ class Engine:
         from transformers import TextIteratorStreamer
 
         assert self.processor is not None
-        admission = self.admission.enter("generation")
-        admission.__enter__()  # raises Busy here, before the response starts
+        held = ExitStack()
+        held.enter_context(self.admission.enter("generation"))  # raises Busy here, before the response starts
         streamer = TextIteratorStreamer(self.processor.tokenizer, skip_prompt=False, skip_special_tokens=True)
         result: list[Reply | BaseException] = []
 
@@ -114,7 +114,7 @@ class Engine:
                     raise result[0]
                 yield result[0]
             finally:
-                admission.__exit__(None, None, None)
+                held.close()
 
         return pieces()
 
