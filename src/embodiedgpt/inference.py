@@ -3,7 +3,6 @@ task (caption, VQA, plan, chat) and generate an answer."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -11,7 +10,7 @@ from typing import Any, Literal
 import torch
 
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
-from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message
+from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message, cut_at_stop
 from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PRETRAIN_PROMPT, VIDEO_CAPTION_PROMPTS, grounded
 from embodiedgpt.processing.video import VIDEO_SUFFIXES, read_image, read_video
 
@@ -108,12 +107,6 @@ def generate_reply(
     eos = processor.tokenizer.eos_token_id
     ended = ids.shape[1] < options.max_new_tokens or (eos is not None and int(ids[0, -1]) == eos)
     return Reply(text, int(inputs["input_ids"].shape[1]), int(ids.shape[1]), not ended)
-
-
-def cut_at_stop(text: str, stop: Sequence[str]) -> str:
-    """`text` up to the first of the `stop` strings (it is not included)."""
-    cut = min([i for i in (text.find(s) for s in stop if s) if i >= 0], default=len(text))
-    return text[:cut].rstrip()
 
 
 def respond(

@@ -40,6 +40,18 @@ ImageLike = Image.Image | np.ndarray | torch.Tensor
 Truncation = Literal["error", "right"]
 
 
+def first_stop(text: str, stops: Sequence[str]) -> int | None:
+    """Where the first of the (non-empty) `stops` begins in `text`, or None."""
+    found = [i for i in (text.find(s) for s in stops if s) if i >= 0]
+    return min(found) if found else None
+
+
+def cut_at_stop(text: str, stops: Sequence[str]) -> str:
+    """`text` up to the first of the `stops` (not included)."""
+    cut = first_stop(text, stops)
+    return (text if cut is None else text[:cut]).rstrip()
+
+
 @dataclass
 class Message:
     role: Literal["human", "assistant"]
@@ -331,8 +343,7 @@ class EmbodiedGPTProcessor:
         """Generated ids -> text, cut at the first stop string."""
         text = self.tokenizer.decode(list(ids), skip_special_tokens=True)
         assert isinstance(text, str)
-        cut = min([i for i in (text.find(s) for s in STOP_STRINGS) if i >= 0], default=len(text))
-        return text[:cut].strip()
+        return cut_at_stop(text, STOP_STRINGS).strip()
 
     # --- persistence ---------------------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> None:

@@ -13,7 +13,7 @@ import torch
 from embodiedgpt.inference import GenerationOptions, Reply, Visual, generate_reply, plan_prompt
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing.plans import Plan, PlanParseError, parse_plan
-from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message
+from embodiedgpt.processing.processor import STOP_STRINGS, EmbodiedGPTProcessor, Message, first_stop
 
 
 class Busy(RuntimeError):
@@ -130,14 +130,12 @@ class Engine:
 def streamed_text(streamer: Iterator[str], stop: tuple[str, ...]) -> Iterator[str]:
     """The streamer's text up to the template's separators and the stop strings, held back while a stop string
     may still be forming, so no piece of one is ever sent."""
-    from embodiedgpt.processing.processor import STOP_STRINGS
-
     stops = [s for s in (*STOP_STRINGS, *stop) if s]
     sent, text = 0, ""
     for piece in streamer:
         text = (text + piece).lstrip()  # the reply starts after "Assistant:"; its leading space is not sent
-        cut = min([i for i in (text.find(s) for s in stops) if i >= 0], default=-1)
-        if cut >= 0:
+        cut = first_stop(text, stops)
+        if cut is not None:
             final = text[:cut].rstrip()
             if len(final) > sent:
                 yield final[sent:]
