@@ -164,7 +164,8 @@ def test_fine_tuning_trains_a_copy_of_the_queries_and_leaves_the_model_alone(mod
     tuned = ClosedLoopPolicy(extractor, head, "left", instance=instance).select_action(obs)
     frozen = ClosedLoopPolicy(extractor, head, "left").select_action(obs)
     assert tuned.shape == (2, 4) and not np.allclose(tuned, frozen)
-    save_policy(tmp_path / "tuned", head, {"variant": "embodiedgpt", "camera": "left", "finetune": "queries"}, instance)
+    info = {"variant": "embodiedgpt", "camera": "left", "finetune": "queries"}
+    save_policy(tmp_path / "tuned", head, info, instance, extractor.global_encoder)
     np.testing.assert_allclose(load_policy(tmp_path / "tuned", extractor).select_action(obs), tuned, rtol=1e-5)
     with pytest.raises(ValueError, match="trained on embodiedgpt features, not r3m"):
         load_policy(tmp_path / "tuned", FeatureExtractor("r3m", GlobalEncoder(TINY)))
@@ -189,3 +190,6 @@ def test_a_policy_on_a_random_global_encoder_reloads_with_that_encoder(tmp_path)
     torch.manual_seed(1)  # another random ResNet: loading must replace its weights with the saved ones
     elsewhere = FeatureExtractor("r3m", GlobalEncoder(TINY))
     np.testing.assert_allclose(load_policy(tmp_path / "p", elsewhere).select_action(obs), expected, rtol=1e-5)
+    save_policy(tmp_path / "without", head, {"variant": "r3m", "camera": "left"})
+    with pytest.raises(ValueError, match="random global encoder was not saved"):
+        load_policy(tmp_path / "without", elsewhere)

@@ -214,11 +214,17 @@ def save_policy(
     write_text_atomic(directory / POLICY_FILE, json.dumps(payload, indent=2) + "\n")
 
 
-def load_policy_head(directory: Path) -> tuple[PolicyHead, dict[str, Any]]:
+def read_policy_info(directory: Path) -> dict[str, Any]:
+    """policy.json of a saved policy: its dimensions, policy config and where its features came from."""
     for name in (POLICY_FILE, HEAD_FILE):
         if not (directory / name).is_file():
             raise FileNotFoundError(f"{directory} is not a saved policy: {name} is missing")
-    info = json.loads((directory / POLICY_FILE).read_text())
+    info: dict[str, Any] = json.loads((directory / POLICY_FILE).read_text())
+    return info
+
+
+def load_policy_head(directory: Path) -> tuple[PolicyHead, dict[str, Any]]:
+    info = read_policy_info(directory)
     head = PolicyHead(info["input_dim"], info["action_dim"], PolicyConfig(**info["policy"]))
     head.load_state_dict(load_file(str(directory / HEAD_FILE)))
     return head.eval(), info
@@ -231,6 +237,8 @@ def load_policy(directory: Path, extractor: FeatureExtractor) -> ClosedLoopPolic
         raise ValueError(f"{directory} was trained on {info['variant']} features, not {extractor.variant.name}")
     if (directory / GLOBAL_FILE).is_file():
         extractor.global_encoder.load_state_dict(load_file(str(directory / GLOBAL_FILE)))
+    elif not extractor.global_encoder.pretrained:  # another random ResNet would give other features
+        raise ValueError(f"{directory}: the policy's random global encoder was not saved with it ({GLOBAL_FILE})")
     instance = None
     if info.get("finetune", "none") != "none":
         if extractor.instance is None or not (directory / INSTANCE_FILE).is_file():

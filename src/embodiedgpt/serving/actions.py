@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from embodiedgpt.control.bc import load_policy, load_policy_head
+from embodiedgpt.control.bc import load_policy, read_policy_info
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig
 from embodiedgpt.serving.engine import Busy, Engine
@@ -52,19 +52,17 @@ class ActionServer:
         queue_size: int = 64,
         max_sessions: int = 1024,
     ) -> None:
-        head, info = load_policy_head(Path(policy_dir))
-        encoder = GlobalEncoder(PolicyConfig(**info["policy"]))
+        info = read_policy_info(Path(policy_dir))
         extractor = FeatureExtractor(
             info.get("variant", "embodiedgpt"),
-            encoder,
+            GlobalEncoder(PolicyConfig(**info["policy"])),
             engine.model,
             pooling=info.get("pooling", "flatten"),
             projected=bool(info.get("projected", False)),
         )
-        if not encoder.pretrained and not (Path(policy_dir) / "global_encoder.safetensors").is_file():
-            raise ValueError(f"{policy_dir}: the policy's random global encoder was not saved with it")
         policy = load_policy(Path(policy_dir), extractor)
-        self.engine, self.extractor, self.head, self.instance = engine, extractor, policy.head, policy.instance
+        head = policy.head
+        self.engine, self.extractor, self.head, self.instance = engine, extractor, head, policy.instance
         self.state_dim = head.input_dim - extractor.dim
         self.action_dim = head.action_dim
         if self.state_dim < 0:
