@@ -30,7 +30,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from embodiedgpt.inference import GenerationOptions, Reply
 from embodiedgpt.serving.actions import ActionServer
-from embodiedgpt.serving.chat import chat_input, read_frames, visual_from_frames
+from embodiedgpt.serving.chat import chat_input, read_frames, token_budget, visual_from_frames
 from embodiedgpt.serving.engine import Busy, Engine
 from embodiedgpt.serving.inputs import BadInput, Limits, array_from_json, image_from_url, observation_image
 from embodiedgpt.serving.schemas import (
@@ -41,6 +41,8 @@ from embodiedgpt.serving.schemas import (
     PlanRequest,
     PlanResponse,
 )
+
+PLAN_TOKENS = 160  # a plan's default length in tokens
 
 
 def error_response(status: int, message: str, kind: str, headers: dict[str, str] | None = None) -> JSONResponse:
@@ -214,9 +216,7 @@ def create_app(
         frames = None if body.frames is None else read_frames(body.frames, "frames", limits)
         visual = visual_from_frames(processor, frames, image)
         assert visual is not None
-        max_tokens = body.max_tokens or 160
-        if max_tokens > limits.max_new_tokens:
-            raise BadInput(f"max_tokens: {max_tokens} is over this server's limit of {limits.max_new_tokens}")
+        max_tokens = token_budget(body.max_tokens, PLAN_TOKENS, limits)
         text, parsed, problem = engine.plan(visual, body.task.strip(), GenerationOptions(max_new_tokens=max_tokens))
         return PlanResponse(
             plan=text, parsed=None if parsed is None else ParsedPlan(**parsed.to_dict()), parse_error=problem

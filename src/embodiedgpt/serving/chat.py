@@ -40,12 +40,19 @@ def read_frames(urls: list[str], where: str, limits: Limits) -> list[np.ndarray]
     return [image_from_url(u, f"{where}[{i}]", limits) for i, u in enumerate(urls)]
 
 
+def token_budget(requested: int | None, default: int, limits: Limits) -> int:
+    """The tokens a request may generate: what it asks for (or `default`), refused over the server's limit."""
+    max_tokens = requested or default
+    if max_tokens > limits.max_new_tokens:
+        raise BadInput(f"max_tokens: {max_tokens} is over this server's limit of {limits.max_new_tokens}")
+    return max_tokens
+
+
 def options_of(request: ChatRequest, limits: Limits) -> GenerationOptions:
     if request.n != 1:
         raise BadInput("n: only one choice per request is generated (n=1)")
-    max_tokens = request.max_completion_tokens or request.max_tokens or min(DEFAULT_MAX_TOKENS, limits.max_new_tokens)
-    if max_tokens > limits.max_new_tokens:
-        raise BadInput(f"max_tokens: {max_tokens} is over this server's limit of {limits.max_new_tokens}")
+    requested = request.max_completion_tokens or request.max_tokens
+    max_tokens = token_budget(requested, min(DEFAULT_MAX_TOKENS, limits.max_new_tokens), limits)
     stop = [request.stop] if isinstance(request.stop, str) else list(request.stop or [])
     if len(stop) > MAX_STOP or not all(s for s in stop):
         raise BadInput(f"stop: up to {MAX_STOP} non-empty strings")
