@@ -34,15 +34,16 @@ def write_text_atomic(path: str | Path, text: str) -> None:
         tmp.write_text(text)
 
 
-def read_json(path: str | Path, what: str) -> Any:
-    """The parsed JSON of `path` (`what` names it in the errors: "config file", ...)."""
+def read_json(path: str | Path, what: str, error: type[ValueError] = ValueError) -> Any:
+    """The parsed JSON of `path` (`what` names it when it is missing: "config file", ...); broken JSON raises
+    `error`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
     try:
         return json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path} is not valid JSON: {error}") from error
+    except json.JSONDecodeError as problem:
+        raise error(f"{path}: not valid JSON ({problem})") from problem
 
 
 def read_jsonl(

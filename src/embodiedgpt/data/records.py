@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from embodiedgpt.fileio import read_jsonl
+from embodiedgpt.fileio import read_json, read_jsonl
 from embodiedgpt.processing.processor import Message
 
 Role = Literal["human", "assistant"]
@@ -62,12 +62,7 @@ class Record:
 
 
 def _load_json(path: Path) -> Any:
-    if not path.is_file():
-        raise FileNotFoundError(f"dataset file not found: {path}")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise RecordFormatError(f"{path}: not JSON ({error})") from error
+    return read_json(path, "dataset file", RecordFormatError)
 
 
 def _json_array(path: Path, what: str) -> Iterator[tuple[str, Any]]:
