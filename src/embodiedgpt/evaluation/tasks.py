@@ -55,9 +55,10 @@ def evaluate_captions(
     jobs = [Job(str(i), caption_prompt("image"), image=images / files[i]) for i in ids]
     generated = _answers(models, jobs, out, options or GenerationOptions(max_new_tokens=40), progress)
     outputs = {name: {int(k): v for k, v in answers.items()} for name, answers in generated.items()}
+    chosen = set(ids)
     for name, path in (predictions or {}).items():
         loaded = load_coco_results(path)
-        outputs[name] = {i: c for i, c in loaded.items() if limit is None or i in set(ids)}
+        outputs[name] = {i: c for i, c in loaded.items() if limit is None or i in chosen}
     if not outputs:
         raise ValueError("nothing to evaluate: give --model and/or --predictions")
     summary: dict[str, Any] = {}
@@ -227,7 +228,7 @@ def evaluate_planning(
     summary = {}
     for name, answers in generated.items():
         scores = [score_plan(answers[str(i)], ref) for i, ref in enumerate(references)]
-        for row, i, score in zip(rows, range(len(rows)), scores, strict=True):
+        for i, (row, score) in enumerate(zip(rows, scores, strict=True)):
             row[name] = {"plan": answers[str(i)], **score.to_dict()}
         summary[name] = summarise_plans(scores)
     metrics = ["parse_rate", "precision", "recall", "f1", "exact_match"]
