@@ -5,16 +5,14 @@ never guessed."""
 
 from __future__ import annotations
 
-import base64
 import json
-import mimetypes
 import re
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from embodiedgpt.egocot.llm import ChatBackend, LLMError, SampleCache, Sampler, Sampling
-from embodiedgpt.evaluation.quality import CRITERIA, KEYS, QualityItem, Rating
+from embodiedgpt.evaluation.quality import CRITERIA, KEYS, QualityItem, Rating, image_data_url
 from embodiedgpt.fileio import write_text_atomic
 
 JUDGE_SAMPLING = Sampling(temperature=0.0, top_p=1.0, num_samples=1, max_tokens=200)
@@ -60,8 +58,7 @@ def parse_scores(reply: str) -> dict[str, int]:
 
 
 def judge_messages(item: QualityItem, answer: str) -> list[dict]:
-    kind = mimetypes.guess_type(item.image.name)[0] or "image/png"
-    url = f"data:{kind};base64,{base64.b64encode(item.image.read_bytes()).decode()}"
+    url = image_data_url(item.image)
     text = f"Question or task: {item.question or '(describe the image)'}\n\nAnswer to rate:\n{answer}"
     return [
         {"role": "system", "content": RUBRIC},

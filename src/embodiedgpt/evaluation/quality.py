@@ -101,7 +101,8 @@ def shuffled_codes(items: Sequence[QualityItem], seed: int) -> dict[str, dict[st
     return key
 
 
-def _data_url(path: Path) -> str:
+def image_data_url(path: Path) -> str:
+    """An image file as a data URL (inline in the rating form and in the judge's request)."""
     kind = mimetypes.guess_type(path.name)[0] or "image/png"
     return f"data:{kind};base64,{base64.b64encode(path.read_bytes()).decode()}"
 
@@ -142,7 +143,7 @@ def _form(items: Sequence[QualityItem], key: dict[str, dict[str, str]]) -> str:
             text = html.escape(item.answers[model]).replace("\n", "<br>")
             answers.append(f"<tr><th>{code}</th><td class='answer'>{text}</td>{cells}</tr>")
         blocks.append(
-            f"<section><h2>Item {html.escape(item.item)}</h2><img src='{_data_url(item.image)}' alt='item image'>"
+            f"<section><h2>Item {html.escape(item.item)}</h2><img src='{image_data_url(item.image)}' alt='item image'>"
             f"<p class='question'>{html.escape(item.question)}</p><table><tr><th></th><th>answer</th>{head}</tr>"
             f"{''.join(answers)}</table></section>"
         )
