@@ -19,11 +19,10 @@ import numpy as np
 import torch
 
 from embodiedgpt import EmbodiedGPTConfig
-from embodiedgpt.control.bc import ClosedLoopPolicy
-from embodiedgpt.control.features import FeatureExtractor
+from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
 from embodiedgpt.factory import new_model
 from embodiedgpt.keys import OBS_STATE, image_key
-from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
+from embodiedgpt.models.policy_networks import NetworkConfig
 
 PRESETS = {"demo": ("demo", 112), "paper": ("paper", 224)}
 VARIANTS = ("embodiedgpt", "no-closed-loop", "r3m")
@@ -45,7 +44,7 @@ def model_for(preset: str):
     return new_model(config)
 
 
-def rate(policy: ClosedLoopPolicy, obs: dict, steps: int) -> tuple[float, float]:
+def rate(policy: EmbodiedGPTPolicy, obs: dict, steps: int) -> tuple[float, float]:
     """(plan seconds, actions per second over `steps` steps after the planning step)."""
     policy.reset()
     start = time.perf_counter()
@@ -75,10 +74,12 @@ def main() -> None:
         }
         for dtype in (torch.float32, torch.bfloat16):
             for variant in VARIANTS:
-                encoder = GlobalEncoder(PolicyConfig(resnet_image_size=size))
-                extractor = FeatureExtractor(variant, encoder, model, dtype=dtype, plan_tokens=32)
-                head = PolicyHead(extractor.dim + 4, 4, PolicyConfig()).eval()
-                plan, hz = rate(ClosedLoopPolicy(extractor, head, "left"), obs, args.steps)
+                precision = "bf16" if dtype == torch.bfloat16 else "fp32"
+                config = EmbodiedGPTPolicyConfig(
+                    variant, state_dim=4, networks=NetworkConfig(resnet_image_size=size), precision=precision,
+                    plan_tokens=32,
+                )  # fmt: skip
+                plan, hz = rate(EmbodiedGPTPolicy(config, model).eval(), obs, args.steps)
                 rows.append((name, str(dtype).removeprefix("torch."), variant, hz, plan))
     print("| preset | dtype | variant | actions/s | plan (s, once per episode) |\n|---|---|---|---:|---:|")
     for name, dtype, variant, hz, plan in rows:

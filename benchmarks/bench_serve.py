@@ -24,18 +24,15 @@ PLAN = "Plan: grasp the handle and pull it. Actions: 1. grasp(handle) 2. pull(ha
 
 def build(root: Path) -> tuple[Path, Path]:
     from embodiedgpt import EmbodiedGPTConfig
-    from embodiedgpt.control.bc import save_policy
-    from embodiedgpt.control.features import FeatureExtractor
+    from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
     from embodiedgpt.factory import new_model
-    from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
+    from embodiedgpt.models.policy_networks import NetworkConfig
 
     model = new_model(EmbodiedGPTConfig.from_preset("demo"), seed=0)
     model.save_pretrained(root / "model")
-    config = PolicyConfig(resnet_layout="tiny", resnet_image_size=112)
-    extractor = FeatureExtractor("embodiedgpt", GlobalEncoder(config), model)
-    head = PolicyHead(extractor.dim + STATE_DIM, 4, config)
-    info = {"variant": "embodiedgpt", "camera": "left", "pooling": "flatten", "projected": False}
-    save_policy(root / "policy", head, info, global_encoder=extractor.global_encoder)
+    config = NetworkConfig(resnet_layout="tiny", resnet_image_size=112)
+    settings = EmbodiedGPTPolicyConfig(state_dim=STATE_DIM, action_dim=4, networks=config, model=str(root / "model"))
+    EmbodiedGPTPolicy(settings, model).save_pretrained(root / "policy")
     return root / "model", root / "policy"
 
 

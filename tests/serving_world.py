@@ -10,10 +10,9 @@ import numpy as np
 from PIL import Image
 
 from embodiedgpt import EmbodiedGPTConfig
-from embodiedgpt.control.bc import save_policy
-from embodiedgpt.control.features import FeatureExtractor
+from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
 from embodiedgpt.factory import new_model
-from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
+from embodiedgpt.models.policy_networks import NetworkConfig
 
 STATE_DIM, ACTION_DIM = 4, 3
 
@@ -32,9 +31,9 @@ def make_world(root: Path, preset: str = "tiny", seed: int = 0) -> tuple[Path, P
     """(model folder, policy folder): a random `preset` model and a random policy head on its features."""
     model = new_model(EmbodiedGPTConfig.from_preset(preset), seed=seed)
     model.save_pretrained(root / "model")
-    config = PolicyConfig(resnet_layout="tiny", resnet_image_size=32, hidden_sizes=(16,))
-    extractor = FeatureExtractor("embodiedgpt", GlobalEncoder(config), model)
-    head = PolicyHead(extractor.dim + STATE_DIM, ACTION_DIM, config)
-    info = {"variant": "embodiedgpt", "camera": "left", "pooling": "flatten", "projected": False}
-    save_policy(root / "policy", head, info, global_encoder=extractor.global_encoder)
+    config = NetworkConfig(resnet_layout="tiny", resnet_image_size=32, hidden_sizes=(16,))
+    settings = EmbodiedGPTPolicyConfig(
+        state_dim=STATE_DIM, action_dim=ACTION_DIM, networks=config, model=str(root / "model")
+    )
+    EmbodiedGPTPolicy(settings, model).save_pretrained(root / "policy")
     return root / "model", root / "policy"

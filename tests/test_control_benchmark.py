@@ -14,7 +14,7 @@ from safetensors.torch import load_file
 from embodiedgpt.cli import main
 from embodiedgpt.control.bc import BCConfig
 from embodiedgpt.control.benchmark import preset, run_benchmark
-from embodiedgpt.models.policy import PolicyConfig
+from embodiedgpt.models.policy_networks import NetworkConfig
 
 pytest.importorskip("metaworld")
 
@@ -26,7 +26,7 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
         "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"),
         variants=("embodiedgpt", "no-cot", "r3m"), demos=(2,), seeds=2, episodes=2, horizon=40, num_envs=1,
         plan_tokens=8, bc=BCConfig(steps=300, eval_every=150),
-        policy=PolicyConfig(resnet_layout="tiny", resnet_image_size=64),
+        networks=NetworkConfig(resnet_layout="tiny", resnet_image_size=64),
     )  # fmt: skip
     out = tmp_path / "out"
     report = run_benchmark(config, out, progress=False)
@@ -41,7 +41,7 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
         assert [row["step"] for row in cell["history"] if "success_rate" in row] == [150, 300]
         best = json.loads((out / cell["folder"] / "eval/eval_info.json").read_text())["success_rate"]
         assert best == cell["best_success"]  # the kept rollouts are the best evaluation's
-        assert (out / cell["folder"] / "policy/head.safetensors").is_file()
+        assert (out / cell["folder"] / "policy/model.safetensors").is_file()
     rows = {r["method"]: r for r in csv.DictReader((out / "table.csv").open())}
     for name in ("embodiedgpt", "r3m"):
         values = [c["best_success"] for c in cells if c["variant"] == name]
@@ -74,10 +74,11 @@ def test_a_fine_tuned_cell_saves_its_queries(tmp_path, model):
     config = preset(
         "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"), variants=("embodiedgpt",),
         demos=(1,), episodes=1, horizon=20, num_envs=1, plan_tokens=4, finetune="queries",
-        bc=BCConfig(steps=100, eval_every=100), policy=PolicyConfig(resnet_layout="tiny", resnet_image_size=64),
+        bc=BCConfig(steps=100, eval_every=100), networks=NetworkConfig(resnet_layout="tiny", resnet_image_size=64),
     )  # fmt: skip
     report = run_benchmark(config, tmp_path / "out", progress=False)
     folder = tmp_path / "out" / report["cells"][0]["folder"]
-    assert json.loads((folder / "policy/policy.json").read_text())["finetune"] == "queries"
-    assert set(load_file(str(folder / "policy/instance.safetensors"))) == {"former.query_tokens"}
+    assert json.loads((folder / "policy/config.json").read_text())["finetune"] == "queries"
+    tensors = {k for k in load_file(str(folder / "policy/model.safetensors")) if not k.startswith("head.")}
+    assert tensors == {"instance.former.query_tokens"} | {k for k in tensors if k.startswith("global_encoder.")}
     assert list((tmp_path / "out/cache/drawer-open-v3").glob("*/episode_000000_parts.safetensors"))

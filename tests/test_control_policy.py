@@ -1,27 +1,22 @@
-"""The low-level policy: the head, the global encoder, plan-queried features, behaviour cloning, the loop."""
+"""The low-level policy: the head, the global encoder, plan-queried features, the policy object, behaviour cloning."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 
-from embodiedgpt.control.bc import (
-    BCConfig,
-    ClosedLoopPolicy,
-    Demonstrations,
-    load_policy,
-    load_policy_head,
-    save_policy,
-    train_policy,
-)
+from embodiedgpt.control.bc import BCConfig, Demonstrations, train_policy
 from embodiedgpt.control.features import FeatureExtractor
-from embodiedgpt.keys import OBS_STATE, image_key
-from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
+from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
+from embodiedgpt.keys import ACTION, OBS_STATE, TASK, image_key
+from embodiedgpt.models.policy_networks import GlobalEncoder, NetworkConfig, PolicyHead
 
-TINY = PolicyConfig(resnet_layout="tiny", resnet_image_size=32)
+TINY = NetworkConfig(resnet_layout="tiny", resnet_image_size=32)
 PLAN_A = "Task: open the drawer Plan: grasp the handle and pull it. Actions: 1. grasp(handle) 2. pull(handle)"
 PLAN_B = "Task: pick up the cup Plan: grasp the cup and lift it. Actions: 1. grasp(cup) 2. lift(cup)"
 
@@ -32,7 +27,7 @@ def _images(batch: int = 2, seed: int = 0) -> np.ndarray:
 
 def test_gaussian_loss_is_the_negative_log_likelihood_and_actions_are_clipped():
     torch.manual_seed(0)
-    head = PolicyHead(6, 3, PolicyConfig(hidden_sizes=(8,)))
+    head = PolicyHead(6, 3, NetworkConfig(hidden_sizes=(8,)))
     inputs, actions = torch.randn(16, 6), torch.rand(16, 3) * 2 - 1
     mean, log_std = head(inputs)
     expected = -torch.distributions.Normal(mean, log_std.exp()).log_prob(actions).mean()
@@ -41,10 +36,10 @@ def test_gaussian_loss_is_the_negative_log_likelihood_and_actions_are_clipped():
     with torch.no_grad():
         head.net[-1].bias.fill_(5.0)
     assert head.eval().act(inputs).max() == 1.0
-    mse = PolicyHead(6, 3, PolicyConfig(loss="mse"))
+    mse = PolicyHead(6, 3, NetworkConfig(loss="mse"))
     torch.testing.assert_close(mse.loss(inputs, actions), ((mse(inputs)[0] - actions) ** 2).mean())
     with pytest.raises(ValueError, match="policy loss 'l1'"):
-        PolicyConfig(loss="l1")
+        NetworkConfig(loss="l1")
 
 
 def test_global_encoder_random_or_from_a_local_folder(tmp_path):
@@ -54,11 +49,11 @@ def test_global_encoder_random_or_from_a_local_folder(tmp_path):
     features = encoder(images)
     assert features.shape == (2, encoder.dim) == (2, 32) and not encoder.pretrained
     encoder.resnet.save_pretrained(tmp_path / "resnet")
-    loaded = GlobalEncoder(PolicyConfig(resnet_path=str(tmp_path / "resnet"), resnet_image_size=32)).eval()
+    loaded = GlobalEncoder(NetworkConfig(resnet_path=str(tmp_path / "resnet"), resnet_image_size=32)).eval()
     assert loaded.pretrained
     torch.testing.assert_close(loaded(images), features)
     with pytest.raises(FileNotFoundError, match="not a transformers ResNet folder"):
-        GlobalEncoder(PolicyConfig(resnet_path=str(tmp_path / "missing")))
+        GlobalEncoder(NetworkConfig(resnet_path=str(tmp_path / "missing")))
 
 
 def test_the_plan_changes_z_instance_and_the_open_loop_variant_ignores_it(model):
@@ -83,35 +78,82 @@ def test_the_plan_changes_z_instance_and_the_open_loop_variant_ignores_it(model)
         FeatureExtractor("oracle", encoder, model)
 
 
-def _demos(count: int = 256, seed: int = 0) -> Demonstrations:
+def _r3m(**changes) -> EmbodiedGPTPolicyConfig:
+    return EmbodiedGPTPolicyConfig("r3m", state_dim=3, action_dim=4, networks=replace(TINY, loss="mse"), **changes)
+
+
+def _demos(width: int, count: int = 256, seed: int = 0) -> Demonstrations:
     rng = torch.Generator().manual_seed(seed)
-    features, state = torch.randn(count, 10, generator=rng), torch.randn(count, 3, generator=rng)
-    weights = torch.randn(13, 4, generator=rng)
-    action = torch.tanh(torch.cat([features, state], 1) @ weights / math.sqrt(13))
+    features, state = torch.randn(count, width, generator=rng), torch.randn(count, 3, generator=rng)
+    weights = torch.randn(width + 3, 4, generator=rng)
+    action = torch.tanh(torch.cat([features, state], 1) @ weights / math.sqrt(width + 3))
     return Demonstrations(features, state, action, [None], torch.zeros(count, dtype=torch.long))
 
 
-def test_behaviour_cloning_fits_and_returns_the_best_evaluated_head(tmp_path):
+def _obs(batch: int = 2, state: int = 4) -> dict:
+    return {image_key("left"): _images(batch), OBS_STATE: np.zeros((batch, state), np.float32),
+            TASK: np.array(["t"] * batch)}  # fmt: skip
+
+
+def test_behaviour_cloning_fits_and_returns_the_best_evaluated_policy(tmp_path):
     scores = iter([0.2, 0.6, 0.4])
     seen_heads: list[dict] = []
 
-    def evaluate(head: PolicyHead) -> float:
-        assert not head.training
-        seen_heads.append({k: v.clone() for k, v in head.state_dict().items()})
+    def evaluate(policy: EmbodiedGPTPolicy) -> float:
+        assert not policy.training and not policy.head.training
+        seen_heads.append({k: v.clone() for k, v in policy.head.state_dict().items()})
         return next(scores)
 
-    config = BCConfig(steps=600, eval_every=200, batch_size=32)
-    head, result = train_policy(_demos(), config, PolicyConfig(loss="mse"), evaluate, progress=False)
+    policy = EmbodiedGPTPolicy(_r3m())
+    demos = _demos(policy.extractor.dim)
+    result = train_policy(policy, demos, BCConfig(steps=600, eval_every=200, batch_size=32), evaluate, progress=False)
     losses = [row["loss"] for row in result.history if "loss" in row]
     assert losses[-1] < losses[0] / 3
     assert (result.best_success, result.best_step, result.final_success) == (0.6, 400, 0.4)
-    for key, value in head.state_dict().items():
+    for key, value in policy.head.state_dict().items():
         torch.testing.assert_close(value, seen_heads[1][key])
-    save_policy(tmp_path / "policy", head, {"variant": "r3m"})
-    loaded, info = load_policy_head(tmp_path / "policy")
-    inputs = _demos(8, seed=1).inputs
-    torch.testing.assert_close(loaded.act(inputs), head.act(inputs))
-    assert info["variant"] == "r3m" and info["policy"]["loss"] == "mse"
+    assert not policy.global_encoder.training  # the frozen encoder never left eval mode
+    policy.save_pretrained(tmp_path / "policy")
+    loaded = EmbodiedGPTPolicy.from_pretrained(tmp_path / "policy")
+    assert loaded.config == policy.config and loaded.config.networks.loss == "mse"
+    batch = _demos(policy.extractor.dim, 8, seed=1).batch(torch.arange(8))
+    torch.testing.assert_close(loaded(batch)[0], policy(batch)[0])
+    torch.testing.assert_close(loaded.select_action(_obs(state=3)), policy.select_action(_obs(state=3)))
+
+
+def test_training_starts_from_the_seeds_head_however_the_policy_was_built():
+    demos, config = _demos(32, 64), BCConfig(steps=20, eval_every=20, batch_size=8, seed=3)
+    torch.manual_seed(0)
+    first = EmbodiedGPTPolicy(_r3m())
+    torch.manual_seed(1)
+    second = EmbodiedGPTPolicy(_r3m(), extractor=first.extractor)
+    assert not torch.equal(first.head.net[1].weight, second.head.net[1].weight)
+    for policy in (first, second):
+        train_policy(policy, demos, config, None, progress=False)
+    for key, value in first.head.state_dict().items():
+        torch.testing.assert_close(second.head.state_dict()[key], value)
+    torch.manual_seed(3)  # the seed's head is the one construction draws right after seeding
+    fresh = EmbodiedGPTPolicy(_r3m(), extractor=first.extractor).head
+    again = EmbodiedGPTPolicy(_r3m(), extractor=first.extractor).head
+    torch.manual_seed(3)
+    again.initialise()
+    for key, value in fresh.state_dict().items():
+        torch.testing.assert_close(again.state_dict()[key], value)
+
+
+def test_forward_on_raw_observations_equals_forward_on_cached_features(model):
+    policy = EmbodiedGPTPolicy(EmbodiedGPTPolicyConfig(state_dim=4, action_dim=3, networks=TINY), model).eval()
+    images, state = _images(3), torch.randn(3, 4)
+    actions = torch.rand(3, 3) * 2 - 1
+    raw = {image_key("left"): images, "text": [PLAN_A] * 3, OBS_STATE: state, ACTION: actions}
+    cached = {"observation.features": policy.extractor(images, [PLAN_A] * 3), OBS_STATE: state, ACTION: actions}
+    loss, info = policy(raw)
+    torch.testing.assert_close(loss, policy(cached)[0])
+    assert info == {"loss": pytest.approx(loss.item())}
+    expected = policy.head.act(policy.inputs(cached)).numpy()
+    np.testing.assert_allclose(policy.act(images, [PLAN_A] * 3, state), expected, rtol=1e-6)
+    with pytest.raises(ValueError, match=r"observation\.state has shape"):
+        policy.select_action(_obs(state=2))
 
 
 class CountingExtractor(FeatureExtractor):
@@ -124,72 +166,82 @@ class CountingExtractor(FeatureExtractor):
         return f"plan {self.plans} for {task}"
 
 
-def test_closed_loop_policy_plans_once_per_episode_or_every_k_steps(model):
+def test_the_policy_plans_once_per_episode_or_every_k_steps(model):
     extractor = CountingExtractor("embodiedgpt", GlobalEncoder(TINY), model)
-    head = PolicyHead(extractor.dim + 4, 4, PolicyConfig()).eval()
-    obs = {image_key("left"): _images(2), OBS_STATE: np.zeros((2, 4), np.float32), "task": np.array(["t", "t"])}
-    policy = ClosedLoopPolicy(extractor, head, "left")
-    actions = [policy.select_action(obs) for _ in range(3)]
+    config = EmbodiedGPTPolicyConfig(state_dim=4, action_dim=4, networks=TINY)
+    policy = EmbodiedGPTPolicy(config, extractor=extractor).eval()
+    actions = [policy.select_action(_obs()) for _ in range(3)]
     assert actions[0].shape == (2, 4) and extractor.plans == 2  # one plan per env, at the first step
     policy.reset()
-    policy.select_action(obs)
+    policy.select_action(_obs())
     assert extractor.plans == 4
-    single = {key: value[0] for key, value in obs.items()}
-    assert ClosedLoopPolicy(extractor, head, "left").select_action(single).shape == (4,)
+    single = {key: value[0] for key, value in _obs().items()}
+    assert EmbodiedGPTPolicy(config, extractor=extractor).select_action(single).shape == (4,)
     assert extractor.plans == 5
-    replanning = ClosedLoopPolicy(extractor, head, "left", replan_every=2)
+    replanning = EmbodiedGPTPolicy(replace(config, replan_every=2), extractor=extractor)
     for _ in range(5):
-        replanning.select_action(obs)
+        replanning.select_action(_obs())
     assert extractor.plans == 5 + 2 * 3  # steps 0, 2, 4
+    told = EmbodiedGPTPolicy(replace(config, task="open the drawer"), extractor=extractor)
+    told.select_action({k: v for k, v in _obs().items() if k != TASK})
+    assert told.texts == ["plan 12 for open the drawer", "plan 13 for open the drawer"]
+    with pytest.raises(ValueError, match="carries no task text"):
+        EmbodiedGPTPolicy(config, extractor=extractor).select_action({k: v for k, v in _obs().items() if k != TASK})
+    with pytest.raises(ValueError, match="reads embodiedgpt features, not r3m"):
+        EmbodiedGPTPolicy(replace(config, variant="r3m"), extractor=extractor)
 
 
 def test_fine_tuning_trains_a_copy_of_the_queries_and_leaves_the_model_alone(model, tmp_path):
-    extractor = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model)
+    config = EmbodiedGPTPolicyConfig(state_dim=4, action_dim=4, networks=replace(TINY, loss="mse"), finetune="queries")
+    policy = EmbodiedGPTPolicy(config, model)
     images = _images(16)
-    observed = extractor.observe(images, [PLAN_A] * 16)
+    observed = policy.extractor.observe(images, [PLAN_A] * 16)
     targets = torch.tanh(torch.randn(16, 4, generator=torch.Generator().manual_seed(0)))
     demos = Demonstrations(
         observed.global_features, torch.zeros(16, 4), targets, [PLAN_A, PLAN_B],
         torch.tensor([0] * 8 + [1] * 8), observed.tokens.half(),
     )  # fmt: skip
     before = model.former.query_tokens.detach().clone()
-    instance = extractor.instance.trainable_copy("queries")
-    assert [n for n, p in instance.named_parameters() if p.requires_grad] == ["former.query_tokens"]
-    config = BCConfig(steps=200, eval_every=200, batch_size=8)
-    head, _ = train_policy(demos, config, PolicyConfig(loss="mse"), None, instance=instance, extractor=extractor,
-                           progress=False)  # fmt: skip
-    assert not torch.equal(instance.former.query_tokens, before)
+    assert [n for n, p in policy.instance.named_parameters() if p.requires_grad] == ["former.query_tokens"]
+    train_policy(policy, demos, BCConfig(steps=200, eval_every=200, batch_size=8), None, progress=False)
+    assert not torch.equal(policy.instance.former.query_tokens, before)
+    assert not any(m.training for m in policy.instance.modules())  # the frozen former's dropout stays off
     torch.testing.assert_close(model.former.query_tokens, before)  # the shared model is untouched
-    obs = {image_key("left"): images[:2], OBS_STATE: np.zeros((2, 4), np.float32), "task": np.array(["t", "t"])}
-    tuned = ClosedLoopPolicy(extractor, head, "left", instance=instance).select_action(obs)
-    frozen = ClosedLoopPolicy(extractor, head, "left").select_action(obs)
-    assert tuned.shape == (2, 4) and not np.allclose(tuned, frozen)
-    info = {"variant": "embodiedgpt", "camera": "left", "finetune": "queries"}
-    save_policy(tmp_path / "tuned", head, info, instance, extractor.global_encoder)
-    np.testing.assert_allclose(load_policy(tmp_path / "tuned", extractor).select_action(obs), tuned, rtol=1e-5)
-    with pytest.raises(ValueError, match="trained on embodiedgpt features, not r3m"):
-        load_policy(tmp_path / "tuned", FeatureExtractor("r3m", GlobalEncoder(TINY)))
-    with_projection = extractor.instance.trainable_copy("queries+projection")
+    tuned = policy.select_action(_obs())
+    frozen = EmbodiedGPTPolicy(replace(config, finetune="none"), extractor=policy.extractor)
+    frozen.head.load_state_dict(policy.head.state_dict())
+    assert tuned.shape == (2, 4) and not np.allclose(tuned, frozen.select_action(_obs()))
+    policy.save_pretrained(tmp_path / "tuned")
+    reloaded = EmbodiedGPTPolicy.from_pretrained(tmp_path / "tuned", model)
+    np.testing.assert_allclose(reloaded.select_action(_obs()), tuned, rtol=1e-5)
+    with pytest.raises(ValueError, match="has no Embodied-former to fine-tune"):
+        EmbodiedGPTPolicy(replace(config, variant="r3m"))
+    with_projection = policy.extractor.instance.trainable_copy("queries+projection")
     assert with_projection.projection is None  # this extractor reads z, not z'
     projected = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model, projected=True)
     assert projected.dim == model.config.former.num_query_tokens * model.config.language.hidden_size + 32
     trainable = {n for n, p in projected.instance.trainable_copy("queries+projection").named_parameters()
                  if p.requires_grad}  # fmt: skip
     assert trainable == {"former.query_tokens", "projection.weight", "projection.bias"}
-    with pytest.raises(ValueError, match="fine-tuning needs the demonstrations' visual tokens"):
-        train_policy(demos, config, PolicyConfig(), None, progress=False)
+    with pytest.raises(ValueError, match="fine-tuning needs a policy with `finetune` set"):
+        train_policy(frozen, demos, BCConfig(steps=1), None, progress=False)
 
 
 def test_a_policy_on_a_random_global_encoder_reloads_with_that_encoder(tmp_path):
     torch.manual_seed(0)
-    extractor = FeatureExtractor("r3m", GlobalEncoder(TINY))
-    head = PolicyHead(extractor.dim + 4, 3, PolicyConfig(hidden_sizes=(8,)))
-    save_policy(tmp_path / "p", head, {"variant": "r3m", "camera": "left"}, global_encoder=extractor.global_encoder)
-    obs = {image_key("left"): _images(), OBS_STATE: np.zeros((2, 4), np.float32), "task": np.array(["t", "t"])}
-    expected = ClosedLoopPolicy(extractor, head, "left").select_action(obs)
+    policy = EmbodiedGPTPolicy(_r3m()).eval()
+    policy.save_pretrained(tmp_path / "p")
+    expected = policy.select_action(_obs(state=3))
     torch.manual_seed(1)  # another random ResNet: loading must replace its weights with the saved ones
-    elsewhere = FeatureExtractor("r3m", GlobalEncoder(TINY))
-    np.testing.assert_allclose(load_policy(tmp_path / "p", elsewhere).select_action(obs), expected, rtol=1e-5)
-    save_policy(tmp_path / "without", head, {"variant": "r3m", "camera": "left"})
+    np.testing.assert_allclose(EmbodiedGPTPolicy.from_pretrained(tmp_path / "p").select_action(_obs(state=3)),
+                               expected, rtol=1e-5)  # fmt: skip
+    (tmp_path / "without").mkdir()
+    (tmp_path / "without" / "config.json").write_text((tmp_path / "p" / "config.json").read_text())
+    head_only = {k: v for k, v in load_file(str(tmp_path / "p" / "model.safetensors")).items() if k.startswith("head.")}
+    save_file(head_only, str(tmp_path / "without" / "model.safetensors"))
     with pytest.raises(ValueError, match="random global encoder was not saved"):
-        load_policy(tmp_path / "without", elsewhere)
+        EmbodiedGPTPolicy.from_pretrained(tmp_path / "without")
+    with pytest.raises(FileNotFoundError, match=r"is not a saved policy: config\.json is missing"):
+        EmbodiedGPTPolicy.from_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="needs an EmbodiedGPT model folder"):
+        EmbodiedGPTPolicy(EmbodiedGPTPolicyConfig())

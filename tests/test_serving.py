@@ -181,12 +181,12 @@ def test_act_keeps_the_session_plan_and_matches_the_policy(world, monkeypatch):
     body = first.json()
     assert body["step"] == 1 and len(body["action"]) == ACTION_DIM and body["plan"]
     with torch.no_grad():
-        features = actions.extractor.features(actions.extractor.observe(picture[None], [body["plan"]]))
-        expected = actions.head.act(torch.cat([features, torch.as_tensor(state)[None]], dim=1)).numpy()[0]
+        features = actions.policy.extractor.features(actions.policy.extractor.observe(picture[None], [body["plan"]]))
+        expected = actions.policy.head.act(torch.cat([features, torch.as_tensor(state)[None]], dim=1)).numpy()[0]
     np.testing.assert_allclose(body["action"], expected, rtol=1e-4, atol=1e-6)
 
     planned = []
-    monkeypatch.setattr(actions.extractor, "text_for", lambda *a: planned.append(a) or "new plan")
+    monkeypatch.setattr(actions.policy.extractor, "text_for", lambda *a: planned.append(a) or "new plan")
     as_png = png_data_url(picture).partition(",")[2]
     second = client.post(
         "/v1/act",
@@ -246,8 +246,9 @@ def test_concurrent_steps_share_one_forward_pass(world):
     results = [f.result(timeout=30) for f in futures]
     assert max(actions.batches[before:]) > 1 and sum(actions.batches[before:]) == 12
     with torch.no_grad():
-        features = actions.extractor.features(actions.extractor.observe(np.stack(images), ["a plan"] * 12))
-        expected = actions.head.act(torch.cat([features, torch.zeros(12, STATE_DIM)], dim=1)).numpy()
+        extractor = actions.policy.extractor
+        features = extractor.features(extractor.observe(np.stack(images), ["a plan"] * 12))
+        expected = actions.policy.head.act(torch.cat([features, torch.zeros(12, STATE_DIM)], dim=1)).numpy()
     np.testing.assert_allclose(np.stack(results), expected, rtol=1e-4, atol=1e-6)
 
 

@@ -512,7 +512,7 @@ def cmd_control_benchmark(args: argparse.Namespace) -> int:
     from embodiedgpt.control.bc import BCConfig
     from embodiedgpt.control.benchmark import preset, run_benchmark
     from embodiedgpt.control.report import benchmark_table
-    from embodiedgpt.models.policy import PolicyConfig
+    from embodiedgpt.models.policy_networks import NetworkConfig
 
     config = preset(args.preset, args.suite)
     changes: dict[str, Any] = {"model": args.model, "caption_model": args.caption_model, "projected": args.projected}
@@ -527,11 +527,11 @@ def cmd_control_benchmark(args: argparse.Namespace) -> int:
     bc = config.bc
     if args.steps or args.eval_every:
         bc = BCConfig(steps=args.steps or bc.steps, eval_every=args.eval_every or bc.eval_every, lr=bc.lr)
-    policy = config.policy
+    networks = config.networks
     if args.resnet or args.loss:
-        policy = PolicyConfig(**{**policy.__dict__, "resnet_path": args.resnet or policy.resnet_path,
-                                 "loss": args.loss or policy.loss})  # fmt: skip
-    config = replace(config, bc=bc, policy=policy, **changes)
+        networks = NetworkConfig(**{**networks.__dict__, "resnet_path": args.resnet or networks.resnet_path,
+                                 "loss": args.loss or networks.loss})  # fmt: skip
+    config = replace(config, bc=bc, networks=networks, **changes)
     report = run_benchmark(config, args.out, progress=not args.quiet)
     if report["cells"]:
         print(benchmark_table(report["cells"], config.suite)[0])

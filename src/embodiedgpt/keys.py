@@ -11,3 +11,11 @@ SUCCESS = "success"
 def image_key(camera: str) -> str:
     """The observation key of one camera's image: `observation.images.<camera>`."""
     return OBS_IMAGE_PREFIX + camera
+
+
+# the cached parts of an observation, as batches of behaviour cloning carry them (control/policy.py)
+OBS_FEATURES = "observation.features"  # the frozen [z_instance, z_global]
+OBS_GLOBAL_FEATURES = "observation.global_features"  # z_global alone
+OBS_VISUAL_TOKENS = "observation.visual_tokens"  # the vision encoder's tokens, for a fine-tuned instance encoder
+FORMER_INPUT_IDS = "former_input_ids"  # the Embodied-former's text (the plan), tokenised
+FORMER_ATTENTION_MASK = "former_attention_mask"

@@ -16,25 +16,18 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import torch
 from tqdm import tqdm
 
-from embodiedgpt.control.bc import (
-    BCConfig,
-    ClosedLoopPolicy,
-    demonstration_features,
-    fingerprint,
-    save_policy,
-    train_policy,
-)
+from embodiedgpt.control.bc import BCConfig, demonstration_features, fingerprint, train_policy
 from embodiedgpt.control.evaluate import evaluate
-from embodiedgpt.control.features import FINETUNE, FeatureExtractor, Pooling, variant
+from embodiedgpt.control.features import FINETUNE, FeatureExtractor, variant
+from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig, build_extractor
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.control.report import write_benchmark_report
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.envs import PAPER_TASKS
 from embodiedgpt.fileio import write_text_atomic
-from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig, PolicyHead
+from embodiedgpt.models.policy_networks import NetworkConfig
 from embodiedgpt.runinfo import run_environment
 
 # settings that only add cells, so a finished benchmark can be extended in place
@@ -63,7 +56,7 @@ class BenchmarkConfig:
     plan_tokens: int = 96
     demos_dir: str | None = None  # <dir>/<task>: demonstrations recorded already (default: OUT/demos, recorded here)
     bc: BCConfig = field(default_factory=BCConfig)
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    networks: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
         for name in self.variants:
@@ -86,7 +79,7 @@ def preset(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
     elif name == "quick":
         config = BenchmarkConfig(
             suite, tuple(tasks[:2]), demos=(5,), views=("left",), seeds=1, episodes=4, size=64, plan_tokens=32,
-            bc=BCConfig(steps=400, eval_every=200), policy=PolicyConfig(resnet_image_size=64),
+            bc=BCConfig(steps=400, eval_every=200), networks=NetworkConfig(resnet_image_size=64),
         )  # fmt: skip
     else:
         raise ValueError(f"benchmark preset {name!r}: expected 'paper' or 'quick'")
@@ -116,21 +109,23 @@ def cells(config: BenchmarkConfig) -> list[Cell]:
     ]
 
 
-def _extractor(config: BenchmarkConfig, name: str) -> tuple[FeatureExtractor | None, str]:
-    """The variant's feature extractor, or None and why it cannot run."""
-    from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+def policy_config(config: BenchmarkConfig, name: str, view: str = "left") -> EmbodiedGPTPolicyConfig:
+    """The policy of variant `name` in this benchmark (its dimensions and task are set per cell)."""
+    folder = config.caption_model if variant(name).caption_model else config.model
+    return EmbodiedGPTPolicyConfig(
+        variant=name, camera=view, networks=config.networks, pooling=config.pooling, projected=config.projected,
+        finetune=config.finetune if variant(name).uses_former else "none", precision=config.precision,
+        plan_tokens=config.plan_tokens, model=folder if variant(name).uses_former else None,
+    )  # fmt: skip
 
+
+def _extractor(config: BenchmarkConfig, name: str) -> tuple[FeatureExtractor | None, str]:
+    """The variant's feature extractor (shared by its cells), or None and why it cannot run."""
     spec = variant(name)
-    folder = config.caption_model if spec.caption_model else config.model
-    if spec.uses_former and folder is None:
+    if spec.uses_former and (config.caption_model if spec.caption_model else config.model) is None:
         flag = "--caption-model" if spec.caption_model else "--model"
         return None, f"variant {name} needs {flag} (a saved EmbodiedGPT folder)"
-    model = EmbodiedGPTForConditionalGeneration.from_pretrained(folder) if spec.uses_former and folder else None
-    dtype = torch.bfloat16 if config.precision == "bf16" else torch.float32
-    encoder = GlobalEncoder(config.policy)
-    pooling: Pooling = "mean" if config.pooling == "mean" else "flatten"
-    options = {"pooling": pooling, "dtype": dtype, "plan_tokens": config.plan_tokens, "projected": config.projected}
-    return FeatureExtractor(name, encoder, model, **options), ""  # type: ignore[arg-type]
+    return build_extractor(policy_config(config, name)), ""
 
 
 def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
@@ -159,9 +154,9 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = 
     results = [json.loads((c.path(out) / "result.json").read_text()) for c in cells(config)
                if (c.path(out) / "result.json").is_file()]  # fmt: skip
     encoder = (
-        f"ResNet from {config.policy.resnet_path}"
-        if config.policy.resnet_path
-        else f"a randomly initialised {config.policy.resnet_layout} (no pretrained weights given: --resnet DIR)"
+        f"ResNet from {config.networks.resnet_path}"
+        if config.networks.resnet_path
+        else f"a randomly initialised {config.networks.resnet_layout} (no pretrained weights given: --resnet DIR)"
     )
     report = {"config": _jsonable(config), "environment": run_environment(), "global_encoder": encoder}
     report |= {"skipped": skipped, "cells": results}
@@ -188,45 +183,36 @@ def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: boo
 def _run_cell(
     config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, dataset: EpisodeDataset, out: Path, progress: bool
 ) -> None:
-    identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(config.policy)}
+    identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(config.networks)}
     cache = out / "cache" / cell.task / fingerprint(extractor, cell.view, identity)
     tune = config.finetune != "none" and extractor.instance is not None
     episodes = list(range(cell.demos))
     demos = demonstration_features(dataset, episodes, cell.view, extractor, cache, parts=tune, progress=progress)
-    instance = extractor.instance.trainable_copy(config.finetune) if tune and extractor.instance else None
+    policy_settings = replace(
+        policy_config(config, cell.variant, cell.view), finetune=config.finetune if tune else "none",
+        state_dim=demos.state.shape[1], action_dim=demos.action.shape[1], task=dataset.episode(0, []).task,
+    )  # fmt: skip
+    policy = EmbodiedGPTPolicy(policy_settings, extractor=extractor)
     directory = cell.path(out)
     seed = EVAL_SEED + 1000 * cell.seed
-    task_text = dataset.episode(0, []).task
 
     shutil.rmtree(directory / "evals", ignore_errors=True)
     rollouts: list[Path] = []  # one folder of videos per evaluation, in order
 
-    def evaluate_head(head: PolicyHead) -> float:
-        policy = ClosedLoopPolicy(extractor, head, cell.view, instance=instance, task_text=task_text)
+    def evaluate_policy(trained: EmbodiedGPTPolicy) -> float:
         rollouts.append(directory / "evals" / f"{len(rollouts):03d}")
         result = evaluate(
-            policy, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
+            trained, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
             num_envs=config.num_envs, out=rollouts[-1], max_videos=1, horizon=config.horizon, progress=False,
         )  # fmt: skip
         return result.success_rate
 
-    bc = replace(config.bc, seed=cell.seed)
-    head, result = train_policy(
-        demos, bc, config.policy, evaluate_head, instance=instance, extractor=extractor, progress=progress
-    )
+    result = train_policy(policy, demos, replace(config.bc, seed=cell.seed), evaluate_policy, progress=progress)
     evaluated = [row["step"] for row in result.history if "success_rate" in row]
     shutil.rmtree(directory / "eval", ignore_errors=True)
-    rollouts[evaluated.index(result.best_step)].rename(directory / "eval")  # the saved (best) head's rollouts
+    rollouts[evaluated.index(result.best_step)].rename(directory / "eval")  # the saved (best) policy's rollouts
     shutil.rmtree(directory / "evals")
-    info = {
-        "variant": cell.variant,
-        "camera": cell.view,
-        "task": cell.task,
-        "finetune": config.finetune if tune else "none",
-        "pooling": extractor.pooling,
-        "projected": extractor.projected,
-    }
-    save_policy(directory / "policy", head, info, instance, extractor.global_encoder)
+    policy.save_pretrained(directory / "policy")
     row = asdict(cell) | result.to_dict() | {"plans": demos.texts[:3]}
     row["folder"] = str(directory.relative_to(out))
     write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done

@@ -27,7 +27,7 @@ from torch import nn
 
 from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
-from embodiedgpt.models.policy import GlobalEncoder
+from embodiedgpt.models.policy_networks import GlobalEncoder
 from embodiedgpt.processing.processor import Message
 
 TextSource = Literal["plan", "task"] | None
@@ -126,7 +126,7 @@ class FeatureExtractor:
         self.instance = None
         if self.model is not None:
             projection = self.model.language_projection if projected else None
-            self.instance = InstanceEncoder(self.model.former, projection, pooling)
+            self.instance = InstanceEncoder(self.model.former, projection, pooling).eval()
         self.global_encoder = global_encoder.eval().to(dtype)
         self.pooling = pooling
         self.projected = projected

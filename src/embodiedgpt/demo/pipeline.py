@@ -247,7 +247,7 @@ class Demo:
 
     def _control(self, results: dict[str, Any]) -> dict[str, Any]:
         from embodiedgpt.control.benchmark import BenchmarkConfig, run_benchmark
-        from embodiedgpt.models.policy import PolicyConfig
+        from embodiedgpt.models.policy_networks import NetworkConfig
 
         c = self.config
         config = BenchmarkConfig(
@@ -265,7 +265,7 @@ class Demo:
             plan_tokens=c.plan_tokens,
             demos_dir=str(self.out / "demos"),
             bc=BCConfig(steps=c.bc_steps, eval_every=c.bc_eval_every or c.bc_steps, seed=c.seed),
-            policy=PolicyConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size),
+            networks=NetworkConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size),
         )
         report = run_benchmark(config, self.out / "control", progress=self.progress)
         return {"cells": report["cells"], "skipped": report["skipped"], "global_encoder": report["global_encoder"]}

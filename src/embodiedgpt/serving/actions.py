@@ -18,9 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from embodiedgpt.control.bc import load_policy, read_policy_info
-from embodiedgpt.control.features import FeatureExtractor
-from embodiedgpt.models.policy import GlobalEncoder, PolicyConfig
+from embodiedgpt.control.policy import EmbodiedGPTPolicy
 from embodiedgpt.serving.engine import Busy, Engine
 from embodiedgpt.serving.inputs import BadInput
 
@@ -52,21 +50,9 @@ class ActionServer:
         queue_size: int = 64,
         max_sessions: int = 1024,
     ) -> None:
-        info = read_policy_info(Path(policy_dir))
-        extractor = FeatureExtractor(
-            info.get("variant", "embodiedgpt"),
-            GlobalEncoder(PolicyConfig(**info["policy"])),
-            engine.model,
-            pooling=info.get("pooling", "flatten"),
-            projected=bool(info.get("projected", False)),
-        )
-        policy = load_policy(Path(policy_dir), extractor)
-        head = policy.head
-        self.engine, self.extractor, self.head, self.instance = engine, extractor, head, policy.instance
-        self.state_dim = head.input_dim - extractor.dim
-        self.action_dim = head.action_dim
-        if self.state_dim < 0:
-            raise ValueError(f"{policy_dir}: its head takes {head.input_dim} inputs, fewer than the features")
+        self.engine = engine
+        self.policy = EmbodiedGPTPolicy.from_pretrained(Path(policy_dir), engine.model)
+        self.state_dim, self.action_dim = self.policy.config.state_dim, self.policy.config.action_dim
         self.max_batch, self.wait_s = max_batch, wait_s
         self.queue: queue.Queue[_Request] = queue.Queue(maxsize=queue_size)
         self.sessions: OrderedDict[str, Session] = OrderedDict()
@@ -93,10 +79,11 @@ class ActionServer:
             raise BadInput(f"session {session_id!r} is new: its first step needs 'task'")
         goal = task if task is not None else current.task  # type: ignore[union-attr]
         if plan is not None:
-            text: str | None = plan if self.extractor.variant.text == "plan" else self.extractor.text_for(image, goal)
+            reads_plan = self.policy.extractor.variant.text == "plan"
+            text: str | None = plan if reads_plan else self.policy.text_for(image, goal)
         else:
             with self.engine.admission.enter("planning"), self.engine.lock:
-                text = self.extractor.text_for(image, goal)
+                text = self.policy.text_for(image, goal)
         made = Session(goal, text)
         with self._sessions_lock:
             self.sessions[session_id] = made
@@ -149,11 +136,9 @@ class ActionServer:
             groups.setdefault(request.image.shape, []).append(request)
         for group in groups.values():
             try:
-                with torch.no_grad(), self.engine.lock:
-                    observed = self.extractor.observe(np.stack([r.image for r in group]), [r.text for r in group])
-                    features = self.extractor.features(observed, self.instance)
-                    state = torch.as_tensor(np.stack([r.state for r in group]))
-                    actions = self.head.act(torch.cat([features, state], dim=1)).numpy()
+                state = torch.as_tensor(np.stack([r.state for r in group]))
+                with self.engine.lock:
+                    actions = self.policy.act(np.stack([r.image for r in group]), [r.text for r in group], state)
                 self.batches.append(len(group))
                 for request, action in zip(group, actions, strict=True):
                     request.future.set_result(action)

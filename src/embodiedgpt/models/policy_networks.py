@@ -29,7 +29,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
-class PolicyConfig:
+class NetworkConfig:
     resnet_path: str | None = None  # a local transformers ResNet folder (e.g. microsoft/resnet-50 downloaded)
     resnet_layout: str = "resnet50"  # built with random weights when resnet_path is None
     resnet_image_size: int = 224
@@ -49,7 +49,7 @@ class PolicyConfig:
 class GlobalEncoder(nn.Module):
     """z_global: the pooled ResNet features of an image (B, 3, H, W) uint8 or float in [0, 1] -> (B, C)."""
 
-    def __init__(self, config: PolicyConfig) -> None:
+    def __init__(self, config: NetworkConfig) -> None:
         super().__init__()
         from transformers import ResNetConfig, ResNetModel
 
@@ -86,7 +86,7 @@ class GlobalEncoder(nn.Module):
 class PolicyHead(nn.Module):
     """g: BatchNorm over [features, proprio], the MLP, and a Gaussian or deterministic output."""
 
-    def __init__(self, input_dim: int, action_dim: int, config: PolicyConfig) -> None:
+    def __init__(self, input_dim: int, action_dim: int, config: NetworkConfig) -> None:
         super().__init__()
         self.config = config
         self.input_dim, self.action_dim = input_dim, action_dim
@@ -96,10 +96,23 @@ class PolicyHead(nn.Module):
             layers += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
         out = nn.Linear(width, action_dim * (2 if config.loss == "gaussian" else 1))
+        self.net = nn.Sequential(*layers, out)
+        self._scale_output()
+
+    def _scale_output(self) -> None:
+        out = self.net[-1]
+        assert isinstance(out, nn.Linear)
         with torch.no_grad():  # R3M: small initial actions
             out.weight.mul_(0.01)
             out.bias.zero_()
-        self.net = nn.Sequential(*layers, out)
+
+    def initialise(self) -> None:
+        """Draw the weights afresh, exactly as construction does (the same random numbers in the same order), so
+        that training starts from its seed's head however the policy was built or loaded."""
+        for module in self.net:
+            if isinstance(module, nn.Linear | nn.BatchNorm1d):
+                module.reset_parameters()
+        self._scale_output()
 
     def forward(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(mean (B, A), log_std (B, A) or None)."""
