@@ -128,7 +128,7 @@ def test_empty_prompts_and_missing_model_are_reported(model_dir, image_file, tmp
     assert main(["caption", "--model", str(tmp_path), "--image", str(image_file)]) == 2
     assert "not a saved EmbodiedGPT model" in capsys.readouterr().err
     assert main(["init", "--out", str(tmp_path / "m"), "--set", "vision.width=3"]) == 2
-    assert "unknown config key 'vision.width'" in capsys.readouterr().err
+    assert "unknown key 'vision.width'" in capsys.readouterr().err
 
 
 def test_chat_reads_turns_from_stdin_until_exit(model_dir, image_file, monkeypatch, capsys):

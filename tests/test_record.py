@@ -89,7 +89,7 @@ def test_failing_expert_is_a_clear_error_and_failures_can_be_kept(tmp_path, monk
 
 
 def test_config_errors():
-    with pytest.raises(ValueError, match="episodes 0"):
+    with pytest.raises(ValueError, match="episodes must be >= 1, got 0"):
         RecordConfig("metaworld", "drawer-open-v3", episodes=0)
     with pytest.raises(ValueError, match="cameras"):
         parse_cameras("left,,right")

@@ -135,11 +135,18 @@ def test_bad_records_stop_the_run_or_are_skipped_and_listed(world, tmp_path):
     [
         ({"stage": 5}, "stage must be one of"),
         ({"precision": "fp8"}, "precision must be one of"),
-        ({"steps": 0}, "steps must be an integer >= 1"),
-        ({"lr": -1.0}, "lr > 0"),
+        ({"steps": 0}, "steps must be >= 1, got 0"),
+        ({"lr": -1.0}, "lr must be > 0, got -1.0"),
         ({"data": ["coco"]}, "expected FORMAT:PATH"),
         ({"init": "x", "model": {"vision.dtype": "bfloat16"}}, "a model from init keeps its saved config"),
-        ({"learning_rate": 1.0}, r"unknown training config keys \['learning_rate'\]"),
+        ({"learning_rate": 1.0}, "unknown key 'learning_rate'"),
+        ({"lr": "abc"}, r"lr must be a finite number, got 'abc' \(str\)"),
+        ({"max_grad_norm": "x"}, "max_grad_norm must be a finite number"),
+        ({"betas": 5}, r"betas must be a list of 2 \(a finite number, a finite number\), got 5"),
+        ({"betas": [0.9]}, r"betas must be a list of 2 .*got \[0\.9\]"),
+        ({"betas": [0.9, 1.5]}, r"betas must each be in \[0, 1\)"),
+        ({"model": 5}, "model must be a mapping, got 5"),
+        ({"steps": "ten", "lr": "x"}, r"steps must be an integer, got 'ten' \(str\); lr must be a finite number"),
     ],
 )
 def test_bad_configs_are_named(settings, message):

@@ -1,36 +1,36 @@
-"""Dataclass configs for every part of EmbodiedGPT, and the named presets `tiny`, `demo` and `paper`.
+"""Dataclass configs for every part of EmbodiedGPT, and the named model presets `tiny`, `demo` and `paper`.
 
-A config is plain data: it round-trips through JSON (`to_dict` / `from_dict`) and is overridden field by field,
-either with nested dicts (`from_preset("tiny", vision={"hidden_size": 64})`) or with dotted keys
-(`config.with_overrides({"vision.hidden_size": 64})`, used by the CLI). Unknown keys are errors, never ignored.
+A config is plain data: it round-trips through JSON (`to_dict` / `from_dict`) and is checked, typed and overridden
+through `embodiedgpt.configuration` like every other config of the project: with nested dicts
+(`from_preset("tiny", vision={"hidden_size": 64})`) or dotted keys (`config.with_overrides({"vision.hidden_size":
+64})`, the CLI's `--set`). Unknown keys and wrong types are errors that name the field, never ignored.
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
+from embodiedgpt.configuration import Config, ConfigError, at_least, build, one_of, override, rule
 from embodiedgpt.fileio import read_json
 
 DTYPES = ("float32", "bfloat16", "float16")
 VIDEO_EMBEDDINGS = ("factorised", "joint")
 
-T = TypeVar("T")
 
-
-def _check(condition: bool, message: str) -> None:
-    if not condition:
-        raise ValueError(message)
+def _divides(config: Any, name: str, by: str) -> list[str]:
+    value, divisor = getattr(config, name), getattr(config, by)
+    return rule(value % divisor == 0, f"{name} ({value}) must be a multiple of {by} ({divisor})")
 
 
 @dataclass
-class VisionConfig:
+class VisionConfig(Config):
     """EVA-CLIP ViT in the BLIP-2 layout (39 of EVA's 40 layers) plus the Conv3D video patch embedding."""
 
+    section = "vision"
     hidden_size: int = 1408
     num_hidden_layers: int = 39
     num_attention_heads: int = 16
@@ -55,29 +55,24 @@ class VisionConfig:
     frozen: bool = True
     dtype: str = "float32"
 
-    def validate(self) -> None:
-        _check(
-            self.hidden_size % self.num_attention_heads == 0, "vision.hidden_size must divide by num_attention_heads"
-        )
-        _check(
-            self.video_embedding in VIDEO_EMBEDDINGS,
-            f"vision.video_embedding must be one of {VIDEO_EMBEDDINGS}, got {self.video_embedding!r}",
-        )
-        _check(
+    def problems(self) -> list[str]:
+        sizes = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size", "image_size")
+        found = at_least(self, 1, *sizes, "patch_size", "num_frames", "temporal_patch_size")
+        found += rule(self.layer_norm_eps > 0, f"layer_norm_eps must be > 0, got {self.layer_norm_eps}")
+        found += one_of(self, "video_embedding", VIDEO_EMBEDDINGS) + one_of(self, "dtype", DTYPES)
+        if found:  # the rules below divide by these
+            return found
+        found += _divides(self, "hidden_size", "num_attention_heads") + _divides(self, "image_size", "patch_size")
+        found += _divides(self, "num_frames", "temporal_patch_size")
+        found += rule(
             all(0 <= k <= self.num_hidden_layers for k in self.cls_layers),
-            f"vision.cls_layers must lie in 0..{self.num_hidden_layers}, got {self.cls_layers}",
+            f"cls_layers must lie in 0..{self.num_hidden_layers}, got {self.cls_layers}",
         )
-        _check(self.image_size % self.patch_size == 0, "vision.image_size must be a multiple of vision.patch_size")
-        _check(
-            self.num_frames % self.temporal_patch_size == 0,
-            f"vision.num_frames ({self.num_frames}) must be a multiple of temporal_patch_size "
-            f"({self.temporal_patch_size})",
-        )
-        _check(
+        found += rule(
             self.feature_layer == -1 or 1 <= self.feature_layer <= self.num_hidden_layers,
-            f"vision.feature_layer must be -1 or in 1..{self.num_hidden_layers}, got {self.feature_layer}",
+            f"feature_layer must be -1 or in 1..{self.num_hidden_layers}, got {self.feature_layer}",
         )
-        _check(self.dtype in DTYPES, f"vision.dtype must be one of {DTYPES}, got {self.dtype!r}")
+        return found
 
     @property
     def num_patches(self) -> int:
@@ -89,9 +84,10 @@ class VisionConfig:
 
 
 @dataclass
-class FormerConfig:
+class FormerConfig(Config):
     """The Embodied-former: an instruction-aware Q-Former (InstructBLIP layout)."""
 
+    section = "former"
     hidden_size: int = 768
     num_hidden_layers: int = 12
     num_attention_heads: int = 12
@@ -108,22 +104,26 @@ class FormerConfig:
     # release have no text path); the closed loop then cannot condition on a plan.
     text_input: bool = True
 
-    def validate(self) -> None:
-        _check(
-            self.hidden_size % self.num_attention_heads == 0, "former.hidden_size must divide by num_attention_heads"
-        )
-        _check(self.cross_attention_frequency >= 1, "former.cross_attention_frequency must be >= 1")
-        _check(self.num_query_tokens >= 1, "former.num_query_tokens must be >= 1")
-        _check(
+    def problems(self) -> list[str]:
+        sizes = ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size", "vocab_size")
+        found = at_least(self, 1, *sizes, "cross_attention_frequency", "num_query_tokens", "max_text_length")
+        found += rule(0 <= self.dropout < 1, f"dropout must be in [0, 1), got {self.dropout}")
+        found += rule(self.layer_norm_eps > 0, f"layer_norm_eps must be > 0, got {self.layer_norm_eps}")
+        if found:
+            return found
+        found += _divides(self, "hidden_size", "num_attention_heads")
+        found += rule(
             self.max_text_length <= self.max_position_embeddings,
-            "former.max_text_length must not exceed former.max_position_embeddings",
+            "max_text_length must not exceed max_position_embeddings",
         )
+        return found
 
 
 @dataclass
-class LanguageConfig:
+class LanguageConfig(Config):
     """A LLaMA decoder; `pretrained_path` loads any local Hugging Face LLaMA folder instead of building one."""
 
+    section = "language"
     hidden_size: int = 4096
     num_hidden_layers: int = 32
     num_attention_heads: int = 32
@@ -138,28 +138,35 @@ class LanguageConfig:
     frozen: bool = True
     dtype: str = "float32"
 
-    def validate(self) -> None:
-        _check(
-            self.hidden_size % self.num_attention_heads == 0, "language.hidden_size must divide by num_attention_heads"
+    def problems(self) -> list[str]:
+        sizes = ("hidden_size", "num_hidden_layers", "num_attention_heads", "num_key_value_heads", "vocab_size")
+        found = at_least(self, 1, *sizes, "intermediate_size", "max_position_embeddings") + one_of(
+            self, "dtype", DTYPES
         )
-        _check(
-            self.num_attention_heads % self.num_key_value_heads == 0,
-            "language.num_attention_heads must divide by num_key_value_heads",
+        found += rule(self.rms_norm_eps > 0 and self.rope_theta > 0, "rms_norm_eps and rope_theta must be > 0")
+        if found:
+            return found
+        return _divides(self, "hidden_size", "num_attention_heads") + _divides(
+            self, "num_attention_heads", "num_key_value_heads"
         )
-        _check(self.dtype in DTYPES, f"language.dtype must be one of {DTYPES}, got {self.dtype!r}")
 
 
 @dataclass
-class AdapterConfig:
+class AdapterConfig(Config):
     """LLaMA-Adapter-style prefix: `num_prompt_tokens` learnable prompts on each of the top `num_layers` layers."""
 
+    section = "adapter"
     enabled: bool = True
     num_layers: int = 30
     num_prompt_tokens: int = 10
 
+    def problems(self) -> list[str]:
+        return at_least(self, 1, "num_prompt_tokens")
+
 
 @dataclass
-class EmbodiedGPTConfig:
+class EmbodiedGPTConfig(Config):
+    section = "model"
     vision: VisionConfig = field(default_factory=VisionConfig)
     former: FormerConfig = field(default_factory=FormerConfig)
     language: LanguageConfig = field(default_factory=LanguageConfig)
@@ -168,26 +175,30 @@ class EmbodiedGPTConfig:
     video_token_id: int = 32001
     max_length: int = 256
 
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        self.vision.validate()
-        self.former.validate()
-        self.language.validate()
-        _check(
-            not self.adapter.enabled or 1 <= self.adapter.num_layers <= self.language.num_hidden_layers,
-            f"adapter.num_layers must be in 1..language.num_hidden_layers ({self.language.num_hidden_layers}), "
-            f"got {self.adapter.num_layers}",
+    def problems(self) -> list[str]:
+        layers = self.language.num_hidden_layers
+        found = rule(
+            not self.adapter.enabled or 1 <= self.adapter.num_layers <= layers,
+            f"adapter.num_layers must be in 1..language.num_hidden_layers ({layers}), got {self.adapter.num_layers}",
         )
         for name in ("image_token_id", "video_token_id"):
             value = getattr(self, name)
-            _check(
+            found += rule(
                 0 <= value < self.language.vocab_size,
                 f"{name}={value} is outside the language vocabulary (size {self.language.vocab_size})",
             )
-        _check(self.image_token_id != self.video_token_id, "image_token_id and video_token_id must differ")
-        _check(self.max_length >= self.num_visual_prompts + 1, "max_length must leave room for the visual prompts")
+        found += rule(self.image_token_id != self.video_token_id, "image_token_id and video_token_id must differ")
+        found += rule(
+            self.max_length >= self.num_visual_prompts + 1, "max_length must leave room for the visual prompts"
+        )
+        return found
+
+    def validate(self) -> None:
+        """Check again after fields were changed in place (a config is checked when it is built)."""
+        for part in (self.vision, self.former, self.language, self.adapter, self):
+            problems = part.problems()
+            if problems:
+                raise ConfigError(self.section, [f"{part.section}.{p}" if part is not self else p for p in problems])
 
     @property
     def num_visual_prompts(self) -> int:
@@ -195,22 +206,11 @@ class EmbodiedGPTConfig:
         return self.former.num_query_tokens + len(self.vision.cls_layers)
 
     # --- serialisation -------------------------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> EmbodiedGPTConfig:
-        data = dict(data)
-        data.pop("format_version", None)
-        kwargs: dict[str, Any] = {}
-        for f in dataclasses.fields(cls):
-            if f.name in data:
-                value = data.pop(f.name)
-                sub = _SUBCONFIGS.get(f.name)
-                kwargs[f.name] = _build(sub, value, f.name) if sub else value
-        if data:
-            raise ValueError(f"unknown config keys {sorted(data)}; expected some of {_field_names(cls)}")
-        return cls(**kwargs)
+    def from_dict(cls, data: Any) -> EmbodiedGPTConfig:
+        if isinstance(data, dict):
+            data = {k: v for k, v in data.items() if k != "format_version"}
+        return build(cls, data)
 
     def save(self, path: str | Path) -> None:
         payload = {"format_version": 1, **self.to_dict()}
@@ -220,62 +220,13 @@ class EmbodiedGPTConfig:
     def load(cls, path: str | Path) -> EmbodiedGPTConfig:
         return cls.from_dict(read_json(path, "config file"))
 
-    # --- presets and overrides -----------------------------------------------------------------------------------
+    # --- presets -------------------------------------------------------------------------------------------------
     @classmethod
     def from_preset(cls, name: str, **overrides: Any) -> EmbodiedGPTConfig:
-        """A named preset, then `overrides`: top-level fields, or sub-config names mapped to dicts of fields."""
+        """A named model preset, then `overrides`: top-level fields, or sub-config names mapped to dicts of fields."""
         if name not in PRESETS:
-            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
-        data = copy.deepcopy(PRESETS[name])
-        for key, value in overrides.items():
-            if key in _SUBCONFIGS and isinstance(value, dict):
-                unknown = set(value) - set(_field_names(_SUBCONFIGS[key]))
-                if unknown:
-                    raise ValueError(f"unknown {key} config keys {sorted(unknown)}")
-                data.setdefault(key, {}).update(value)
-            elif key in _field_names(cls):
-                data[key] = value
-            else:
-                raise ValueError(f"unknown config key {key!r}; expected some of {_field_names(cls)}")
-        return cls.from_dict(data)
-
-    def with_overrides(self, overrides: dict[str, Any]) -> EmbodiedGPTConfig:
-        """A copy with dotted-key overrides applied, e.g. {"vision.hidden_size": 64, "max_length": 128}."""
-        data = self.to_dict()
-        for dotted, value in overrides.items():
-            target = data
-            *parents, leaf = dotted.split(".")
-            for part in parents:
-                if not isinstance(target.get(part), dict):
-                    raise ValueError(f"unknown config section {part!r} in override {dotted!r}")
-                target = target[part]
-            if leaf not in target:
-                raise ValueError(f"unknown config key {dotted!r}")
-            target[leaf] = value
-        return EmbodiedGPTConfig.from_dict(data)
-
-
-_SUBCONFIGS: dict[str, type] = {
-    "vision": VisionConfig,
-    "former": FormerConfig,
-    "language": LanguageConfig,
-    "adapter": AdapterConfig,
-}
-
-
-def _field_names(cls: type) -> list[str]:
-    return [f.name for f in dataclasses.fields(cls)]
-
-
-def _build(cls: type[T], value: Any, name: str) -> T:
-    if isinstance(value, cls):
-        return value
-    if not isinstance(value, dict):
-        raise ValueError(f"config section {name!r} must be a mapping, got {type(value).__name__}")
-    unknown = set(value) - set(_field_names(cls))
-    if unknown:
-        raise ValueError(f"unknown {name} config keys {sorted(unknown)}; expected some of {_field_names(cls)}")
-    return cls(**value)
+            raise ValueError(f"unknown preset {name!r}; the model presets are {sorted(PRESETS)}")
+        return override(cls.from_dict(copy.deepcopy(PRESETS[name])), overrides)
 
 
 # Special-token ids: the project's own trained tokenizers reserve 0-5 for <pad> <s> </s> <unk> <image> <video>;

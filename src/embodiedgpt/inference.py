@@ -9,6 +9,7 @@ from typing import Any, Literal
 
 import torch
 
+from embodiedgpt.configuration import Config, at_least, greater_than, rule
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message, cut_at_stop
 from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PRETRAIN_PROMPT, VIDEO_CAPTION_PROMPTS, grounded
@@ -24,14 +25,21 @@ class Visual:
 
 
 @dataclass
-class GenerationOptions:
+class GenerationOptions(Config):
+    section = "generation"
     max_new_tokens: int = 128
     do_sample: bool = False
     temperature: float = 0.7
     top_p: float = 0.9
-    top_k: int = 20
+    top_k: int = 20  # 0: off
     seed: int | None = None
     stop: tuple[str, ...] = ()  # stop strings besides the template's "###"
+
+    def problems(self) -> list[str]:
+        problems = (
+            at_least(self, 1, "max_new_tokens") + greater_than(self, 0, "temperature") + at_least(self, 0, "top_k")
+        )
+        return problems + rule(0 < self.top_p <= 1, f"top_p must be in (0, 1], got {self.top_p}")
 
 
 def load_visual(

@@ -21,6 +21,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from embodiedgpt.configuration import Config, at_least, greater_than, seed_range
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.control.policy import EmbodiedGPTPolicy
 from embodiedgpt.data.lerobot import EpisodeDataset
@@ -40,16 +41,16 @@ LOG_EVERY = 100
 
 
 @dataclass(frozen=True)
-class BCConfig:
+class BCConfig(Config):
+    section = "behaviour cloning"
     steps: int = 20_000
     batch_size: int = 32
     lr: float = 1e-3
     eval_every: int = 1_000
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        if min(self.steps, self.batch_size, self.eval_every) < 1 or self.lr <= 0:
-            raise ValueError(f"behaviour cloning config {self}: steps, batch_size, eval_every >= 1 and lr > 0")
+    def problems(self) -> list[str]:
+        return at_least(self, 1, "steps", "batch_size", "eval_every") + greater_than(self, 0, "lr") + seed_range(self)
 
 
 @dataclass

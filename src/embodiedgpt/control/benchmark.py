@@ -18,9 +18,10 @@ from typing import Any
 
 from tqdm import tqdm
 
+from embodiedgpt.configuration import Config, at_least, one_of, rule
 from embodiedgpt.control.bc import BCConfig, demonstration_features, fingerprint, train_policy
 from embodiedgpt.control.evaluate import evaluate
-from embodiedgpt.control.features import FINETUNE, FeatureExtractor, variant
+from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, variant
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig, build_extractor
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.control.report import write_benchmark_report
@@ -36,7 +37,8 @@ EVAL_SEED = 10_000  # evaluation resets never reuse a recording seed (those coun
 
 
 @dataclass(frozen=True)
-class BenchmarkConfig:
+class BenchmarkConfig(Config):
+    section = "benchmark"
     suite: str
     tasks: tuple[str, ...]
     model: str | None = None  # the EmbodiedGPT folder (embodiedgpt, no-closed-loop)
@@ -58,17 +60,17 @@ class BenchmarkConfig:
     bc: BCConfig = field(default_factory=BCConfig)
     networks: NetworkConfig = field(default_factory=NetworkConfig)
 
-    def __post_init__(self) -> None:
-        for name in self.variants:
-            variant(name)
-        if not self.tasks or not self.demos or not self.views or self.seeds < 1 or self.episodes < 1:
-            raise ValueError("benchmark needs tasks, demos, views, seeds >= 1 and episodes >= 1")
-        if self.finetune not in FINETUNE:
-            raise ValueError(f"finetune {self.finetune!r}: expected one of {FINETUNE}")
-        if self.pooling not in ("flatten", "mean"):
-            raise ValueError(f"pooling {self.pooling!r}: expected flatten or mean")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision {self.precision!r}: expected fp32 or bf16")
+    def problems(self) -> list[str]:
+        problems = one_of(self, "suite", sorted(PAPER_TASKS))
+        problems += [f"variant {name!r}: expected one of {', '.join(VARIANTS)}" for name in self.variants
+                     if name not in VARIANTS]  # fmt: skip
+        problems += rule(bool(self.tasks and self.demos and self.views), "tasks, demos and views must not be empty")
+        problems += at_least(self, 1, "seeds", "episodes", "num_envs", "plan_tokens") + at_least(self, 8, "size")
+        problems += rule(all(n >= 1 for n in self.demos), f"demos must each be >= 1, got {self.demos}")
+        if self.horizon is not None:
+            problems += at_least(self, 1, "horizon")
+        problems += one_of(self, "finetune", FINETUNE) + one_of(self, "pooling", ("flatten", "mean"))
+        return problems + one_of(self, "precision", ("fp32", "bf16"))
 
 
 def preset(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:

@@ -27,7 +27,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from embodiedgpt.control.features import FINETUNE, FeatureExtractor, Observation, Pooling, variant
+from embodiedgpt.configuration import Config, at_least, build, one_of
+from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, Observation, Pooling, variant
 from embodiedgpt.fileio import read_json, write_text_atomic
 from embodiedgpt.keys import (
     ACTION,
@@ -48,7 +49,8 @@ PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 @dataclass
-class EmbodiedGPTPolicyConfig:
+class EmbodiedGPTPolicyConfig(Config):
+    section = "policy"
     variant: str = "embodiedgpt"
     camera: str = "left"
     state_dim: int = 0  # proprioception values per step (0: none)
@@ -63,23 +65,13 @@ class EmbodiedGPTPolicyConfig:
     task: str | None = None  # the task to plan for; default: the batch's `task` (not every vector env carries it)
     model: str | None = None  # the EmbodiedGPT folder the features come from (variants with a former)
 
-    def __post_init__(self) -> None:
-        if isinstance(self.networks, dict):
-            self.networks = NetworkConfig(**self.networks)
-        variant(self.variant)
-        problems = []
-        if self.finetune not in FINETUNE:
-            problems.append(f"finetune must be one of {FINETUNE}, got {self.finetune!r}")
-        if self.pooling not in ("flatten", "mean"):
-            problems.append(f"pooling must be 'flatten' or 'mean', got {self.pooling!r}")
-        if self.precision not in PRECISIONS:
-            problems.append(f"precision must be one of {sorted(PRECISIONS)}, got {self.precision!r}")
-        if self.state_dim < 0 or self.action_dim < 1 or self.plan_tokens < 1:
-            problems.append("state_dim must be >= 0, action_dim and plan_tokens >= 1")
-        if self.replan_every is not None and self.replan_every < 1:
-            problems.append(f"replan_every must be None or >= 1, got {self.replan_every}")
-        if problems:
-            raise ValueError("bad policy config: " + "; ".join(problems))
+    def problems(self) -> list[str]:
+        problems = one_of(self, "variant", list(VARIANTS)) + one_of(self, "finetune", FINETUNE)
+        problems += one_of(self, "pooling", ("flatten", "mean")) + one_of(self, "precision", sorted(PRECISIONS))
+        problems += at_least(self, 0, "state_dim") + at_least(self, 1, "action_dim", "plan_tokens")
+        if self.replan_every is not None:
+            problems += at_least(self, 1, "replan_every")
+        return problems
 
     @property
     def dtype(self) -> torch.dtype:
@@ -239,7 +231,7 @@ class EmbodiedGPTPolicy(nn.Module):
         if data.pop("type", None) != cls.name:
             raise ValueError(f"{directory / CONFIG_FILE} is not an {cls.name} policy config")
         data.pop("input_dim", None)
-        return EmbodiedGPTPolicyConfig(**data)
+        return build(EmbodiedGPTPolicyConfig, data)
 
     @classmethod
     def from_pretrained(

@@ -15,6 +15,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from embodiedgpt.configuration import Config, at_least, one_of, rule, seed_range
 from embodiedgpt.data.lerobot import DatasetSpec, DatasetWriter
 from embodiedgpt.envs import make_env, make_expert
 from embodiedgpt.envs.plans import demonstration_plan
@@ -27,7 +28,8 @@ class RecordingError(RuntimeError):
 
 
 @dataclass(frozen=True)
-class RecordConfig:
+class RecordConfig(Config):
+    section = "recording"
     suite: str
     task: str
     episodes: int = 25
@@ -39,13 +41,13 @@ class RecordConfig:
     render_quality: str = "fast"
     max_attempts: int | None = None  # default: 2 x episodes + 10
 
-    def __post_init__(self) -> None:
-        if self.episodes < 1:
-            raise ValueError(f"episodes {self.episodes}: expected at least 1")
-        if not self.cameras:
-            raise ValueError("cameras: expected at least one camera")
-        if self.steps_after_success < 0:
-            raise ValueError(f"steps_after_success {self.steps_after_success}: expected >= 0")
+    def problems(self) -> list[str]:
+        problems = at_least(self, 1, "episodes") + at_least(self, 8, "size") + at_least(self, 0, "steps_after_success")
+        problems += rule(bool(self.cameras), "cameras must name at least one camera") + seed_range(self)
+        problems += one_of(self, "render_quality", ("fast", "stock"))
+        if self.max_attempts is not None:
+            problems += at_least(self, 1, "max_attempts")
+        return problems
 
 
 def record(config: RecordConfig, out: str | Path, progress: bool = True) -> DatasetWriter:

@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from embodiedgpt.configuration import Config, rule
 from embodiedgpt.data.records import (
     Record,
     read_alpaca,
@@ -79,17 +80,17 @@ def expand_shards(pattern: str) -> list[Path]:
 
 
 @dataclass(frozen=True)
-class DataSource:
+class DataSource(Config):
+    section = "data source"
     format: str
     path: Path
     root: Path | None = None
     weight: float = 1.0
 
-    def __post_init__(self) -> None:
+    def problems(self) -> list[str]:
         if self.format not in FORMATS:
-            raise ValueError(f"unknown data format {self.format!r}; expected one of {sorted(FORMATS)}")
-        if not self.weight > 0:
-            raise ValueError(f"data source {self.format}:{self.path}: weight must be > 0, got {self.weight}")
+            return [f"unknown data format {self.format!r}; expected one of {sorted(FORMATS)}"]
+        return rule(self.weight > 0, f"data source {self.format}:{self.path}: weight must be > 0, got {self.weight}")
 
     @classmethod
     def parse(cls, text: str) -> DataSource:

@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from embodiedgpt.configs import PRESETS as MODEL_PRESETS
+from embodiedgpt.configuration import Config, at_least, greater_than, one_of, rule, seed_range
 from embodiedgpt.control.bc import BCConfig
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
@@ -43,7 +45,8 @@ PHASES = ("record", "egocot", "train", "plans", "control", "report")
 
 
 @dataclass(frozen=True)
-class DemoConfig:
+class DemoConfig(Config):
+    section = "demo"
     tasks: tuple[str, ...] = ("drawer-open-v3", "button-press-topdown-v3", "hammer-v3")
     episodes: int = 25  # per task
     held_out: int = 5  # per task: the last episodes, never seen by the model's training
@@ -69,13 +72,22 @@ class DemoConfig:
     precision: str = "bf16"  # of the frozen encoders in the control loop
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        if not 0 < self.held_out < self.episodes:
-            raise ValueError(f"held_out {self.held_out}: expected between 1 and episodes - 1 ({self.episodes - 1})")
-        if max(self.bc_demos) > self.episodes:
-            raise ValueError(f"bc_demos {self.bc_demos}: at most the {self.episodes} recorded episodes")
-        if self.control_view not in self.views:
-            raise ValueError(f"control_view {self.control_view!r} is not among the views {self.views}")
+    def problems(self) -> list[str]:
+        problems = rule(
+            0 < self.held_out < self.episodes,
+            f"held_out must be between 1 and episodes - 1 ({self.episodes - 1}), got {self.held_out}",
+        )
+        problems += rule(
+            bool(self.bc_demos) and max(self.bc_demos) <= self.episodes,
+            f"bc_demos must be at most the {self.episodes} recorded episodes, got {self.bc_demos}",
+        )
+        problems += rule(
+            self.control_view in self.views, f"control_view {self.control_view!r} is not among {self.views}"
+        )
+        counts = ("caption_steps", "plan_steps", "batch_size", "plan_tokens", "bc_steps", "eval_episodes", "horizon")
+        problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
+        problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
+        return problems + one_of(self, "model_preset", sorted(MODEL_PRESETS))
 
 
 PRESETS: dict[str, DemoConfig] = {

@@ -19,6 +19,7 @@ from typing import Any, Literal
 import numpy as np
 from tqdm import tqdm
 
+from embodiedgpt.configuration import Config, at_least, greater_than
 from embodiedgpt.egocot.cleaning import NO_INTERACTION_PHRASES, clean
 from embodiedgpt.egocot.clip_filter import ClipScorer
 from embodiedgpt.egocot.clips import Clip, pair_clips
@@ -36,7 +37,8 @@ KEYFRAME_VIDEO_FPS = 4
 
 
 @dataclass(frozen=True)
-class BuildConfig:
+class BuildConfig(Config):
+    section = "EgoCOT build"
     narrations: str
     videos: str
     out: str
@@ -49,6 +51,14 @@ class BuildConfig:
     caption_threshold: float = 0.2
     plan_threshold: float = 0.2
     no_interaction_phrases: tuple[str, ...] = NO_INTERACTION_PHRASES
+
+    def problems(self) -> list[str]:
+        problems = at_least(self, 8, "size") + at_least(self, 1, "shard_size")
+        if self.alpha is not None:
+            problems += greater_than(self, 0, "alpha")
+        if self.limit is not None:
+            problems += at_least(self, 1, "limit")
+        return problems
 
 
 @dataclass

@@ -18,6 +18,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from embodiedgpt.configuration import Config, at_least, one_of, rule
+
 LOSSES = ("gaussian", "mse")
 RESNET_LAYOUTS: dict[str, dict[str, Any]] = {
     "resnet50": {"layer_type": "bottleneck", "depths": [3, 4, 6, 3], "hidden_sizes": [256, 512, 1024, 2048]},
@@ -29,7 +31,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
-class NetworkConfig:
+class NetworkConfig(Config):
+    section = "policy networks"
     resnet_path: str | None = None  # a local transformers ResNet folder (e.g. microsoft/resnet-50 downloaded)
     resnet_layout: str = "resnet50"  # built with random weights when resnet_path is None
     resnet_image_size: int = 224
@@ -37,13 +40,13 @@ class NetworkConfig:
     loss: str = "gaussian"
     log_std_bounds: tuple[float, float] = (-5.0, 1.0)
 
-    def __post_init__(self) -> None:
-        self.hidden_sizes = tuple(self.hidden_sizes)
-        self.log_std_bounds = tuple(self.log_std_bounds)  # type: ignore[assignment]
-        if self.loss not in LOSSES:
-            raise ValueError(f"policy loss {self.loss!r}: expected one of {LOSSES}")
-        if self.resnet_path is None and self.resnet_layout not in RESNET_LAYOUTS:
-            raise ValueError(f"resnet_layout {self.resnet_layout!r}: expected one of {sorted(RESNET_LAYOUTS)}")
+    def problems(self) -> list[str]:
+        problems = one_of(self, "loss", LOSSES) + at_least(self, 8, "resnet_image_size")
+        if self.resnet_path is None:
+            problems += one_of(self, "resnet_layout", sorted(RESNET_LAYOUTS))
+        problems += rule(all(h >= 1 for h in self.hidden_sizes), f"hidden_sizes must be >= 1, got {self.hidden_sizes}")
+        low, high = self.log_std_bounds
+        return problems + rule(low < high, f"log_std_bounds must be (low, high) with low < high, got {low, high}")
 
 
 class GlobalEncoder(nn.Module):

@@ -14,18 +14,24 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from embodiedgpt.configuration import Config, at_least
+
 
 class BadInput(ValueError):
     """A request field that cannot be used; the message names the field (answered with 400)."""
 
 
 @dataclass(frozen=True)
-class Limits:
+class Limits(Config):
+    section = "server limits"
     max_image_side: int = 4096
     max_frames: int = 64
     max_new_tokens: int = 512
     max_body_bytes: int = 32 * 2**20
     local_image_root: Path | None = None  # local paths allowed under this folder; None: no local paths
+
+    def problems(self) -> list[str]:
+        return at_least(self, 1, "max_image_side", "max_frames", "max_new_tokens", "max_body_bytes")
 
 
 def _decode_picture(data: bytes, where: str, limits: Limits) -> np.ndarray:

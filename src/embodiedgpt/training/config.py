@@ -1,16 +1,16 @@
 """The training run's config: one dataclass, read from a JSON or TOML file, then overridden by command-line flags
-and `--set key=value` pairs (dotted `model.*` keys override the model preset). Unknown keys are errors."""
+and `--set key=value` pairs (dotted `model.*` keys override the model preset), all through
+`embodiedgpt.configuration`. Unknown keys and wrong types are errors naming the field."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from embodiedgpt.configs import PRESETS
+from embodiedgpt.configuration import Config, at_least, one_of, read_settings
+from embodiedgpt.configuration import resolve as resolve_layers
 from embodiedgpt.data.sources import DataSource
 from embodiedgpt.training.optim import OptimConfig
 from embodiedgpt.training.stages import STAGE_MODULES
@@ -19,7 +19,8 @@ PRECISIONS = ("fp32", "bf16", "fp16")
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(Config):
+    section = "training"
     stage: int = 1
     out: str = "runs/train"
     data: list[str] = field(default_factory=list)  # FORMAT:PATH[,root=DIR][,weight=W], see data/sources.py
@@ -50,34 +51,25 @@ class TrainConfig:
     inflate_video_patch: bool = True  # stage 3: re-inflate the Conv3D from the (loaded) 2D patch weights
     extra_trainable: list[str] = field(default_factory=list)  # module prefixes trained beyond the stage's own
 
-    def __post_init__(self) -> None:
-        self.betas = tuple(self.betas)  # type: ignore[assignment]
-        problems = []
-        if self.stage not in STAGE_MODULES:
-            problems.append(f"stage must be one of {sorted(STAGE_MODULES)}, got {self.stage!r}")
-        if self.init is None and self.preset not in PRESETS:
-            problems.append(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+    def problems(self) -> list[str]:
+        problems = one_of(self, "stage", sorted(STAGE_MODULES)) + one_of(self, "precision", PRECISIONS)
+        if self.init is None:
+            problems += one_of(self, "preset", sorted(PRESETS))
         if self.init is not None and self.model:
             problems.append("model overrides apply to a fresh preset; a model from init keeps its saved config")
-        for name in ("steps", "batch_size", "micro_batch_size", "save_every", "keep_last", "log_every", "eval_every"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                problems.append(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
-        if self.precision not in PRECISIONS:
-            problems.append(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.strategy not in ("ddp", "fsdp"):
-            problems.append(f"strategy must be 'ddp' or 'fsdp', got {self.strategy!r}")
+        counts = ("steps", "batch_size", "micro_batch_size", "save_every", "keep_last", "log_every", "eval_every")
+        problems += at_least(self, 1, *counts) + at_least(self, 0, "max_grad_norm", "val_max_examples")
+        problems += one_of(self, "strategy", ("ddp", "fsdp")) + one_of(self, "on_bad_record", ("raise", "skip"))
         if self.strategy == "fsdp" and self.on_bad_record == "skip":
             problems.append("on_bad_record='skip' cannot run under strategy='fsdp' (ranks must run equal batches)")
-        if self.on_bad_record not in ("raise", "skip"):
-            problems.append(f"on_bad_record must be 'raise' or 'skip', got {self.on_bad_record!r}")
         if not 0 <= self.val_fraction < 1:
             problems.append(f"val_fraction must be in [0, 1), got {self.val_fraction}")
-        if self.max_grad_norm < 0:
-            problems.append(f"max_grad_norm must be >= 0, got {self.max_grad_norm}")
-        if problems:
-            raise ValueError("bad training config: " + "; ".join(problems))
-        self.optim  # noqa: B018 - validates lr, weight decay and warm-up
-        self.sources  # noqa: B018 - validates the data specs
+        for check in (lambda: self.optim, lambda: self.sources):  # lr, betas, weight decay, warm-up; the data specs
+            try:
+                check()
+            except ValueError as error:
+                problems.append(str(error).removeprefix("bad optimiser config: "))
+        return problems
 
     @property
     def optim(self) -> OptimConfig:
@@ -96,40 +88,13 @@ class TrainConfig:
             )
         return self.batch_size // per_step
 
-    # --- files and overrides -------------------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown training config keys {unknown}; expected some of {sorted(names)}")
-        return cls(**data)
-
+    # --- files -------------------------------------------------------------------------------------------------
     @classmethod
     def load(cls, path: str | Path) -> dict[str, Any]:
         """The raw settings of a .json or .toml file (merged with flags, then built by `resolve`)."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"training config file not found: {path}")
-        try:
-            data = tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
-        except (json.JSONDecodeError, tomllib.TOMLDecodeError) as error:
-            raise ValueError(f"{path} is not valid {path.suffix.lstrip('.').upper() or 'JSON'}: {error}") from error
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of training settings")
-        return data
+        return read_settings(path, "training config")
 
 
 def resolve(settings: dict[str, Any], overrides: dict[str, Any]) -> TrainConfig:
-    """File settings, then overrides; a dotted `model.x.y` key lands in the model overrides."""
-    data = dict(settings)
-    data["model"] = dict(data.get("model", {}))
-    for key, value in overrides.items():
-        if key.startswith("model."):
-            data["model"][key.removeprefix("model.")] = value
-        else:
-            data[key] = value
-    return TrainConfig.from_dict(data)
+    """File settings, then overrides (flags and `--set`); a dotted `model.x.y` key lands in the model overrides."""
+    return resolve_layers(TrainConfig, settings, overrides)

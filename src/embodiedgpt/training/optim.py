@@ -10,17 +10,23 @@ from typing import Any
 
 import torch
 
+from embodiedgpt.configuration import Config, at_least, greater_than, rule
+
 
 @dataclass(frozen=True)
-class OptimConfig:
+class OptimConfig(Config):
+    section = "optimiser"
     lr: float = 2e-5
     betas: tuple[float, float] = (0.9, 0.98)
     weight_decay: float = 0.05
     warmup_fraction: float = 0.05
 
-    def __post_init__(self) -> None:
-        if self.lr <= 0 or not 0 <= self.warmup_fraction < 1 or self.weight_decay < 0:
-            raise ValueError(f"optimiser config {self}: lr > 0, 0 <= warmup_fraction < 1, weight_decay >= 0")
+    def problems(self) -> list[str]:
+        problems = greater_than(self, 0, "lr") + at_least(self, 0, "weight_decay")
+        problems += rule(
+            0 <= self.warmup_fraction < 1, f"warmup_fraction must be in [0, 1), got {self.warmup_fraction}"
+        )
+        return problems + rule(all(0 <= b < 1 for b in self.betas), f"betas must each be in [0, 1), got {self.betas}")
 
 
 def decays(name: str, parameter: torch.Tensor) -> bool:
