@@ -20,7 +20,7 @@ import torch
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
-from embodiedgpt.factory import new_model
+from embodiedgpt.from_scratch import new_model
 from embodiedgpt.keys import OBS_STATE, image_key
 from embodiedgpt.models.policy_networks import NetworkConfig
 

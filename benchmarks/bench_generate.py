@@ -15,7 +15,7 @@ import torch
 from transformers import InstructBlipConfig, InstructBlipForConditionalGeneration
 
 from embodiedgpt import EmbodiedGPTConfig
-from embodiedgpt.factory import new_model
+from embodiedgpt.from_scratch import new_model
 from embodiedgpt.models.embodied_former import hf_former_config
 from embodiedgpt.models.language import hf_language_config
 from embodiedgpt.models.vision import hf_vision_config

@@ -25,7 +25,7 @@ PLAN = "Plan: grasp the handle and pull it. Actions: 1. grasp(handle) 2. pull(ha
 def build(root: Path) -> tuple[Path, Path]:
     from embodiedgpt import EmbodiedGPTConfig
     from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
-    from embodiedgpt.factory import new_model
+    from embodiedgpt.from_scratch import new_model
     from embodiedgpt.models.policy_networks import NetworkConfig
 
     model = new_model(EmbodiedGPTConfig.from_preset("demo"), seed=0)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from embodiedgpt import EmbodiedGPTConfig, EmbodiedGPTForConditionalGeneration, EmbodiedGPTProcessor
-from embodiedgpt.factory import new_processor
+from embodiedgpt.from_scratch import new_processor
 
 CORPUS = [
     "a robot arm opens the drawer",

@@ -11,7 +11,7 @@ from PIL import Image
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
-from embodiedgpt.factory import new_model
+from embodiedgpt.from_scratch import new_model
 from embodiedgpt.models.policy_networks import NetworkConfig
 
 STATE_DIM, ACTION_DIM = 4, 3

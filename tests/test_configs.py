@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from embodiedgpt import EmbodiedGPTConfig, EmbodiedGPTForConditionalGeneration
-from embodiedgpt.cli import parameter_table
+from embodiedgpt.models.summary import parameter_table
 
 
 def test_presets_build_and_round_trip_through_json(tmp_path):

@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 
 from embodiedgpt.cli import main
 from embodiedgpt.control.bc import BCConfig
-from embodiedgpt.control.benchmark import preset, run_benchmark
+from embodiedgpt.control.benchmark import protocol, run_benchmark
 from embodiedgpt.models.policy_networks import NetworkConfig
 
 pytest.importorskip("metaworld")
@@ -22,7 +22,7 @@ pytest.importorskip("metaworld")
 @pytest.mark.slow
 def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, model):
     model.save_pretrained(tmp_path / "model")
-    config = preset(
+    config = protocol(
         "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"),
         variants=("embodiedgpt", "no-cot", "r3m"), demos=(2,), seeds=2, episodes=2, horizon=40, num_envs=1,
         plan_tokens=8, bc=BCConfig(steps=300, eval_every=150),
@@ -71,7 +71,7 @@ def test_the_cli_names_bad_protocol_settings(capsys):
 @pytest.mark.slow
 def test_a_fine_tuned_cell_saves_its_queries(tmp_path, model):
     model.save_pretrained(tmp_path / "model")
-    config = preset(
+    config = protocol(
         "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"), variants=("embodiedgpt",),
         demos=(1,), episodes=1, horizon=20, num_envs=1, plan_tokens=4, finetune="queries",
         bc=BCConfig(steps=100, eval_every=100), networks=NetworkConfig(resnet_layout="tiny", resnet_image_size=64),

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from checkpoint_sources import RELEASE_TOKENS, blip2, instructblip, llama, release
-from embodiedgpt.convert import ConversionError, convert, write
+from embodiedgpt.convert import ConversionError, convert, from_instructblip, write
 from embodiedgpt.convert.blip2 import release_cls_layers
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.training.stages import apply_stage
@@ -286,7 +286,7 @@ def test_from_instructblip_and_the_convert_command(sources, tmp_path, capsys):
 
     directory, _ = sources["instructblip"]
     llm_dir, _ = sources["llama"]
-    model = EmbodiedGPTForConditionalGeneration.from_instructblip(directory, llm=llm_dir)
+    model = from_instructblip(directory, llm=llm_dir)
     assert model.conversion_report is not None and model.conversion_report.complete
     out = tmp_path / "cli"
     assert main(["convert", "instructblip", str(directory), str(out), "--llm", str(llm_dir)]) == 0

@@ -1,4 +1,4 @@
-"""`embodiedgpt demo` at the tiny preset: every phase leaves its artefacts, the report's numbers are demo.json's,
+"""`embodiedgpt demo` at the smoke scale: every phase leaves its artefacts, the report's numbers are demo.json's,
 a second run with the same seed measures the same numbers, and a rerun reuses the finished phases."""
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ from dataclasses import replace
 import pytest
 
 from embodiedgpt.cli import main
-from embodiedgpt.demo.pipeline import PHASES, PRESETS, Demo
+from embodiedgpt.demo.pipeline import PHASES, SCALES, Demo
 from embodiedgpt.demo.world import ExpertPlanBackend
 from embodiedgpt.egocot.generation import egocot_request, egovqa_request, parse_cot, parse_qa
-from embodiedgpt.egocot.llm import Sampling
-from embodiedgpt.processing.plans import Action, Plan
+from embodiedgpt.llm_client import Sampling
+from embodiedgpt.processing.plan_format import Action, Plan
 
 pytest.importorskip("metaworld")
 
@@ -33,7 +33,7 @@ def test_the_expert_backend_answers_the_builders_prompts_in_their_formats():
 @pytest.mark.slow
 def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--preset", "tiny", "--out", str(out), "--quiet"]) == 0
+    assert main(["demo", "--scale", "smoke", "--out", str(out), "--quiet"]) == 0
     printed = capsys.readouterr().out
     for phase in PHASES:
         assert (out / "phases" / f"{phase}.json").is_file()
@@ -59,13 +59,13 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
         assert (out / name).stat().st_size > 0, name
     assert "## Closed-loop control" in printed and "elapsed" in printed
 
-    twin = Demo(PRESETS["tiny"], tmp_path / "twin", progress=False, log=lambda _: None).run()  # same seed
+    twin = Demo(SCALES["smoke"], tmp_path / "twin", progress=False, log=lambda _: None).run()  # same seed
     assert twin["train"]["train_loss"] == summary["train"]["train_loss"]
     assert twin["plans"]["plans"] == plans["plans"]
     assert [c["best_success"] for c in twin["control"]["cells"]] == [c["best_success"] for c in cells]
 
     logs: list[str] = []
-    again = Demo(PRESETS["tiny"], out, progress=False, log=logs.append).run()
+    again = Demo(SCALES["smoke"], out, progress=False, log=logs.append).run()
     assert all("reused" in line for line in logs) and again["plans"] == plans
     with pytest.raises(ValueError, match="holds a demo with other settings"):
-        Demo(replace(PRESETS["tiny"], bc_steps=41), out, progress=False).run()
+        Demo(replace(SCALES["smoke"], bc_steps=41), out, progress=False).run()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from chat_server import ScriptedServer
-from embodiedgpt.egocot.llm import (
+from embodiedgpt.llm_client import (
     LLMError,
     OpenAIChatBackend,
     RequestBudgetExceeded,
@@ -72,7 +72,7 @@ def test_request_budget(server, tmp_path):
 def test_local_backend_samples_reproducibly(tmp_path):
     from transformers import LlamaConfig, LlamaForCausalLM
 
-    from embodiedgpt.egocot.llm import LocalChatBackend
+    from embodiedgpt.llm_client import LocalChatBackend
     from embodiedgpt.processing.tokenizers import train_tokenizer
 
     tokenizer = train_tokenizer(["C opens the drawer", "Plan: pull the handle Actions: 1. pull(handle)"], 300)

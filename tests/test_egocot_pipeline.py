@@ -14,8 +14,8 @@ from chat_server import ScriptedServer
 from embodiedgpt.cli import main
 from embodiedgpt.egocot.clip_filter import ClipScorer
 from embodiedgpt.egocot.generation import egocot_request
-from embodiedgpt.egocot.llm import OpenAIChatBackend, SampleCache, Sampler
 from embodiedgpt.egocot.pipeline import BuildConfig, Builder
+from embodiedgpt.llm_client import OpenAIChatBackend, SampleCache, Sampler
 from embodiedgpt.processing.tokenizers import train_tokenizer
 from embodiedgpt.processing.video import VideoWriter, decode_video
 

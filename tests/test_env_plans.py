@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from embodiedgpt.envs.plans import PARAPHRASES, demonstration_plan, phase_actions
-from embodiedgpt.processing.plans import format_plan, parse_plan
+from embodiedgpt.envs.expert_plans import PARAPHRASES, demonstration_plan, phase_actions
+from embodiedgpt.processing.plan_format import format_plan, parse_plan
 
 
 def test_phases_become_one_action_each():

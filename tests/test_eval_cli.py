@@ -19,7 +19,7 @@ PLAN = "Task: open the drawer Plan: grasp the handle and pull it Actions: 1. gra
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     from embodiedgpt import EmbodiedGPTConfig
-    from embodiedgpt.factory import new_model
+    from embodiedgpt.from_scratch import new_model
 
     new_model(EmbodiedGPTConfig.from_preset("tiny"), seed=0, corpus=[PLAN]).save_pretrained(root / "model")
     images = root / "images"

@@ -9,7 +9,7 @@ import pytest
 
 from embodiedgpt.evaluation import captions
 from embodiedgpt.evaluation.captions import python_ptb_tokenize, score_captions, tokenize
-from embodiedgpt.evaluation.planning import score_plan, summarise_plans
+from embodiedgpt.evaluation.plan_metrics import score_plan, summarise_plans
 from embodiedgpt.evaluation.vqa import exact_match, normalize_answer, vqa_accuracy
 
 REFERENCES = {

@@ -11,7 +11,6 @@ import pytest
 from PIL import Image
 
 from chat_server import ScriptedServer
-from embodiedgpt.egocot.llm import OpenAIChatBackend, SampleCache
 from embodiedgpt.evaluation.judge import MalformedScores, judge, parse_scores, ratings_of, write_judgements
 from embodiedgpt.evaluation.quality import (
     KEYS,
@@ -21,6 +20,7 @@ from embodiedgpt.evaluation.quality import (
     load_items,
     quality_report,
 )
+from embodiedgpt.llm_client import OpenAIChatBackend, SampleCache
 
 MODELS = ("embodiedgpt", "llava-7b", "minigpt4")
 

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from embodiedgpt.control.benchmark_report import success_bar_chart, success_table
 from embodiedgpt.control.evaluate import EVAL_INFO, EpisodeResult, EvalResult, RandomPolicy, evaluate
-from embodiedgpt.control.report import success_bar_chart, success_table
 from embodiedgpt.envs import make_expert
 from embodiedgpt.processing.video import decode_video
 

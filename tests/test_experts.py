@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from embodiedgpt.envs import PAPER_TASKS, make_env, make_expert
+from embodiedgpt.envs.expert_plans import phase_actions
 from embodiedgpt.envs.kitchen import kitchen_task
-from embodiedgpt.envs.plans import phase_actions
 
 
 def run_expert(suite: str, task: str, seed: int) -> tuple[bool, list[str], int]:

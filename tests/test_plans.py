@@ -1,6 +1,6 @@
 import pytest
 
-from embodiedgpt.processing.plans import Action, Plan, PlanParseError, format_plan, parse_plan
+from embodiedgpt.processing.plan_format import Action, Plan, PlanParseError, format_plan, parse_plan
 
 CUP = [Action("grasp", ["handle of the cup", "gripper"]), Action("lift up", ["cup"])]
 HANDLE = [Action("grasp", ["handle", "gripper"]), Action("pull", ["handle"])]

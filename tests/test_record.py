@@ -9,7 +9,7 @@ import embodiedgpt.control.record as record_module
 from embodiedgpt.control.record import RecordConfig, RecordingError, parse_cameras, record
 from embodiedgpt.data.lerobot import EpisodeDataset, check_dataset
 from embodiedgpt.envs import make_expert
-from embodiedgpt.processing.plans import parse_plan
+from embodiedgpt.processing.plan_format import parse_plan
 
 CONFIG = RecordConfig("metaworld", "button-press-topdown-v3", episodes=2, cameras=("left", "right"), size=16)
 

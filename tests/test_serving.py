@@ -281,7 +281,7 @@ def test_without_a_policy_act_is_404_and_the_server_has_no_token_by_default(worl
 
 
 def test_serving_beyond_loopback_needs_a_token(monkeypatch):
-    from embodiedgpt.cli import server_token
+    from embodiedgpt.serving.auth import server_token
 
     monkeypatch.delenv("EMBODIEDGPT_API_TOKEN", raising=False)
     assert server_token("127.0.0.1", no_auth=False) is None

@@ -1,5 +1,5 @@
-"""Inference helpers shared by the CLI (and later the server): read a visual input from disk, build the chat for a
-task (caption, VQA, plan, chat) and generate an answer."""
+"""Inference helpers shared by the CLI, the server, the evaluation and the control loop: read a visual input from
+disk, build the chat for a task (caption, VQA, plan, chat) and generate an answer."""
 
 from __future__ import annotations
 

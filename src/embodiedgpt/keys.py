@@ -6,6 +6,7 @@ OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
 TASK = "task"
 SUCCESS = "success"
+NEXT_SUCCESS = "next.success"  # a frame's column in a recorded dataset: did the step reach the goal
 
 
 def image_key(camera: str) -> str:

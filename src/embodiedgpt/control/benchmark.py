@@ -20,11 +20,11 @@ from tqdm import tqdm
 
 from embodiedgpt.configuration import Config, at_least, one_of, rule
 from embodiedgpt.control.bc import BCConfig, demonstration_features, fingerprint, train_policy
+from embodiedgpt.control.benchmark_report import write_benchmark_report
 from embodiedgpt.control.evaluate import evaluate
 from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, variant
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig, build_extractor
 from embodiedgpt.control.record import RecordConfig, record
-from embodiedgpt.control.report import write_benchmark_report
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.envs import PAPER_TASKS
 from embodiedgpt.fileio import write_text_atomic
@@ -73,9 +73,12 @@ class BenchmarkConfig(Config):
         return problems + one_of(self, "precision", ("fp32", "bf16"))
 
 
-def preset(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
+PROTOCOLS = ("paper", "quick")
+
+
+def protocol(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
     """`paper`: the full protocol; `quick`: two tasks, one view and seed, a few demonstrations, minutes on CPU."""
-    tasks = PAPER_TASKS[suite]
+    tasks = PAPER_TASKS.get(suite, ())
     if name == "paper":
         config = BenchmarkConfig(suite, tuple(tasks), episodes=100)  # section 4.3: 100 random evaluations
     elif name == "quick":
@@ -84,7 +87,7 @@ def preset(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
             bc=BCConfig(steps=400, eval_every=200), networks=NetworkConfig(resnet_image_size=64),
         )  # fmt: skip
     else:
-        raise ValueError(f"benchmark preset {name!r}: expected 'paper' or 'quick'")
+        raise ValueError(f"benchmark protocol {name!r}: expected one of {', '.join(PROTOCOLS)}")
     return replace(config, **overrides)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import json
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
@@ -22,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from embodiedgpt.envs import make_env
-from embodiedgpt.keys import SUCCESS, image_key
+from embodiedgpt.keys import SUCCESS, TASK, image_key
 from embodiedgpt.processing.video import VideoWriter
 from embodiedgpt.runinfo import run_environment
 
@@ -80,7 +81,7 @@ class RandomPolicy:
         pass
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
-        batch = len(next(v for k, v in obs.items() if k != "task"))
+        batch = len(next(v for k, v in obs.items() if k != TASK))
         return self.rng.uniform(-1.0, 1.0, size=(batch, self.action_dim))
 
 
@@ -193,4 +194,27 @@ def _run_round(
                 for frame in frames[i]:
                     writer.write(frame)
         results.append(EpisodeResult(start + i, seeds[i], bool(success[i]), bool(last[i]), int(steps[i]), video))
+    return results
+
+
+def evaluate_tasks(
+    make_policy: Callable[[str], Any],
+    suite: str,
+    tasks: Sequence[str],
+    cameras: Sequence[str],
+    out: str | Path,
+    *,
+    episodes: int = 20,
+    seed: int = 0,
+    size: int = 224,
+    num_envs: int = 2,
+    videos: int = 2,
+) -> list[EvalResult]:
+    """`evaluate` for every task and camera, with a fresh `make_policy(task)` each, into OUT/<task>/<camera>/."""
+    results = []
+    for task in tasks:
+        for camera in cameras:
+            policy, folder = make_policy(task), Path(out) / task / camera
+            options: dict[str, Any] = {"size": size, "num_envs": num_envs, "out": folder, "max_videos": videos}
+            results.append(evaluate(policy, suite, task, camera, episodes, seed, **options))
     return results

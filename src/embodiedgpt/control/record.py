@@ -18,9 +18,9 @@ from tqdm import tqdm
 from embodiedgpt.configuration import Config, at_least, one_of, rule, seed_range
 from embodiedgpt.data.lerobot import DatasetSpec, DatasetWriter
 from embodiedgpt.envs import make_env, make_expert
-from embodiedgpt.envs.plans import demonstration_plan
+from embodiedgpt.envs.expert_plans import demonstration_plan
 from embodiedgpt.keys import SUCCESS
-from embodiedgpt.processing.plans import format_plan
+from embodiedgpt.processing.plan_format import format_plan
 
 
 class RecordingError(RuntimeError):

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from typing import Any
 
 from embodiedgpt.convert.blip2 import Converted, convert_blip_family
-from embodiedgpt.convert.report import ConversionError, ConversionReport
+from embodiedgpt.convert.conversion_report import ConversionError, ConversionReport
+from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 
 # converter name -> the config.json model types it reads
 SOURCES: dict[str, tuple[str, ...]] = {
@@ -22,7 +24,16 @@ SOURCES: dict[str, tuple[str, ...]] = {
 }
 REPORT_NAME = "conversion.json"
 
-__all__ = ["SOURCES", "ConversionError", "ConversionReport", "Converted", "convert", "write"]
+__all__ = [
+    "SOURCES",
+    "ConversionError",
+    "ConversionReport",
+    "Converted",
+    "convert",
+    "from_instructblip",
+    "from_release",
+    "write",
+]
 
 
 def convert(
@@ -37,6 +48,25 @@ def convert(
     if kind not in SOURCES:
         raise ValueError(f"unknown converter {kind!r}; choose one of {sorted(SOURCES)}")
     return convert_blip_family(source, model_types=SOURCES[kind], llm=llm, adapter=adapter, allow_partial=allow_partial)
+
+
+def from_instructblip(
+    source: str | Path, *, llm: str | Path | None = None, allow_partial: bool = False
+) -> EmbodiedGPTForConditionalGeneration:
+    """A model from a local InstructBLIP folder (Hugging Face layout), its LLM optionally replaced by the LLaMA /
+    Vicuna folder `llm`. The per-tensor report is `model.conversion_report`."""
+    return _converted("instructblip", source, llm=llm, allow_partial=allow_partial)
+
+
+def from_release(source: str | Path, *, allow_partial: bool = False) -> EmbodiedGPTForConditionalGeneration:
+    """A model from the paper's released weights (model type "husky"); the report is `model.conversion_report`."""
+    return _converted("release", source, allow_partial=allow_partial)
+
+
+def _converted(kind: str, source: str | Path, **options: Any) -> EmbodiedGPTForConditionalGeneration:
+    converted = convert(kind, source, **options)
+    converted.model.conversion_report = converted.report
+    return converted.model
 
 
 def write(converted: Converted, destination: str | Path, *, overwrite: bool = False) -> Path:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from embodiedgpt.convert.report import ConversionReport
+from embodiedgpt.convert.conversion_report import ConversionReport
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 
 

@@ -27,7 +27,7 @@ from embodiedgpt.configs import EmbodiedGPTConfig
 from embodiedgpt.convert import configs as hf
 from embodiedgpt.convert.assemble import Mapping, assemble, pad_rows
 from embodiedgpt.convert.checkpoints import read_config, read_state
-from embodiedgpt.convert.report import ConversionReport
+from embodiedgpt.convert.conversion_report import ConversionReport
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 from embodiedgpt.processing.tokenizers import IMAGE, VIDEO, ensure_visual_tokens, load_tokenizer

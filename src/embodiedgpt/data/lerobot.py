@@ -24,13 +24,14 @@ from typing import Any
 import numpy as np
 
 from embodiedgpt.fileio import atomic_write, temporary_sibling, write_text_atomic
-from embodiedgpt.keys import ACTION, OBS_ENV_STATE, OBS_STATE, image_key
+from embodiedgpt.keys import ACTION, NEXT_SUCCESS, OBS_ENV_STATE, OBS_STATE, image_key
 from embodiedgpt.processing.video import VideoWriter, decode_video
 
 CODEBASE_VERSION = "v3.0"
 CHUNK_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+INFO_PATH, TASKS_PATH, STATS_PATH = "meta/info.json", "meta/tasks.parquet", "meta/stats.json"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 RECORDING_PATH = "meta/recording.json"  # our own: attempts made so far, so a resumed run draws new seeds
 VECTOR_FEATURES = (OBS_STATE, OBS_ENV_STATE, ACTION)
@@ -72,7 +73,7 @@ class DatasetSpec:
             OBS_STATE: vector(self.state_dim),
             OBS_ENV_STATE: vector(self.environment_state_dim),
             ACTION: vector(self.action_dim),
-            "next.success": {"dtype": "bool", **scalar},
+            NEXT_SUCCESS: {"dtype": "bool", **scalar},
             "timestamp": {"dtype": "float32", **scalar},
             "frame_index": {"dtype": "int64", **scalar},
             "episode_index": {"dtype": "int64", **scalar},
@@ -140,7 +141,7 @@ class EpisodeBuffer:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = temporary_sibling(path)  # renamed into place by commit()
             self._videos[camera] = (VideoWriter(tmp, spec.fps, (spec.image_size, spec.image_size)), tmp, path)
-        self._columns: dict[str, list[Any]] = {key: [] for key in (*VECTOR_FEATURES, "next.success")}
+        self._columns: dict[str, list[Any]] = {key: [] for key in (*VECTOR_FEATURES, NEXT_SUCCESS)}
 
     def __len__(self) -> int:
         return len(self._columns[ACTION])
@@ -152,7 +153,7 @@ class EpisodeBuffer:
         self._columns[OBS_STATE].append(np.asarray(obs[OBS_STATE], np.float32))
         self._columns[OBS_ENV_STATE].append(np.asarray(obs[OBS_ENV_STATE], np.float32))
         self._columns[ACTION].append(np.asarray(action, np.float32))
-        self._columns["next.success"].append(bool(success))
+        self._columns[NEXT_SUCCESS].append(bool(success))
 
     def discard(self) -> None:
         for video, tmp, _ in self._videos.values():
@@ -172,7 +173,7 @@ class EpisodeBuffer:
         table = pa.table(
             {
                 **{key: pa.array(v.tolist(), pa.list_(pa.float32())) for key, v in vectors.items()},
-                "next.success": pa.array(self._columns["next.success"], pa.bool_()),
+                NEXT_SUCCESS: pa.array(self._columns[NEXT_SUCCESS], pa.bool_()),
                 "timestamp": pa.array(np.arange(n, dtype=np.float32) / np.float32(writer.spec.fps)),
                 "frame_index": pa.array(np.arange(n, dtype=np.int64)),
                 "episode_index": pa.array(np.full(n, self.episode_index, dtype=np.int64)),
@@ -210,13 +211,13 @@ class DatasetWriter:
 
     def __init__(self, root: str | Path, spec: DatasetSpec) -> None:
         self.root, self.spec = Path(root), spec
-        info_path = self.root / "meta/info.json"
+        info_path = self.root / INFO_PATH
         if info_path.exists():
             existing = DatasetSpec.from_info(json.loads(info_path.read_text()))
             if existing != spec:
                 raise ValueError(f"{self.root} holds a different recording ({existing}); use a new --out folder")
         self.episodes: list[dict[str, Any]] = read_table_rows(self.root / EPISODES_PATH)
-        self.tasks: list[str] = [r["task"] for r in read_table_rows(self.root / "meta/tasks.parquet")]
+        self.tasks: list[str] = [r["task"] for r in read_table_rows(self.root / TASKS_PATH)]
         recording = self.root / RECORDING_PATH
         self.attempts = json.loads(recording.read_text())["attempts"] if recording.exists() else 0
         self.attempts = max([self.attempts, *[int(e.get("attempt", -1)) + 1 for e in self.episodes]])
@@ -264,13 +265,13 @@ class DatasetWriter:
 
         (self.root / "meta").mkdir(parents=True, exist_ok=True)
         tasks = pa.table({"task_index": list(range(len(self.tasks))), "task": self.tasks})
-        _write_table(self.root / "meta/tasks.parquet", tasks)
+        _write_table(self.root / TASKS_PATH, tasks)
         info = self.spec.to_info(self.num_episodes, self.total_frames, len(self.tasks))
-        _write_json(self.root / "meta/info.json", info)
+        _write_json(self.root / INFO_PATH, info)
 
     def _update_stats(self, vectors: dict[str, np.ndarray]) -> None:
         """Running sums in stats.json, so that a new episode costs its own frames only."""
-        path = self.root / "meta/stats.json"
+        path = self.root / STATS_PATH
         stats = json.loads(path.read_text()) if path.exists() else {}
         for key in VECTOR_FEATURES:
             values = vectors[key].astype(np.float64)
@@ -327,7 +328,7 @@ class Episode:
         out[OBS_STATE] = torch.from_numpy(self.state)
         out[OBS_ENV_STATE] = torch.from_numpy(self.environment_state)
         out[ACTION] = torch.from_numpy(self.action)
-        out["next.success"] = torch.from_numpy(self.success)
+        out[NEXT_SUCCESS] = torch.from_numpy(self.success)
         out["timestamp"] = torch.from_numpy(self.timestamp)
         return out
 
@@ -340,11 +341,11 @@ class EpisodeDataset:
         problems = check_dataset(self.root)
         if problems:
             raise DatasetFormatError(f"{self.root} is not a well-formed dataset:\n  " + "\n  ".join(problems))
-        self.info = json.loads((self.root / "meta/info.json").read_text())
+        self.info = json.loads((self.root / INFO_PATH).read_text())
         self.spec = DatasetSpec.from_info(self.info)
         self.episodes = read_table_rows(self.root / EPISODES_PATH)
-        self.tasks = [r["task"] for r in read_table_rows(self.root / "meta/tasks.parquet")]
-        self.stats = json.loads((self.root / "meta/stats.json").read_text())
+        self.tasks = [r["task"] for r in read_table_rows(self.root / TASKS_PATH)]
+        self.stats = json.loads((self.root / STATS_PATH).read_text())
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -380,7 +381,7 @@ class EpisodeDataset:
             state=vectors(OBS_STATE),
             environment_state=vectors(OBS_ENV_STATE),
             action=vectors(ACTION),
-            success=np.asarray(table.column("next.success").to_pylist(), dtype=bool),
+            success=np.asarray(table.column(NEXT_SUCCESS).to_pylist(), dtype=bool),
             timestamp=np.asarray(table.column("timestamp").to_pylist(), dtype=np.float32),
             images=images,
             metadata={k: v for k, v in row.items() if k not in known},
@@ -411,7 +412,7 @@ def pc_sum(mask: Any) -> int:
 def check_dataset(root: str | Path) -> list[str]:
     """Every problem that keeps `root` from being a well-formed dataset (an empty list when there is none)."""
     root = Path(root)
-    info_path = root / "meta/info.json"
+    info_path = root / INFO_PATH
     if not info_path.is_file():
         return [f"missing {info_path}"]
     problems: list[str] = []
@@ -419,8 +420,8 @@ def check_dataset(root: str | Path) -> list[str]:
         info = json.loads(info_path.read_text())
         spec = DatasetSpec.from_info(info)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
-        return [f"meta/info.json is not a dataset description: {error!r}"]
-    for name in (EPISODES_PATH, "meta/tasks.parquet", "meta/stats.json"):
+        return [f"{INFO_PATH} is not a dataset description: {error!r}"]
+    for name in (EPISODES_PATH, TASKS_PATH, STATS_PATH):
         if not (root / name).is_file():
             problems.append(f"missing {name}")
     if problems:

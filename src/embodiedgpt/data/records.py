@@ -209,7 +209,8 @@ def read_egocot_shards(directory: str | Path) -> Iterator[Record]:
             clip = directory / "clips" / _text(row.get("image"), where, "image")
             if "plan_text" in row:
                 answer = _text(row["plan_text"], where, "plan_text")
-                yield Record([Message("assistant", answer)], None, where, {"kind": "egocot"}, clip)
+                meta = {"kind": "egocot", "video_uid": row.get("video_uid"), "caption": row.get("caption")}
+                yield Record([Message("assistant", answer)], None, where, meta, clip)
                 continue
             pairs = row.get("qa")
             if not isinstance(pairs, list) or not pairs:

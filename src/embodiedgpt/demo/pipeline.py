@@ -19,7 +19,7 @@ import shutil
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,7 @@ import numpy as np
 from PIL import Image
 
 from embodiedgpt.configs import PRESETS as MODEL_PRESETS
-from embodiedgpt.configuration import Config, at_least, greater_than, one_of, rule, seed_range
+from embodiedgpt.configuration import Config, at_least, greater_than, one_of, override, rule, seed_range
 from embodiedgpt.control.bc import BCConfig
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
@@ -90,9 +90,10 @@ class DemoConfig(Config):
         return problems + one_of(self, "model_preset", sorted(MODEL_PRESETS))
 
 
-PRESETS: dict[str, DemoConfig] = {
-    "demo": DemoConfig(),
-    "tiny": DemoConfig(
+# the demo's scales (named apart from the model presets: a scale picks the world, the steps and a model preset)
+SCALES: dict[str, DemoConfig] = {
+    "standard": DemoConfig(),
+    "smoke": DemoConfig(
         tasks=("drawer-open-v3", "button-press-topdown-v3"),
         episodes=3,
         held_out=1,
@@ -173,8 +174,8 @@ class Demo:
         return {"episodes": counts, "views": list(c.views), "size": c.size}
 
     def _egocot(self, results: dict[str, Any]) -> dict[str, Any]:
-        from embodiedgpt.egocot.llm import SampleCache, Sampler
         from embodiedgpt.egocot.pipeline import BuildConfig, Builder, Kind
+        from embodiedgpt.llm_client import SampleCache, Sampler
 
         c, world = self.config, self.out / "world"
         splits: dict[str, list[tuple[str, str]]] = {"train": [], "heldout": []}
@@ -253,9 +254,41 @@ class Demo:
         return {"model": str(model_dir), "train_loss": losses, "val_loss": val}
 
     def _plans(self, results: dict[str, Any]) -> dict[str, Any]:
-        from embodiedgpt.demo.planning import evaluate_plans
+        """Listing 1 alone on every held-out clip (the video must show the task), scored by the evaluation suite."""
+        from embodiedgpt.data.records import read_egocot_shards
+        from embodiedgpt.evaluation.tasks import score_planning
+        from embodiedgpt.inference import GenerationOptions
 
-        return evaluate_plans(self.out / "model", self.out / "world" / "egocot_heldout", self.config.plan_tokens)
+        records = list(read_egocot_shards(self.out / "world" / "egocot_heldout"))
+        options = GenerationOptions(max_new_tokens=self.config.plan_tokens)
+        models = {"model": self.out / "model"}
+        summary, rows = score_planning(models, records, self.out / "plans", options=options, progress=self.progress)
+        scores = summary["model"]
+        per_task = {
+            task: {"count": row["count"], "task_accuracy": row["task_accuracy"], "action_accuracy": row["exact_match"]}
+            for task, row in scores["per_task"].items()
+        }
+        plans = [
+            {
+                "video": row["video_uid"],
+                "expected": row["reference"],
+                "generated": row["model"]["plan"],
+                "parsed": row["model"]["parsed"],
+                "task_correct": row["model"]["task_correct"],
+                "actions_correct": row["model"]["exact"],
+                "action_f1": row["model"]["f1"],
+            }
+            for row in rows
+        ]
+        return {
+            "count": scores["count"],
+            "parsed": scores["parse_rate"],
+            "task_accuracy": scores["task_accuracy"],
+            "action_accuracy": scores["exact_match"],
+            "action_f1": scores["mean_f1"],
+            "per_task": per_task,
+            "plans": plans,
+        }
 
     def _control(self, results: dict[str, Any]) -> dict[str, Any]:
         from embodiedgpt.control.benchmark import BenchmarkConfig, run_benchmark
@@ -283,7 +316,7 @@ class Demo:
         return {"cells": report["cells"], "skipped": report["skipped"], "global_encoder": report["global_encoder"]}
 
     def _report(self, results: dict[str, Any]) -> dict[str, Any]:
-        from embodiedgpt.demo.report import write_report
+        from embodiedgpt.demo.demo_report import write_report
 
         return write_report(results, self.config, self.out)
 
@@ -294,26 +327,32 @@ def _record_job(job: tuple[RecordConfig, Path]) -> None:
 
 def _caption_images(egocot: Path, out: Path) -> None:
     """Stage-1 style pairs: the first, middle and last keyframe of every training clip, with its caption."""
+    from embodiedgpt.data.records import read_egocot_shards
+
     (out / "images").mkdir(parents=True, exist_ok=True)
     rows = []
-    for shard in sorted(egocot.glob("records-*.jsonl")):
-        for line in shard.read_text().splitlines():
-            record_ = json.loads(line)
-            clip = np.load(egocot / "clips" / record_["image"])  # (8, 3, H, W) uint8
-            for k in (0, len(clip) // 2, len(clip) - 1):
-                name = f"{Path(record_['image']).stem}_{k}.png"
-                if not (out / "images" / name).is_file():
-                    Image.fromarray(clip[k].transpose(1, 2, 0)).save(out / "images" / name)
-                rows.append({"image": name, "caption": f"a robot arm about to {record_['caption'].split(' ', 1)[1]}"})
+    for clip_record in read_egocot_shards(egocot):
+        assert clip_record.video is not None
+        clip = np.load(clip_record.video)  # (8, 3, H, W) uint8
+        caption = clip_record.meta["caption"]
+        for k in (0, len(clip) // 2, len(clip) - 1):
+            name = f"{clip_record.video.stem}_{k}.png"
+            if not (out / "images" / name).is_file():
+                Image.fromarray(clip[k].transpose(1, 2, 0)).save(out / "images" / name)
+            rows.append({"image": name, "caption": f"a robot arm about to {caption.split(' ', 1)[1]}"})
     write_text_atomic(out / "pairs.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
 
 
-def run_demo(preset: str, out: str | Path, *, fresh: bool = False, progress: bool = True, **overrides: Any) -> dict:
-    if preset not in PRESETS:
-        raise ValueError(f"demo preset {preset!r}: expected one of {sorted(PRESETS)}")
+def run_demo(
+    scale: str, out: str | Path, *, fresh: bool = False, progress: bool = True, overrides: dict[str, Any] | None = None
+) -> dict:
+    """The demo at `scale`, its settings changed by `overrides` (dotted keys, as `--set` gives them)."""
+    if scale not in SCALES:
+        raise ValueError(f"demo scale {scale!r}: expected one of {sorted(SCALES)}")
+    config = override(SCALES[scale], overrides or {})
     if fresh:
         shutil.rmtree(out, ignore_errors=True)
-    return Demo(replace(PRESETS[preset], **overrides), out, progress=progress).run()
+    return Demo(config, out, progress=progress).run()
 
 
-__all__ = ["PHASES", "PRESETS", "Demo", "DemoConfig", "run_demo"]
+__all__ = ["PHASES", "SCALES", "Demo", "DemoConfig", "run_demo"]

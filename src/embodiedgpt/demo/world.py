@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from embodiedgpt.data.lerobot import EpisodeDataset
-from embodiedgpt.egocot.llm import Messages, Sampling
 from embodiedgpt.fileio import write_text_atomic
-from embodiedgpt.processing.plans import Plan
+from embodiedgpt.llm_client import Messages, Sampling
+from embodiedgpt.processing.plan_format import Plan
 from embodiedgpt.processing.prompts import EGOCOT_PROMPT
 from embodiedgpt.processing.video import VideoWriter
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import re
 
-from embodiedgpt.egocot.llm import Messages, user_message
-from embodiedgpt.processing.plans import Plan, PlanParseError, parse_plan
+from embodiedgpt.llm_client import Messages, user_message
+from embodiedgpt.processing.plan_format import Plan, PlanParseError, parse_plan
 from embodiedgpt.processing.prompts import EGOCOT_PROMPT, EGOVQA_PROMPT
 
 PROMPT_VERSION = "listing2-listing3-v1"

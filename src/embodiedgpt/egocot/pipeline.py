@@ -25,10 +25,10 @@ from embodiedgpt.egocot.clip_filter import ClipScorer
 from embodiedgpt.egocot.clips import Clip, pair_clips
 from embodiedgpt.egocot.generation import PROMPT_VERSION, egocot_request, egovqa_request, parse_cot, parse_qa
 from embodiedgpt.egocot.keyframes import extract_keyframes, find_video
-from embodiedgpt.egocot.llm import LLMError, Sampler
 from embodiedgpt.egocot.narrations import load_narrations
 from embodiedgpt.fileio import atomic_write, write_text_atomic
-from embodiedgpt.processing.plans import PlanParseError, format_plan
+from embodiedgpt.llm_client import LLMError, Sampler
+from embodiedgpt.processing.plan_format import PlanParseError, format_plan
 from embodiedgpt.processing.video import VideoWriter, decode_video
 
 log = logging.getLogger(__name__)
@@ -109,7 +109,7 @@ class Services:
     clip_bf16: bool = False
 
     def sampler(self, out: str | Path) -> Sampler:
-        from embodiedgpt.egocot.llm import LocalChatBackend, OpenAIChatBackend, SampleCache, Sampling
+        from embodiedgpt.llm_client import LocalChatBackend, OpenAIChatBackend, SampleCache, Sampling
 
         if bool(self.llm_local) == bool(self.llm_base_url):
             raise ValueError("give either --llm-base-url URL --llm-model NAME, or --llm-local DIR")

@@ -11,9 +11,9 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from embodiedgpt.egocot.llm import ChatBackend, LLMError, SampleCache, Sampler, Sampling
 from embodiedgpt.evaluation.quality import CRITERIA, KEYS, QualityItem, Rating, image_data_url
 from embodiedgpt.fileio import write_text_atomic
+from embodiedgpt.llm_client import ChatBackend, LLMError, SampleCache, Sampler, Sampling
 
 JUDGE_SAMPLING = Sampling(temperature=0.0, top_p=1.0, num_samples=1, max_tokens=200)
 RUBRIC = (

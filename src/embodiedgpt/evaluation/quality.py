@@ -279,7 +279,7 @@ def quality_report(
     table: dict[str, dict[str, dict[str, float]]], ratings: Sequence[Rating], problems: Sequence[str], out: Path
 ) -> dict[str, Any]:
     """results.json, table.md and bars.png of an aggregated study."""
-    from embodiedgpt.evaluation.report import write_report
+    from embodiedgpt.evaluation.metrics_report import write_report
 
     series = {m: {c.title: row[c.key]["mean"] for c in CRITERIA} for m, row in table.items()}
     errors = {m: {c.title: row[c.key]["high"] - row[c.key]["mean"] for c in CRITERIA} for m, row in table.items()}

@@ -10,13 +10,13 @@ from typing import Any
 from embodiedgpt.data.records import Record
 from embodiedgpt.data.sources import DataSource
 from embodiedgpt.evaluation.captions import METRICS, load_coco_captions, load_coco_results, score_captions
-from embodiedgpt.evaluation.planning import score_plan, summarise_plans
-from embodiedgpt.evaluation.report import metric_table, write_report
+from embodiedgpt.evaluation.metrics_report import metric_table, write_report
+from embodiedgpt.evaluation.plan_metrics import score_plan, summarise_by_task, summarise_plans
 from embodiedgpt.evaluation.runner import Job, generate_answers
 from embodiedgpt.evaluation.vqa import exact_match, load_vqa, vqa_accuracy
 from embodiedgpt.fileio import read_jsonl
 from embodiedgpt.inference import GenerationOptions, caption_prompt, plan_prompt
-from embodiedgpt.processing.plans import parse_plan
+from embodiedgpt.processing.plan_format import parse_plan
 
 VQA_SUFFIX = " Answer the question using a single word or phrase."
 
@@ -217,21 +217,9 @@ def evaluate_planning(
 ) -> dict[str, Any]:
     """Plan metrics on held-out plan records (EgoCOT-style): the model sees the clip and Listing 1 (plus the task
     with `with_task`); its reply is parsed and compared with the record's plan."""
-    records = _records(data, limit)
-    references = [parse_plan(r.conversation[-1].content) for r in records]
-    jobs = [
-        Job(str(i), plan_prompt(ref.task if with_task and ref.task else None), **_visual(r))
-        for i, (r, ref) in enumerate(zip(records, references, strict=True))
-    ]
-    generated = _answers(models, jobs, out, options or GenerationOptions(max_new_tokens=160), progress)
-    rows: list[dict[str, Any]] = [{"source": r.source, "reference": r.conversation[-1].content} for r in records]
-    summary = {}
-    for name, answers in generated.items():
-        scores = [score_plan(answers[str(i)], ref) for i, ref in enumerate(references)]
-        for i, (row, score) in enumerate(zip(rows, scores, strict=True)):
-            row[name] = {"plan": answers[str(i)], **score.to_dict()}
-        summary[name] = summarise_plans(scores)
-    metrics = ["parse_rate", "precision", "recall", "f1", "exact_match"]
+    summary, rows = score_planning(models, _records(data, limit), out, with_task=with_task, options=options,
+                                   progress=progress)  # fmt: skip
+    metrics = ["parse_rate", "precision", "recall", "f1", "exact_match", "task_accuracy"]
     write_report(
         out,
         "Planning",
@@ -242,6 +230,35 @@ def evaluate_planning(
         _chart(summary, metrics, "%"),
     )
     return summary
+
+
+def score_planning(
+    models: dict[str, Path],
+    records: Sequence[Record],
+    out: Path,
+    *,
+    with_task: bool = False,
+    options: GenerationOptions | None = None,
+    progress: bool = True,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """(per model: `summarise_plans` with a `per_task` breakdown, per record: the reference and each model's plan
+    with its score); answers are cached in OUT/answers-<model>.jsonl, so a rerun generates only what is missing."""
+    references = [parse_plan(r.conversation[-1].content) for r in records]
+    jobs = [
+        Job(str(i), plan_prompt(ref.task if with_task and ref.task else None), **_visual(r))
+        for i, (r, ref) in enumerate(zip(records, references, strict=True))
+    ]
+    generated = _answers(models, jobs, out, options or GenerationOptions(max_new_tokens=160), progress)
+    rows: list[dict[str, Any]] = [
+        {"source": r.source, **r.meta, "reference": r.conversation[-1].content} for r in records
+    ]
+    summary = {}
+    for name, answers in generated.items():
+        scores = [score_plan(answers[str(i)], ref) for i, ref in enumerate(references)]
+        for i, (row, score) in enumerate(zip(rows, scores, strict=True)):
+            row[name] = {"plan": answers[str(i)], **score.to_dict()}
+        summary[name] = summarise_plans(scores) | {"per_task": summarise_by_task(references, scores)}
+    return summary, rows
 
 
 def collect_quality_answers(

@@ -22,13 +22,12 @@ from torch import nn
 from transformers.modeling_outputs import CausalLMOutputWithPast
 
 from embodiedgpt.configs import EmbodiedGPTConfig
+from embodiedgpt.models.cls_prompts import LevelTokens
 from embodiedgpt.models.embodied_former import EmbodiedFormer
 from embodiedgpt.models.language import PrefixAdapter, build_language_model
-from embodiedgpt.models.level_tokens import LevelTokens
 from embodiedgpt.models.vision import VisionEncoder
 
 if TYPE_CHECKING:
-    from embodiedgpt.convert.report import ConversionReport
     from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 
 CONFIG_NAME = "config.json"
@@ -73,7 +72,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         self.vision.requires_grad_(not config.vision.frozen)
         self.language_model.requires_grad_(not config.language.frozen)
         self.processor: EmbodiedGPTProcessor | None = None
-        self.conversion_report: ConversionReport | None = None  # set by the from_<checkpoint> constructors
+        self.conversion_report: Any = None  # a convert.ConversionReport, set by convert.from_instructblip / ...
 
     # --- the visual path -----------------------------------------------------------------------------------------
     def encode_visual(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -329,27 +328,6 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             model.processor.check_compatible(config)
         model.eval()
         return model
-
-    @classmethod
-    def from_instructblip(
-        cls, source: str | Path, *, llm: str | Path | None = None, allow_partial: bool = False
-    ) -> EmbodiedGPTForConditionalGeneration:
-        """A model from a local InstructBLIP folder (Hugging Face layout), its LLM optionally replaced by the LLaMA
-        / Vicuna folder `llm`. The per-tensor report is `model.conversion_report`."""
-        return cls._converted("instructblip", source, llm=llm, allow_partial=allow_partial)
-
-    @classmethod
-    def from_release(cls, source: str | Path, *, allow_partial: bool = False) -> EmbodiedGPTForConditionalGeneration:
-        """A model from the paper's released weights (model type "husky")."""
-        return cls._converted("release", source, allow_partial=allow_partial)
-
-    @classmethod
-    def _converted(cls, kind: str, source: str | Path, **options: Any) -> EmbodiedGPTForConditionalGeneration:
-        from embodiedgpt.convert import convert
-
-        converted = convert(kind, source, **options)
-        converted.model.conversion_report = converted.report
-        return converted.model
 
     def load_state(self, state: dict[str, torch.Tensor], *, source: str) -> None:
         """Strict load with a readable report; tied weights may be stored once (safetensors de-duplicates)."""

@@ -1,8 +1,8 @@
 """The frozen LLaMA and its prefix adapter (LLaMA-Adapter v1 style).
 
 The adapter is our own small module rather than peft's `AdaptionPrompt`: it must switch off exactly (peft's
-disable path did not restore the base logits here, see shared/notes/reference-release.md) and it must leave the
-LLaMA's state-dict keys untouched so any local Hugging Face LLaMA folder loads as it is. It attaches through
+disable path did not restore the base logits when we measured it; tests/test_adapter.py checks ours) and it must
+leave the LLaMA's state-dict keys untouched so any local Hugging Face LLaMA folder loads as it is. It attaches through
 forward hooks on the attention modules of the top `num_layers` layers and adds, per layer,
 
     tanh(gate) * softmax(Q K_p^T / sqrt(d)) V_p        (K_p, V_p: the layer's frozen k/v projections of the prompts)

@@ -12,7 +12,7 @@ import torch
 
 from embodiedgpt.inference import GenerationOptions, Reply, Visual, generate_reply, plan_prompt
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
-from embodiedgpt.processing.plans import Plan, PlanParseError, parse_plan
+from embodiedgpt.processing.plan_format import Plan, try_parse_plan
 from embodiedgpt.processing.processor import STOP_STRINGS, EmbodiedGPTProcessor, Message, first_stop
 
 
@@ -121,10 +121,7 @@ class Engine:
     def plan(self, visual: Visual, task: str, options: GenerationOptions) -> tuple[str, Plan | None, str | None]:
         """The chain-of-thought plan for `task`, and its parse (or why it did not parse)."""
         reply = self.reply([Message("human", plan_prompt(task))], visual, options)
-        try:
-            return reply.text, parse_plan(reply.text), None
-        except PlanParseError as error:
-            return reply.text, None, str(error)
+        return reply.text, *try_parse_plan(reply.text)
 
 
 def streamed_text(streamer: Iterator[str], stop: tuple[str, ...]) -> Iterator[str]:

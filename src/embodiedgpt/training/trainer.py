@@ -76,7 +76,7 @@ def build_model(config: TrainConfig, corpus: Callable[[], list[str]]) -> Embodie
         if model.processor is None:
             raise ValueError(f"init model {config.init} has no processor files (tokenizers); save it with one")
         return model
-    from embodiedgpt.factory import new_model
+    from embodiedgpt.from_scratch import new_model
 
     model_config = EmbodiedGPTConfig.from_preset(config.preset).with_overrides(config.model)
     return new_model(model_config, seed=config.seed, corpus=corpus())

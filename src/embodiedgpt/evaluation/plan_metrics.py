@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from embodiedgpt.processing.plans import Plan, PlanParseError, parse_plan
+from embodiedgpt.processing.plan_format import Plan, PlanParseError, parse_plan
 
 _ARTICLE = re.compile(r"^(?:the|a|an)\s+", re.IGNORECASE)
 
@@ -41,6 +41,7 @@ class PlanScore:
     predicted: int
     expected: int
     exact: bool
+    task_correct: bool = False  # parsed, and its task is the reference's (case, spaces and a final "." aside)
     error: str = ""
 
     @property
@@ -67,14 +68,20 @@ def score_plan(generated: str, reference: str | Plan) -> PlanScore:
     try:
         got = parse_plan(generated)
     except PlanParseError as error:
-        return PlanScore(False, 0, 0, sum(want.values()), False, str(error))
+        return PlanScore(False, 0, 0, sum(want.values()), False, error=str(error))
     have = action_pairs(got)
     matched = sum((have & want).values())
-    return PlanScore(True, matched, sum(have.values()), sum(want.values()), _sequence(got) == _sequence(expected))
+    exact, same_task = _sequence(got) == _sequence(expected), _task(got) == _task(expected)
+    return PlanScore(True, matched, sum(have.values()), sum(want.values()), exact, same_task)
+
+
+def _task(plan: Plan) -> str:
+    return plan.task.strip().lower().rstrip(".")
 
 
 def summarise_plans(scores: Sequence[PlanScore]) -> dict[str, float]:
-    """Parse rate, micro-averaged pair precision / recall / F1 (over all pairs), mean F1 and exact-match rate."""
+    """Parse rate, micro-averaged pair precision / recall / F1 (over all pairs), mean F1, exact-match rate and the
+    share of plans that name the reference's task."""
     if not scores:
         raise ValueError("no plans to summarise")
     total = PlanScore(
@@ -89,4 +96,14 @@ def summarise_plans(scores: Sequence[PlanScore]) -> dict[str, float]:
         "f1": total.f1,
         "mean_f1": sum(s.f1 for s in scores) / count,
         "exact_match": sum(s.exact for s in scores) / count,
+        "task_accuracy": sum(s.task_correct for s in scores) / count,
+    }
+
+
+def summarise_by_task(references: Sequence[Plan], scores: Sequence[PlanScore]) -> dict[str, dict[str, float]]:
+    """`summarise_plans` per reference task, in the tasks' sorted order."""
+    tasks = sorted({ref.task for ref in references})
+    return {
+        task: summarise_plans([s for ref, s in zip(references, scores, strict=True) if ref.task == task])
+        for task in tasks
     }

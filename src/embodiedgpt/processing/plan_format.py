@@ -152,3 +152,11 @@ def format_plan(plan: Plan, *, include_task: bool = True) -> str:
         lines.append(f"Task: {plan.task}")
     lines.append(f"Plan: {plan.plan} Actions: " + " ".join(numbered))
     return "\n".join(lines)
+
+
+def try_parse_plan(text: str) -> tuple[Plan | None, str | None]:
+    """(the parsed plan, None), or (None, why it did not parse): for callers that report instead of failing."""
+    try:
+        return parse_plan(text), None
+    except PlanParseError as error:
+        return None, str(error)

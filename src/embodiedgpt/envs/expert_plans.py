@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from embodiedgpt.processing.plans import Action, Plan
+from embodiedgpt.processing.plan_format import Action, Plan
 
 # The objects each task's actions are about: (the thing handled, where it goes or what it acts on).
 TASK_OBJECTS: dict[str, tuple[str, str]] = {

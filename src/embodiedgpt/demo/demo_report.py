@@ -11,7 +11,7 @@ from typing import Any
 
 from PIL import Image
 
-from embodiedgpt.control.report import benchmark_table, summarise
+from embodiedgpt.control.benchmark_report import benchmark_table, summarise
 from embodiedgpt.fileio import write_text_atomic
 from embodiedgpt.processing.video import decode_video
 

@@ -1,0 +1,42 @@
+"""The `embodiedgpt` command. Each command group is a module here with its parsers beside its handlers; a handler
+builds a config and calls the library. Bad input ends in one line `embodiedgpt: error: ...` and exit status 2;
+`--debug` shows the traceback instead."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from embodiedgpt.cli import control, convert, demo, egocot, evaluation, generate, model, serve, sim, train
+from embodiedgpt.cli.common import Handler
+from embodiedgpt.control.record import RecordingError
+from embodiedgpt.processing.plan_format import PlanParseError
+
+GROUPS = (model, generate, sim, egocot, train, control, evaluation, serve, convert, demo)
+EXPECTED = (FileNotFoundError, FileExistsError, ValueError, ImportError, PlanParseError, RecordingError)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="embodiedgpt", description=__doc__)
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for group in GROUPS:
+        group.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handler: Handler = args.handler
+    try:
+        return handler(args)
+    except EXPECTED as error:
+        if args.debug:
+            raise
+        message = str(error).splitlines()[0] if str(error) else type(error).__name__
+        print(f"embodiedgpt: error: {message}", file=sys.stderr)
+        return 2
+
+
+__all__ = ["build_parser", "main"]

@@ -1,0 +1,77 @@
+"""`control benchmark`: the paper's closed-loop protocol, cell by cell (resumable)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from embodiedgpt.cli.common import add_config_file, add_set, given, integers, names
+from embodiedgpt.configuration import parse_assignments, read_settings, resolve
+
+FLAGS = ("seeds", "episodes", "size", "horizon", "num_envs", "precision", "pooling", "finetune", "model")
+
+
+def benchmark_config(args: argparse.Namespace) -> Any:
+    """The protocol's settings, then the --config file's, then the flags, then --set: one override path."""
+    from embodiedgpt.control.benchmark import BenchmarkConfig, protocol
+
+    flags: dict[str, Any] = given(args, *FLAGS, "caption_model")
+    flags |= {key: names(getattr(args, key)) for key in ("tasks", "variants", "views") if getattr(args, key)}
+    flags |= {"demos": integers(args.demos)} if args.demos else {}
+    flags |= {"projected": True} if args.projected else {}
+    flags |= {f"bc.{key}": value for key, value in given(args, "steps", "eval_every").items()}
+    flags |= {"networks.resnet_path": args.resnet} if args.resnet else {}
+    flags |= {"networks.loss": args.loss} if args.loss else {}
+    settings = read_settings(args.config, "benchmark") if args.config else {}
+    base = protocol(args.protocol, args.suite).to_dict()
+    return resolve(BenchmarkConfig, base, settings, flags, parse_assignments(args.set))
+
+
+def cmd_control_benchmark(args: argparse.Namespace) -> int:
+    from embodiedgpt.control.benchmark import run_benchmark
+    from embodiedgpt.control.benchmark_report import benchmark_table
+
+    config = benchmark_config(args)
+    report = run_benchmark(config, args.out, progress=not args.quiet)
+    if report["cells"]:
+        print(benchmark_table(report["cells"], config.suite)[0])
+    for name, why in report["skipped"].items():
+        print(f"skipped {name}: {why}")
+    print(f"global features: {report['global_encoder']}")
+    print(f"results {args.out}/results.json; table {args.out}/table.md; plots {args.out}/success_*.png")
+    return 0
+
+
+def register(sub: Any) -> None:
+    from embodiedgpt.control.benchmark import PROTOCOLS
+
+    control = sub.add_parser("control", help="closed-loop control: behaviour cloning and the paper's protocol")
+    p = control.add_subparsers(dest="action", required=True).add_parser(
+        "benchmark", help="train and evaluate every variant x task x view x demos x seed cell (resumable)"
+    )
+    p.add_argument("--suite", choices=["metaworld", "kitchen"], required=True)
+    p.add_argument("--protocol", choices=PROTOCOLS, default="paper", help="the protocol's scale")
+    add_config_file(p, "benchmark")
+    p.add_argument("--tasks", help="comma-separated (default: the paper's five of the suite)")
+    p.add_argument("--variants", help="comma-separated: embodiedgpt,no-closed-loop,no-cot,blip2,r3m")
+    p.add_argument("--demos", help="numbers of demonstrations, e.g. 10,25")
+    p.add_argument("--views", help="cameras, e.g. left,right")
+    p.add_argument("--seeds", type=int)
+    p.add_argument("--episodes", type=int, help="evaluation episodes at each evaluation")
+    p.add_argument("--model", help="the EmbodiedGPT model folder (embodiedgpt, no-closed-loop)")
+    p.add_argument("--caption-model", help="a captions-only model folder (no-cot, blip2)")
+    p.add_argument("--resnet", help="a local transformers ResNet-50 folder (default: random weights, said so)")
+    p.add_argument("--loss", choices=["gaussian", "mse"])
+    p.add_argument("--steps", type=int, help="behaviour-cloning steps")
+    p.add_argument("--eval-every", type=int)
+    p.add_argument("--size", type=int)
+    p.add_argument("--horizon", type=int)
+    p.add_argument("--num-envs", type=int)
+    p.add_argument("--precision", choices=["fp32", "bf16"])
+    p.add_argument("--pooling", choices=["flatten", "mean"])
+    p.add_argument("--projected", action="store_true", help="z_instance after the language mapping layer (z')")
+    p.add_argument("--finetune", choices=["none", "queries", "queries+projection"], help="default: frozen")
+    p.add_argument("--out", default="runs/control")
+    p.add_argument("--quiet", action="store_true")
+    add_set(p, "benchmark")
+    p.set_defaults(handler=cmd_control_benchmark)
