@@ -38,7 +38,7 @@ def test_gaussian_loss_is_the_negative_log_likelihood_and_actions_are_clipped():
     assert head.eval().act(inputs).max() == 1.0
     mse = PolicyHead(6, 3, NetworkConfig(loss="mse"))
     torch.testing.assert_close(mse.loss(inputs, actions), ((mse(inputs)[0] - actions) ** 2).mean())
-    with pytest.raises(ValueError, match="policy loss 'l1'"):
+    with pytest.raises(ValueError, match="loss must be one of 'gaussian', 'mse', got 'l1'"):
         NetworkConfig(loss="l1")
 
 

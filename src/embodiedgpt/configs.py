@@ -48,6 +48,9 @@ class VisionConfig(Config):
     # (a static clip encodes like its image). "joint": one CLS for the clip and 1 + T'P learned positions, the
     # layout of the paper's released weights.
     video_embedding: str = "factorised"
+    # True once the Conv3D holds trained weights (after a stage that trained it, or converted from the release):
+    # stage 3 then keeps it instead of inflating it again from the 2D patch embedding.
+    video_patch_trained: bool = False
     # Hidden-state indices (0: the embeddings, k: the output of layer k) whose CLS token, layer-normed and through
     # an MLP, is prepended to the former's queries as extra visual prompts. Empty (off) by default; the release
     # uses four (9/19/29/39 of ViT-g).

@@ -35,7 +35,6 @@ from embodiedgpt.keys import (
     OBS_STATE,
     OBS_VISUAL_TOKENS,
 )
-from embodiedgpt.processing.video import keyframe_indices
 
 LOG_EVERY = 100
 
@@ -121,7 +120,7 @@ def demonstration_features(
         if not path.is_file():
             episode = dataset.episode(index, [camera])
             frames = episode.images[camera]
-            text = extractor.text_for(frames[keyframe_indices(len(frames))], episode.task)
+            text = extractor.text_for(frames[0], episode.task)  # what a rollout of this reset plans from
             tensors = _episode_tensors(extractor, frames, text, parts)
             tensors |= {"state": torch.from_numpy(episode.state), "action": torch.from_numpy(episode.action)}
             with atomic_write(path) as tmp:

@@ -22,7 +22,7 @@ from embodiedgpt.configuration import Config, at_least, one_of, rule
 from embodiedgpt.control.bc import BCConfig, demonstration_features, fingerprint, train_policy
 from embodiedgpt.control.benchmark_report import write_benchmark_report
 from embodiedgpt.control.evaluate import evaluate
-from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, variant
+from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, check_former_reads_text, variant
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig, build_extractor
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
@@ -133,6 +133,17 @@ def _extractor(config: BenchmarkConfig, name: str) -> tuple[FeatureExtractor | N
     return build_extractor(policy_config(config, name)), ""
 
 
+def _check_models_read_text(config: BenchmarkConfig) -> None:
+    from embodiedgpt.configs import EmbodiedGPTConfig
+    from embodiedgpt.models.embodiedgpt import CONFIG_NAME
+
+    for name in config.variants:
+        folder = policy_config(config, name).model
+        if folder is not None and (Path(folder) / CONFIG_NAME).is_file():
+            text_input = EmbodiedGPTConfig.load(Path(folder) / CONFIG_NAME).former.text_input
+            check_former_reads_text(variant(name), text_input)
+
+
 def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """Runs every missing cell, then writes the tables, plots, videos and results.json; returns the results."""
     out = Path(out)
@@ -144,6 +155,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = 
         if changed:
             raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
     write_text_atomic(out / "config.json", json.dumps(settings, indent=2) + "\n")
+    _check_models_read_text(config)  # before hours of recording, not after
     datasets = {task: _demonstrations(config, task, out, progress) for task in config.tasks}
     skipped: dict[str, str] = {}
     todo = [c for c in cells(config) if not (c.path(out) / "result.json").is_file()]

@@ -10,8 +10,8 @@
 features = [z_instance (N x D flattened, or the mean over queries), z_global (ResNet, pooled)]; the policy head
 adds proprioception. With `projected`, z_instance is taken after the language mapping layer (z'). Frozen by
 default; the query tokens (and the mapping layer) can be fine-tuned with the policy on a copy (`trainable_copy`).
-The plan is generated once per episode with the chain-of-thought prompt (Listing 1 plus the task) on the
-demonstration's keyframes or on the first observation, and cached.
+The plan is generated once per episode from its first observation with section 3.4's planning question, in
+behaviour cloning and in rollouts alike, and cached.
 """
 
 from __future__ import annotations
@@ -25,10 +25,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
+from embodiedgpt.inference import GenerationOptions, Visual, respond
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.models.policy_networks import GlobalEncoder
 from embodiedgpt.processing.processor import Message
+from embodiedgpt.processing.prompts import plan_question
 
 TextSource = Literal["plan", "task"] | None
 Pooling = Literal["flatten", "mean"]
@@ -61,6 +62,17 @@ def variant(name: str) -> Variant:
 
 
 FINETUNE = ("none", "queries", "queries+projection")
+
+
+def check_former_reads_text(spec: Variant, text_input: bool) -> None:
+    """A variant that feeds text to the former refuses a former that ignores text: its features would silently
+    equal no-closed-loop's while the plan is still generated and recorded."""
+    if spec.uses_former and spec.text is not None and not text_input:
+        raise ValueError(
+            f"variant {spec.name} feeds the {spec.text} to the Embodied-former, but this model's former reads no text "
+            "(former.text_input=false, the BLIP-2 / release layout): its features would equal no-closed-loop's; "
+            "train the former with text (stage 1) or use no-closed-loop"
+        )
 
 
 class InstanceEncoder(nn.Module):
@@ -122,6 +134,8 @@ class FeatureExtractor:
             raise ValueError(f"variant {variant_name!r} needs an EmbodiedGPT model folder with its processor")
         if pooling not in ("flatten", "mean"):
             raise ValueError(f"pooling {pooling!r}: expected 'flatten' or 'mean'")
+        if model is not None:
+            check_former_reads_text(self.variant, model.config.former.text_input)
         self.model = model.eval().to(dtype) if model is not None and self.variant.uses_former else None
         self.instance = None
         if self.model is not None:
@@ -142,22 +156,22 @@ class FeatureExtractor:
         return (config.former.num_query_tokens if self.pooling == "flatten" else 1) * width + self.global_encoder.dim
 
     @torch.no_grad()
-    def plan(self, frames: np.ndarray, task: str) -> str:
-        """The model's chain-of-thought plan for `task` from an image (H, W, 3) or keyframes (T, H, W, 3)."""
+    def plan(self, observation: np.ndarray, task: str) -> str:
+        """The model's chain-of-thought plan for `task` from the episode's first observation (H, W, 3): behaviour
+        cloning and rollouts plan from the same view, with the same prompt (section 3.4's planning question, which
+        stage 3 trains on) and the same length, so the policy meets at test time the z_instance it learned on."""
         assert self.model is not None and self.model.processor is not None
-        processor = self.model.processor
-        if frames.ndim == 3:
-            visual = Visual(processor.preprocess_images(frames), "image")
-        else:
-            visual = Visual(processor.preprocess_videos([list(frames)]), "video")
-        conversation = [Message("human", plan_prompt(task))]
+        if observation.ndim != 3:
+            raise ValueError(f"a plan is made from one observation (H, W, 3), got shape {observation.shape}")
+        visual = Visual(self.model.processor.preprocess_images(observation), "image")
+        conversation = [Message("human", plan_question(task))]
         reply = respond(self.model, conversation, visual, GenerationOptions(max_new_tokens=self.plan_tokens))
         return reply or task  # an empty generation falls back to the task itself
 
-    def text_for(self, frames: np.ndarray, task: str) -> str | None:
-        """What the former reads for an episode of `task` (frames: keyframes or the first observation)."""
+    def text_for(self, observation: np.ndarray, task: str) -> str | None:
+        """What the former reads for an episode of `task` (observation: its first frame, H x W x 3)."""
         if self.variant.text == "plan":
-            return self.plan(frames, task)
+            return self.plan(observation, task)
         return task if self.variant.text == "task" else None
 
     def encode_texts(self, texts: Sequence[str | None]) -> tuple[torch.Tensor | None, torch.Tensor | None]:

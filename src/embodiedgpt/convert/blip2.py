@@ -200,6 +200,7 @@ def convert_blip_family(
         vision_raw = raw.get("vision_config", {})
         vision_layout = {
             "video_embedding": "joint",
+            "video_patch_trained": True,  # the release trained its Conv3D: stage 3 must not inflate over it
             "cls_layers": release_cls_layers(family.vision_config.num_hidden_layers),
             "num_frames": int(vision_raw.get("num_frames", 8)),
             "temporal_patch_size": int(vision_raw.get("frame_stride", 2)),

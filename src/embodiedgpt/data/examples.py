@@ -23,7 +23,7 @@ from PIL import Image, UnidentifiedImageError
 
 from embodiedgpt.data.records import Record, TarMember
 from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message, instruction
-from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PROMPTS, VIDEO_CAPTION_PROMPTS, pick
+from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PROMPTS, VIDEO_CAPTION_PROMPTS, pick, plan_question
 from embodiedgpt.processing.video import read_image, read_video
 
 Modality = Literal["image", "video"]
@@ -71,9 +71,14 @@ def mentions_sides(conversation: list[Message]) -> bool:
 
 def conversation_for(record: Record, index: int) -> list[Message]:
     """The record's conversation; a lone answer (caption, plan) gets the question of its prompt set, a different
-    paraphrase per example (`index`) as the paper does for stage 3."""
+    paraphrase per example (`index`) as the paper does for stage 3. A plan whose record carries its caption is
+    asked for every other example with section 3.4's "How to do the task that <caption>?" instead of Listing 1."""
     conversation = list(record.conversation)
     if conversation[0].role == "assistant":
+        caption = record.meta.get("caption")
+        if record.meta.get("kind") == "egocot" and isinstance(caption, str) and caption.strip() and index % 2:
+            conversation.insert(0, Message("human", plan_question(caption)))
+            return conversation
         if record.meta.get("kind") == "egocot":
             prompts = COT_PROMPTS
         elif record.video is not None:

@@ -195,7 +195,8 @@ def read_egocot_release(path: str | Path, clip_root: str | Path) -> Iterator[Rec
         plan = _text(row.get("planing", row.get("planning")), where, "planing")
         answer = plan if TASK_HEADER.match(plan) else f"Task: {caption}\n{plan}"
         clip = root / _text(row.get("image"), where, "image")
-        yield Record([Message("assistant", answer)], None, where, {"kind": "egocot", "score": row.get("score")}, clip)
+        meta = {"kind": "egocot", "score": row.get("score"), "caption": caption}
+        yield Record([Message("assistant", answer)], None, where, meta, clip)
 
 
 def read_egocot_shards(directory: str | Path) -> Iterator[Record]:

@@ -56,3 +56,14 @@ def apply_stage(model: torch.nn.Module, stage: int, extra: Sequence[str] = ()) -
 def stage_delta(state: Mapping[str, torch.Tensor], stage: int, extra: Sequence[str] = ()) -> dict[str, torch.Tensor]:
     """The stage's trained tensors of a model state: what a stage checkpoint stores."""
     return {name: tensor for name, tensor in state.items() if trains_in_stage(name, stage, extra)}
+
+
+def train_mode(model: torch.nn.Module) -> None:
+    """Train mode for what trains, eval mode for every frozen module (one with parameters, none of them trained):
+    frozen towers keep their dropout off, as they run at inference. Parameter-free modules (dropout, activations)
+    follow the module around them."""
+    model.train()
+    for module in model.modules():
+        parameters = list(module.parameters())
+        if parameters and not any(p.requires_grad for p in parameters):
+            module.eval()

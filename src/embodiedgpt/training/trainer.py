@@ -44,7 +44,7 @@ from embodiedgpt.training.distributed import Distributed, init_distributed
 from embodiedgpt.training.logs import RunLogger, plot_losses
 from embodiedgpt.training.optim import build_optimizer, build_schedule
 from embodiedgpt.training.sharding import full_model_state, full_optimizer_state, load_full_state, shard
-from embodiedgpt.training.stages import apply_stage, stage_delta
+from embodiedgpt.training.stages import apply_stage, stage_delta, train_mode
 
 AUTOCAST = {"bf16": torch.bfloat16, "fp16": torch.float16}
 RESUME_INVARIANTS = ("stage", "batch_size", "seed", "data", "preset", "init", "strategy", "extra_trainable")
@@ -67,6 +67,9 @@ class TrainResult:
 
 class TrainingInterrupted(RuntimeError):
     """Raised after a SIGINT / SIGTERM once the checkpoint of the current step is written."""
+
+
+VIDEO_PATCH_WEIGHT = "vision.video_patch_embedding.proj.weight"
 
 
 def build_model(config: TrainConfig, corpus: Callable[[], list[str]]) -> EmbodiedGPTForConditionalGeneration:
@@ -129,12 +132,17 @@ class Trainer:
             skip_bad_records=config.on_bad_record == "skip",
         )
         if config.stage == 3 and config.inflate_video_patch and checkpoint is None:
-            model.vision.video_patch_embedding.inflate_from(model.vision.vit.embeddings)
+            if model.config.vision.video_patch_trained:
+                if dist.is_main:
+                    print("stage 3: the video patch embedding holds trained weights: kept, not inflated from 2D")
+            else:
+                model.vision.video_patch_embedding.inflate_from(model.vision.vit.embeddings)
         trained = apply_stage(model, config.stage, config.extra_trainable)
+        self.video_patch_start = model.vision.video_patch_embedding.proj.weight.detach().float().cpu().clone()
         parameters = [p for _, p in model.named_parameters() if p.requires_grad]
         for parameter in parameters:  # fp32 master weights even beside a half-precision frozen model
             parameter.data = parameter.data.float()
-        model.to(dist.device).train()
+        train_mode(model.to(dist.device))
         sharded = config.strategy == "fsdp" and dist.world_size > 1
         # the parameters whose gradients this loop sums over ranks itself (FSDP reduces the rest)
         self.summed = [p for p in (shard(model) if sharded else parameters) if p.requires_grad]
@@ -265,7 +273,7 @@ class Trainer:
             with self._autocast():
                 logits = model(**batch).logits
             total += torch.tensor([answer_token_loss(logits, labels).item(), float((labels != -100).sum())])
-        model.train()
+        train_mode(model)
         total = self.dist.all_sum(total)
         return None if total[1] == 0 else float(total[0] / total[1])
 
@@ -331,6 +339,9 @@ class Trainer:
     def _finish(self, model: EmbodiedGPTForConditionalGeneration, logger: RunLogger) -> Path:
         final = self.out / "final"
         state = full_model_state(model)
+        video_patch = state.get(VIDEO_PATCH_WEIGHT)  # only rank 0 holds the whole state under FSDP
+        if video_patch is not None and not torch.equal(video_patch.float().cpu(), self.video_patch_start):
+            model.config.vision.video_patch_trained = True  # saved with the model: a later stage 3 keeps it
         if self.dist.is_main:
             model.save_pretrained(final, state)
             delta = stage_delta(state, self.config.stage, self.config.extra_trainable)

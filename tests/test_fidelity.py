@@ -1,0 +1,135 @@
+"""Paper fidelity (issue 17): the closed loop never switches off silently, training and rollouts plan alike,
+frozen modules stay in eval mode while others train, and stage 3 never inflates over a trained Conv3D."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+import torch
+
+from embodiedgpt.control.bc import demonstration_features
+from embodiedgpt.control.features import FeatureExtractor
+from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
+from embodiedgpt.data.examples import conversation_for
+from embodiedgpt.data.records import Record
+from embodiedgpt.keys import OBS_STATE, TASK, image_key
+from embodiedgpt.models.policy_networks import GlobalEncoder, NetworkConfig
+from embodiedgpt.processing.processor import Message
+from embodiedgpt.processing.prompts import COT_PROMPTS, plan_question
+from embodiedgpt.training.config import TrainConfig
+from embodiedgpt.training.stages import apply_stage, train_mode
+from embodiedgpt.training.trainer import Trainer
+from training_world import write_world
+
+TINY = NetworkConfig(resnet_layout="tiny", resnet_image_size=32)
+
+
+def test_a_former_that_reads_no_text_refuses_every_text_variant(make_model):
+    blind = make_model(former={"text_input": False})
+    for name in ("embodiedgpt", "no-cot", "blip2"):
+        with pytest.raises(ValueError, match=f"variant {name} feeds the .* former reads no text"):
+            FeatureExtractor(name, GlobalEncoder(TINY), blind)
+    assert FeatureExtractor("no-closed-loop", GlobalEncoder(TINY), blind).variant.text is None
+    with pytest.raises(ValueError, match="former reads no text"):
+        EmbodiedGPTPolicy(EmbodiedGPTPolicyConfig(networks=TINY), blind)
+
+
+def test_a_converted_release_model_refuses_a_text_variant_in_the_benchmark(tmp_path, capsys):
+    from checkpoint_sources import release
+    from embodiedgpt.cli import main
+
+    release(tmp_path / "release")
+    assert main(["convert", "release", str(tmp_path / "release"), str(tmp_path / "converted")]) == 0
+    capsys.readouterr()
+    command = ["control", "benchmark", "--suite", "metaworld", "--protocol", "quick", "--model"]
+    code = main([*command, str(tmp_path / "converted"), "--variants", "embodiedgpt", "--out", str(tmp_path / "b")])
+    assert code == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "variant embodiedgpt feeds the plan to the Embodied-former" in error
+    assert not (tmp_path / "b" / "demos").exists()  # refused before recording anything
+
+
+@dataclass
+class _Episode:
+    images: dict[str, np.ndarray]
+    task: str
+    state: np.ndarray
+    action: np.ndarray
+
+
+class _Dataset:
+    """One recorded demonstration in memory (EpisodeDataset's `episode` interface)."""
+
+    def __init__(self, frames: np.ndarray) -> None:
+        self.frames = frames
+
+    def episode(self, index: int, cameras: list[str]) -> _Episode:
+        steps = len(self.frames)
+        return _Episode({"left": self.frames}, "open the drawer", np.zeros((steps, 4), np.float32),
+                        np.zeros((steps, 4), np.float32))  # fmt: skip
+
+
+def test_a_demonstration_replayed_as_a_rollout_gets_the_same_plan_and_features(model, tmp_path):
+    frames = np.random.default_rng(0).integers(0, 255, (12, 40, 40, 3), dtype=np.uint8)
+    config = EmbodiedGPTPolicyConfig(state_dim=4, action_dim=4, networks=TINY, plan_tokens=12)
+    policy = EmbodiedGPTPolicy(config, model)
+    demos = demonstration_features(_Dataset(frames), [0], "left", policy.extractor, tmp_path, progress=False)
+    rollout = {image_key("left"): frames[0], OBS_STATE: np.zeros(4, np.float32), TASK: "open the drawer"}
+    policy.select_action(rollout)
+    assert policy.texts == demos.texts  # the same plan text ...
+    observed = policy.extractor.observe(frames[:1], policy.texts)
+    torch.testing.assert_close(policy.extractor.features(observed), demos.features[:1])  # ... and features
+    with pytest.raises(ValueError, match="a plan is made from one observation"):
+        policy.extractor.plan(frames[:8], "open the drawer")
+
+
+def test_frozen_modules_stay_in_eval_mode_while_the_stage_trains(make_model):
+    model = make_model(former={"dropout": 0.5})
+    apply_stage(model, 2)
+    train_mode(model)
+    assert model.language_projection.training and model.adapter.training
+    assert not model.former.training and not any(m.training for m in model.former.modules())
+    assert not model.vision.training and not model.language_model.training
+    tokens = torch.randn(2, 5, model.config.vision.hidden_size)
+    torch.testing.assert_close(model.former(tokens, None, None), model.former(tokens, None, None))  # no dropout
+    apply_stage(model, 1)
+    train_mode(model)
+    assert model.former.training  # a trained former keeps its dropout
+
+
+def test_stage_three_questions_plans_with_listing_1_and_with_section_3_4s_question():
+    record = Record([Message("assistant", "Task: open the drawer\nPlan: ...")], None, "x", {"kind": "egocot",
+                    "caption": "C opens the drawer"})  # fmt: skip
+    questions = [conversation_for(record, i)[0].content for i in range(4)]
+    assert (
+        questions[1]
+        == questions[3]
+        == plan_question("C opens the drawer")
+        == "How to do the task that c opens the drawer?"
+    )
+    assert questions[0] in COT_PROMPTS and questions[2] in COT_PROMPTS
+
+
+@pytest.mark.slow
+def test_stage_three_inflates_only_from_2d_weights_never_over_a_trained_conv3d(tmp_path):
+    specs = write_world(tmp_path / "world")
+    common = {"data": [specs["3"]], "steps": 2, "batch_size": 2, "micro_batch_size": 2, "val_fraction": 0.0,
+              "tensorboard": False, "augment": False, "save_every": 1000}  # fmt: skip
+    first = Trainer(TrainConfig(stage=3, out=str(tmp_path / "a"), lr=1e-2, **common), progress=False).run()
+    from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+
+    trained = EmbodiedGPTForConditionalGeneration.from_pretrained(first.final)
+    assert trained.config.vision.video_patch_trained  # stage 3 trained the Conv3D: the saved config says so
+    weight = trained.vision.video_patch_embedding.proj.weight.detach().clone()
+    trained.vision.video_patch_embedding.inflate_from(trained.vision.vit.embeddings)
+    assert not torch.equal(trained.vision.video_patch_embedding.proj.weight, weight)  # inflating would overwrite it
+    again = TrainConfig(stage=3, out=str(tmp_path / "b"), init=str(first.final), lr=1e-12, **common)
+    second = EmbodiedGPTForConditionalGeneration.from_pretrained(Trainer(again, progress=False).run().final)
+    torch.testing.assert_close(second.vision.video_patch_embedding.proj.weight, weight, atol=1e-8, rtol=0)
+    fresh = replace(again, out=str(tmp_path / "c"), init=None, preset="tiny")
+    images_only = Trainer(
+        replace(fresh, stage=1, data=[specs["1"]]), progress=False
+    ).run()  # no clip: the Conv3D gets no gradient
+    assert not EmbodiedGPTForConditionalGeneration.from_pretrained(images_only.final).config.vision.video_patch_trained
