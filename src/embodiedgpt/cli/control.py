@@ -8,7 +8,7 @@ from typing import Any
 from embodiedgpt.cli.common import add_config_file, add_set, given, integers, names
 from embodiedgpt.configuration import parse_assignments, read_settings, resolve
 
-FLAGS = ("seeds", "episodes", "size", "horizon", "num_envs", "precision", "pooling", "finetune", "model")
+FLAGS = ("seeds", "episodes", "size", "horizon", "num_envs", "precision", "pooling", "finetune", "model", "r3m_path")
 
 
 def benchmark_config(args: argparse.Namespace) -> Any:
@@ -61,6 +61,9 @@ def register(sub: Any) -> None:
     p.add_argument("--model", help="the EmbodiedGPT model folder (embodiedgpt, no-closed-loop)")
     p.add_argument("--caption-model", help="a captions-only model folder (no-cot, blip2)")
     p.add_argument("--resnet", help="a local transformers ResNet-50 folder (default: random weights, said so)")
+    p.add_argument(
+        "--r3m", dest="r3m_path", help="R3M's r3m_50/model.pt (downloaded yourself): the r3m variant's ResNet"
+    )
     p.add_argument("--loss", choices=["gaussian", "mse"])
     p.add_argument("--steps", type=int, help="behaviour-cloning steps")
     p.add_argument("--eval-every", type=int)

@@ -59,6 +59,7 @@ class BenchmarkConfig(Config):
     demos_dir: str | None = None  # <dir>/<task>: demonstrations recorded already (default: OUT/demos, recorded here)
     bc: BCConfig = field(default_factory=BCConfig)
     networks: NetworkConfig = field(default_factory=NetworkConfig)
+    r3m_path: str | None = None  # R3M's released r3m_50/model.pt: the r3m variant's ResNet (the others keep theirs)
 
     def problems(self) -> list[str]:
         problems = one_of(self, "suite", sorted(PAPER_TASKS))
@@ -117,8 +118,11 @@ def cells(config: BenchmarkConfig) -> list[Cell]:
 def policy_config(config: BenchmarkConfig, name: str, view: str = "left") -> EmbodiedGPTPolicyConfig:
     """The policy of variant `name` in this benchmark (its dimensions and task are set per cell)."""
     folder = config.caption_model if variant(name).caption_model else config.model
+    networks = config.networks
+    if name == "r3m" and config.r3m_path is not None:
+        networks = replace(networks, resnet_path=None, r3m_path=config.r3m_path)
     return EmbodiedGPTPolicyConfig(
-        variant=name, camera=view, networks=config.networks, pooling=config.pooling, projected=config.projected,
+        variant=name, camera=view, networks=networks, pooling=config.pooling, projected=config.projected,
         finetune=config.finetune if variant(name).uses_former else "none", precision=config.precision,
         plan_tokens=config.plan_tokens, model=folder if variant(name).uses_former else None,
     )  # fmt: skip
@@ -175,6 +179,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = 
         if config.networks.resnet_path
         else f"a randomly initialised {config.networks.resnet_layout} (no pretrained weights given: --resnet DIR)"
     )
+    if config.r3m_path is not None:
+        encoder += f"; the r3m variant's is R3M's ResNet-50 from {config.r3m_path}"
     report = {"config": _jsonable(config), "environment": run_environment(), "global_encoder": encoder}
     report |= {"skipped": skipped, "cells": results}
     write_text_atomic(out / "results.json", json.dumps(report, indent=2) + "\n")
@@ -200,7 +206,8 @@ def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: boo
 def _run_cell(
     config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, dataset: EpisodeDataset, out: Path, progress: bool
 ) -> None:
-    identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(config.networks)}
+    networks = policy_config(config, cell.variant).networks
+    identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(networks)}
     cache = out / "cache" / cell.task / fingerprint(extractor, cell.view, identity)
     tune = config.finetune != "none" and extractor.instance is not None
     episodes = list(range(cell.demos))

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from embodiedgpt.configuration import Config, at_least, one_of, rule
+from embodiedgpt.models.r3m import load_r3m_state
 
 LOSSES = ("gaussian", "mse")
 RESNET_LAYOUTS: dict[str, dict[str, Any]] = {
@@ -34,6 +35,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 class NetworkConfig(Config):
     section = "policy networks"
     resnet_path: str | None = None  # a local transformers ResNet folder (e.g. microsoft/resnet-50 downloaded)
+    r3m_path: str | None = None  # or R3M's released r3m_50/model.pt: R3M's own ResNet-50 (models/r3m.py)
     resnet_layout: str = "resnet50"  # built with random weights when resnet_path is None
     resnet_image_size: int = 224
     hidden_sizes: tuple[int, ...] = (256, 256)
@@ -42,7 +44,8 @@ class NetworkConfig(Config):
 
     def problems(self) -> list[str]:
         problems = one_of(self, "loss", LOSSES) + at_least(self, 8, "resnet_image_size")
-        if self.resnet_path is None:
+        problems += rule(self.resnet_path is None or self.r3m_path is None, "give resnet_path or r3m_path, not both")
+        if self.resnet_path is None and self.r3m_path is None:
             problems += one_of(self, "resnet_layout", sorted(RESNET_LAYOUTS))
         problems += rule(all(h >= 1 for h in self.hidden_sizes), f"hidden_sizes must be >= 1, got {self.hidden_sizes}")
         low, high = self.log_std_bounds
@@ -56,12 +59,19 @@ class GlobalEncoder(nn.Module):
         super().__init__()
         from transformers import ResNetConfig, ResNetModel
 
-        self.pretrained = config.resnet_path is not None
+        self.pretrained = config.resnet_path is not None or config.r3m_path is not None
         if config.resnet_path is not None:
             path = Path(config.resnet_path)
             if not (path / "config.json").is_file():
                 raise FileNotFoundError(f"resnet_path {path} is not a transformers ResNet folder (no config.json)")
             self.resnet = ResNetModel.from_pretrained(path, local_files_only=True)
+        elif config.r3m_path is not None:
+            self.resnet = ResNetModel(ResNetConfig(**RESNET_LAYOUTS["resnet50"]))
+            missing, unexpected = self.resnet.load_state_dict(load_r3m_state(config.r3m_path), strict=False)
+            if missing or unexpected:
+                raise ValueError(
+                    f"{config.r3m_path}: not a ResNet-50 (missing {missing[:3]}, unexpected {unexpected[:3]})"
+                )
         else:
             self.resnet = ResNetModel(ResNetConfig(**RESNET_LAYOUTS[config.resnet_layout]))
         self.image_size = config.resnet_image_size
