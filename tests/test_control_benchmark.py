@@ -25,7 +25,7 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
     config = protocol(
         "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"),
         variants=("embodiedgpt", "no-cot", "r3m"), demos=(2,), seeds=2, episodes=2, horizon=40, num_envs=1,
-        plan_tokens=8, bc=BCConfig(steps=300, eval_every=150),
+        plan_tokens=8, bc=BCConfig(steps=300, eval_every=150), terminate_on_success=False, proprioception=False,
         networks=NetworkConfig(resnet_layout="tiny", resnet_image_size=64),
     )  # fmt: skip
     out = tmp_path / "out"
@@ -39,13 +39,17 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
         losses = [row["loss"] for row in cell["history"] if "loss" in row]
         assert losses[-1] < losses[0]  # behaviour cloning fits the demonstrations
         assert [row["step"] for row in cell["history"] if "success_rate" in row] == [150, 300]
-        best = json.loads((out / cell["folder"] / "eval/eval_info.json").read_text())["success_rate"]
-        assert best == cell["best_success"]  # the kept rollouts are the best evaluation's
+        kept = json.loads((out / cell["folder"] / "eval/eval_info.json").read_text())
+        assert kept["success_rate"] == cell["test_success"]  # the kept rollouts are the chosen policy's test run
+        assert kept["seed"] == 10_000 + 1000 * cell["seed"]  # on the test resets, not the validation ones
+        assert [e["steps"] for e in kept["per_episode"]] == [40, 40]  # every episode runs its whole horizon
+        policy = json.loads((out / cell["folder"] / "policy/config.json").read_text())
+        assert policy["state_dim"] == 0  # only visual observations
         assert (out / cell["folder"] / "policy/model.safetensors").is_file()
     rows = {r["method"]: r for r in csv.DictReader((out / "table.csv").open())}
     for name in ("embodiedgpt", "r3m"):
-        values = [c["best_success"] for c in cells if c["variant"] == name]
-        assert float(rows[name]["best_mean"]) == pytest.approx(np.mean(values), abs=1e-4)
+        values = [c["test_success"] for c in cells if c["variant"] == name]
+        assert float(rows[name]["test_mean"]) == pytest.approx(np.mean(values), abs=1e-4)
         assert int(rows[name]["cells"]) == 2
         assert f"| {name} | {100 * np.mean(values):.1f} ±" in (out / "table.md").read_text()
     assert "skipped no-cot" in (out / "table.md").read_text()

@@ -53,7 +53,7 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     for variant in ("embodiedgpt", "r3m"):
         row = re.search(rf"^\| {variant} \| (.+) \|$", report, re.M)
         assert row is not None
-        values = [c["best_success"] for c in cells if c["variant"] == variant and c["demos"] == 1]
+        values = [c["test_success"] for c in cells if c["variant"] == variant and c["demos"] == 1]
         assert row.group(1).startswith(f"{100 * sum(values) / len(values):.1f} ±")
     for name in ("loss.png", "success_metaworld_1demos.png", "rollout_best.gif", "rollout_worst.gif"):
         assert (out / name).stat().st_size > 0, name
@@ -62,7 +62,7 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     twin = Demo(SCALES["smoke"], tmp_path / "twin", progress=False, log=lambda _: None).run()  # same seed
     assert twin["train"]["train_loss"] == summary["train"]["train_loss"]
     assert twin["plans"]["plans"] == plans["plans"]
-    assert [c["best_success"] for c in twin["control"]["cells"]] == [c["best_success"] for c in cells]
+    assert [c["test_success"] for c in twin["control"]["cells"]] == [c["test_success"] for c in cells]
 
     logs: list[str] = []
     again = Demo(SCALES["smoke"], out, progress=False, log=logs.append).run()

@@ -133,3 +133,23 @@ def test_stage_three_inflates_only_from_2d_weights_never_over_a_trained_conv3d(t
         replace(fresh, stage=1, data=[specs["1"]]), progress=False
     ).run()  # no clip: the Conv3D gets no gradient
     assert not EmbodiedGPTForConditionalGeneration.from_pretrained(images_only.final).config.vision.video_patch_trained
+
+
+def test_the_paper_protocol_is_appendix_as():
+    from embodiedgpt.control.benchmark import protocol
+
+    paper = protocol("paper", "metaworld")
+    assert (paper.episodes, paper.terminate_on_success, paper.proprioception) == (100, False, False)
+    assert paper.demo_steps_after_success is None and paper.horizon is None  # the suite's: Meta-World 500
+
+
+@pytest.mark.slow
+def test_a_demonstration_recorded_to_the_horizon_has_every_step(tmp_path):
+    pytest.importorskip("metaworld")
+    from embodiedgpt.control.record import RecordConfig, record
+    from embodiedgpt.data.lerobot import EpisodeDataset
+
+    config = RecordConfig("metaworld", "button-press-topdown-v3", 1, ("left",), 16, steps_after_success=None)
+    record(config, tmp_path / "d", progress=False)
+    episode = EpisodeDataset(tmp_path / "d").episode(0)
+    assert len(episode) == 500 and episode.metadata["success"]  # appendix A: 500 state-action pairs

@@ -134,6 +134,11 @@ def demonstration_features(
     return Demonstrations(features, state, action, texts, episode_of, tokens)
 
 
+def evaluation_steps(config: BCConfig) -> list[int]:
+    """The steps after which `train_policy` evaluates: every `eval_every`, and the last."""
+    return sorted({*range(config.eval_every, config.steps + 1, config.eval_every), config.steps})
+
+
 @dataclass
 class BCResult:
     history: list[dict[str, float]] = field(default_factory=list)  # {"step", "loss"} and {"step", "success_rate"}
@@ -168,6 +173,7 @@ def train_policy(
     modules = policy.trained_modules()
     rng = np.random.default_rng(config.seed)
     result, best_state = BCResult(), None
+    evaluated_at = set(evaluation_steps(config))
     policy.train()
     bar = tqdm(range(1, config.steps + 1), desc="behaviour cloning", disable=not progress)
     recent: list[float] = []
@@ -182,7 +188,7 @@ def train_policy(
             result.history.append({"step": step, "loss": float(np.mean(recent))})
             bar.set_postfix(loss=f"{np.mean(recent):.4f}")
             recent.clear()
-        if evaluate is not None and (step % config.eval_every == 0 or step == config.steps):
+        if evaluate is not None and step in evaluated_at:
             success = evaluate(policy.eval())
             policy.train()
             result.history.append({"step": step, "success_rate": success})

@@ -19,7 +19,7 @@ from typing import Any
 from tqdm import tqdm
 
 from embodiedgpt.configuration import Config, at_least, one_of, rule
-from embodiedgpt.control.bc import BCConfig, demonstration_features, fingerprint, train_policy
+from embodiedgpt.control.bc import BCConfig, demonstration_features, evaluation_steps, fingerprint, train_policy
 from embodiedgpt.control.benchmark_report import write_benchmark_report
 from embodiedgpt.control.evaluate import evaluate
 from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, check_former_reads_text, variant
@@ -33,7 +33,8 @@ from embodiedgpt.runinfo import run_environment
 
 # settings that only add cells, so a finished benchmark can be extended in place
 GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model", "demos_dir")
-EVAL_SEED = 10_000  # evaluation resets never reuse a recording seed (those count up from 0)
+EVAL_SEED = 10_000  # test resets never reuse a recording seed (those count up from 0) ...
+VALIDATION_SEED = 20_000  # ... nor the validation resets on which the checkpoint is chosen
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,9 @@ class BenchmarkConfig(Config):
     episodes: int = 50  # evaluation episodes at each evaluation
     size: int = 224
     horizon: int | None = None  # None: the suite's (Meta-World 500, kitchen 50 / 80)
+    terminate_on_success: bool = True  # False: every episode runs its whole horizon (the paper's protocol)
+    proprioception: bool = True  # False: the policy sees only visual observations (the paper's protocol)
+    demo_steps_after_success: int | None = 10  # None: demonstrations run their whole horizon (appendix A)
     num_envs: int = 2
     precision: str = "fp32"  # of the frozen encoders: fp32 or bf16
     pooling: str = "flatten"
@@ -81,7 +85,10 @@ def protocol(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
     """`paper`: the full protocol; `quick`: two tasks, one view and seed, a few demonstrations, minutes on CPU."""
     tasks = PAPER_TASKS.get(suite, ())
     if name == "paper":
-        config = BenchmarkConfig(suite, tuple(tasks), episodes=100)  # section 4.3: 100 random evaluations
+        config = BenchmarkConfig(  # section 4.3 and appendix A: 100 random evaluations, only visual observations,
+            suite, tuple(tasks), episodes=100, terminate_on_success=False, proprioception=False,
+            demo_steps_after_success=None,  # demonstrations of the whole horizon (Meta-World 500, kitchen 50)
+        )  # fmt: skip
     elif name == "quick":
         config = BenchmarkConfig(
             suite, tuple(tasks[:2]), demos=(5,), views=("left",), seeds=1, episodes=4, size=64, plan_tokens=32,
@@ -198,7 +205,10 @@ def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: boo
             )
         return dataset
     folder = out / "demos" / task
-    record_config = RecordConfig(config.suite, task, episodes=max(config.demos), cameras=config.views, size=config.size)
+    record_config = RecordConfig(
+        config.suite, task, episodes=max(config.demos), cameras=config.views, size=config.size,
+        steps_after_success=config.demo_steps_after_success,
+    )  # fmt: skip
     record(record_config, folder, progress=progress)
     return EpisodeDataset(folder)
 
@@ -214,30 +224,40 @@ def _run_cell(
     demos = demonstration_features(dataset, episodes, cell.view, extractor, cache, parts=tune, progress=progress)
     policy_settings = replace(
         policy_config(config, cell.variant, cell.view), finetune=config.finetune if tune else "none",
-        state_dim=demos.state.shape[1], action_dim=demos.action.shape[1], task=dataset.episode(0, []).task,
+        state_dim=demos.state.shape[1] if config.proprioception else 0, action_dim=demos.action.shape[1],
+        task=dataset.episode(0, []).task,
     )  # fmt: skip
     policy = EmbodiedGPTPolicy(policy_settings, extractor=extractor)
     directory = cell.path(out)
-    seed = EVAL_SEED + 1000 * cell.seed
+    test_seed, validation_seed = EVAL_SEED + 1000 * cell.seed, VALIDATION_SEED + 1000 * cell.seed
+    bc = replace(config.bc, seed=cell.seed)
+    select = len(evaluation_steps(bc)) > 1  # a choice among checkpoints is made on validation resets only
+
+    def run(trained: EmbodiedGPTPolicy, seed: int, folder: Path) -> float:
+        result = evaluate(
+            trained, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
+            num_envs=config.num_envs, out=folder, max_videos=1, horizon=config.horizon, progress=False,
+            terminate_on_success=config.terminate_on_success,
+        )  # fmt: skip
+        return result.success_rate
 
     shutil.rmtree(directory / "evals", ignore_errors=True)
+    shutil.rmtree(directory / "eval", ignore_errors=True)
     rollouts: list[Path] = []  # one folder of videos per evaluation, in order
 
     def evaluate_policy(trained: EmbodiedGPTPolicy) -> float:
         rollouts.append(directory / "evals" / f"{len(rollouts):03d}")
-        result = evaluate(
-            trained, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
-            num_envs=config.num_envs, out=rollouts[-1], max_videos=1, horizon=config.horizon, progress=False,
-        )  # fmt: skip
-        return result.success_rate
+        return run(trained, validation_seed if select else test_seed, rollouts[-1])
 
-    result = train_policy(policy, demos, replace(config.bc, seed=cell.seed), evaluate_policy, progress=progress)
-    evaluated = [row["step"] for row in result.history if "success_rate" in row]
-    shutil.rmtree(directory / "eval", ignore_errors=True)
-    rollouts[evaluated.index(result.best_step)].rename(directory / "eval")  # the saved (best) policy's rollouts
+    result = train_policy(policy, demos, bc, evaluate_policy, progress=progress)
+    if select:  # the chosen (best on validation) policy, once, on the test resets
+        test_success = run(policy, test_seed, directory / "eval")
+    else:  # one evaluation: nothing was chosen, it ran on the test resets
+        rollouts[-1].rename(directory / "eval")
+        test_success = result.final_success
     shutil.rmtree(directory / "evals")
     policy.save_pretrained(directory / "policy")
-    row = asdict(cell) | result.to_dict() | {"plans": demos.texts[:3]}
+    row = asdict(cell) | result.to_dict() | {"test_success": test_success, "plans": demos.texts[:3]}
     row["folder"] = str(directory.relative_to(out))
     write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done
 

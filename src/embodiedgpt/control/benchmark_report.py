@@ -35,22 +35,23 @@ def success_bar_chart(results: Sequence[EvalResult], path: str | Path, title: st
 
 def benchmark_table(rows: list[dict[str, Any]], suite: str) -> tuple[str, str]:
     """The paper's Table 2 layout: a row per variant, a column per number of demonstrations, each cell the mean
-    +- std (percent) of the best success over tasks x views x seeds; the final success in brackets. (Markdown, CSV)"""
+    +- std (percent) over tasks x views x seeds of the test success (the checkpoint chosen on validation resets,
+    evaluated once on separate test resets); the chosen checkpoint's validation success in brackets. (Markdown, CSV)"""
     demos = sorted({r["demos"] for r in rows})
     variants = list(dict.fromkeys(r["variant"] for r in rows))
-    best, final = summarise(rows, "best_success"), summarise(rows, "final_success")
+    test, chosen = summarise(rows, "test_success"), summarise(rows, "best_success")
     header = "| method | " + " | ".join(f"{suite} ({n} demos)" for n in demos) + " |"
     lines = [header, "|---|" + "---|" * len(demos)]
-    csv = ["method,demos,best_mean,best_std,final_mean,final_std,cells"]
+    csv = ["method,demos,test_mean,test_std,validation_mean,validation_std,cells"]
     for name in variants:
         cells = []
         for n in demos:
-            if (name, n) not in best:
+            if (name, n) not in test:
                 cells.append("-")
                 continue
-            (bm, bs, count), (fm, fs, _) = best[(name, n)], final[(name, n)]
-            cells.append(f"{100 * bm:.1f} ± {100 * bs:.1f} ({100 * fm:.1f})")
-            csv.append(f"{name},{n},{bm:.4f},{bs:.4f},{fm:.4f},{fs:.4f},{count}")
+            (tm, ts, count), (vm, vs, _) = test[(name, n)], chosen[(name, n)]
+            cells.append(f"{100 * tm:.1f} ± {100 * ts:.1f} ({100 * vm:.1f})")
+            csv.append(f"{name},{n},{tm:.4f},{ts:.4f},{vm:.4f},{vs:.4f},{count}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n", "\n".join(csv) + "\n"
 
@@ -80,13 +81,13 @@ def write_benchmark_report(report: dict[str, Any], out: Path) -> None:
         spread: dict[str, dict[str, float]] = {}
         for name in dict.fromkeys(r["variant"] for r in chosen):
             for task in tasks:
-                values = [100 * r["best_success"] for r in chosen if r["variant"] == name and r["task"] == task]
+                values = [100 * r["test_success"] for r in chosen if r["variant"] == name and r["task"] == task]
                 if values:
                     means.setdefault(name, {})[task] = float(np.mean(values))
                     spread.setdefault(name, {})[task] = float(np.std(values))
         title = f"{suite}: success with {n} demonstrations"
         grouped_bars(tasks, means, out / f"success_{suite}_{n}demos.png", title, "method", spread)
-    ranked = sorted(rows, key=lambda r: r["best_success"])
+    ranked = sorted(rows, key=lambda r: r["test_success"])
     for label, row in (("worst", ranked[0]), ("best", ranked[-1])):
         video = _first_video(out, row)
         if video is not None:

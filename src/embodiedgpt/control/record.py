@@ -37,12 +37,16 @@ class RecordConfig(Config):
     size: int = 224
     seed: int = 0
     keep_failed: bool = False
-    steps_after_success: int = 10  # so that a policy also sees what follows the goal (see the notes on drawer-open)
+    # so that a policy also sees what follows the goal (see the notes on drawer-open); None: every step of the
+    # horizon, success or not (appendix A: Meta-World demonstrations of 500 steps, Franka Kitchen of 50)
+    steps_after_success: int | None = 10
     render_quality: str = "fast"
     max_attempts: int | None = None  # default: 2 x episodes + 10
 
     def problems(self) -> list[str]:
-        problems = at_least(self, 1, "episodes") + at_least(self, 8, "size") + at_least(self, 0, "steps_after_success")
+        problems = at_least(self, 1, "episodes") + at_least(self, 8, "size")
+        if self.steps_after_success is not None:
+            problems += at_least(self, 0, "steps_after_success")
         problems += rule(bool(self.cameras), "cameras must name at least one camera") + seed_range(self)
         problems += one_of(self, "render_quality", ("fast", "stock"))
         if self.max_attempts is not None:
@@ -52,9 +56,11 @@ class RecordConfig(Config):
 
 def record(config: RecordConfig, out: str | Path, progress: bool = True) -> DatasetWriter:
     """Record until `out` holds `config.episodes` episodes; returns the writer (its `episodes` rows)."""
+    to_horizon = config.steps_after_success is None
     env = make_env(
-        config.suite, config.task, camera=list(config.cameras), size=config.size, render_quality=config.render_quality
-    )
+        config.suite, config.task, camera=list(config.cameras), size=config.size,
+        render_quality=config.render_quality, terminate_on_success=not to_horizon,
+    )  # fmt: skip
     try:
         spec = DatasetSpec(
             fps=env.fps,
@@ -104,7 +110,8 @@ def _record_attempt(env: Any, expert: Any, writer: DatasetWriter, config: Record
             obs = next_obs
             success = success or bool(info[SUCCESS])
             steps_since_success += int(success)
-            if terminated or truncated or steps_since_success > config.steps_after_success:
+            after = config.steps_after_success
+            if terminated or truncated or (after is not None and steps_since_success > after):
                 break
     except BaseException:
         episode.discard()

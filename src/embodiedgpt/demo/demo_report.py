@@ -46,7 +46,7 @@ def _gif(video: Path, path: Path, every: int = 2) -> None:
 
 def control_verdict(rows: list[dict[str, Any]]) -> list[str]:
     """Plain sentences on the aim (the closed loop beats the ablation and the baseline, on most resets)."""
-    means = {key: mean for key, (mean, _, _) in summarise(rows, "best_success").items()}
+    means = {key: mean for key, (mean, _, _) in summarise(rows, "test_success").items()}
     lines = []
     for demos in sorted({n for _, n in means}):
         ours = means.get(("embodiedgpt", demos))
@@ -130,7 +130,7 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
         f"expected:  {example['expected']}",
         "```",
         "",
-        "## Closed-loop control (success on fresh random resets; best checkpoint ± std, final in brackets)",
+        "## Closed-loop control (test success ± std; the chosen checkpoint's validation success in brackets)",
         "",
         table,
         *control_verdict(control["cells"]),
