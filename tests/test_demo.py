@@ -48,9 +48,10 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     assert f"action-sequence accuracy {100 * plans['action_accuracy']:.1f} %" in report
     cells = summary["control"]["cells"]
     assert {(c["variant"], c["demos"]) for c in cells} == {
-        (v, n) for v in ("embodiedgpt", "no-closed-loop", "r3m") for n in (1, 2)
+        (v, n) for v in ("embodiedgpt", "no-closed-loop", "no-cot", "r3m") for n in (1, 2)
     }
-    for variant in ("embodiedgpt", "r3m"):
+    assert (out / "caption_model/config.json").is_file() and "captions-only" in summary["train"]["train_loss"]
+    for variant in ("embodiedgpt", "no-cot", "r3m"):
         row = re.search(rf"^\| {variant} \| (.+) \|$", report, re.M)
         assert row is not None
         values = [c["test_success"] for c in cells if c["variant"] == variant and c["demos"] == 1]

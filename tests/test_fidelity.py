@@ -153,3 +153,39 @@ def test_a_demonstration_recorded_to_the_horizon_has_every_step(tmp_path):
     record(config, tmp_path / "d", progress=False)
     episode = EpisodeDataset(tmp_path / "d").episode(0)
     assert len(episode) == 500 and episode.metadata["success"]  # appendix A: 500 state-action pairs
+
+
+def test_egocot_captions_give_the_captions_only_models_video_caption_records(tmp_path):
+    import json
+
+    from embodiedgpt.data.examples import conversation_for as question_for
+    from embodiedgpt.data.sources import DataSource
+    from embodiedgpt.processing.prompts import VIDEO_CAPTION_PROMPTS
+
+    (tmp_path / "clips").mkdir()
+    rows = [{"image": "a.npy", "caption": "C opens the drawer", "plan_text": "Task: open the drawer\nPlan: pull."},
+            {"image": "b.npy", "qa": [{"question": "is it open?", "answer": "yes"}]}]  # fmt: skip
+    (tmp_path / "records-00000.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    records = DataSource.parse(f"egocot-captions:{tmp_path}").records()
+    assert [r.conversation[-1].content for r in records] == ["C opens the drawer"]  # the plan is left out
+    assert records[0].video == tmp_path / "clips" / "a.npy"
+    assert question_for(records[0], 0)[0].content in VIDEO_CAPTION_PROMPTS
+    release = tmp_path / "egocot.json"
+    release.write_text(json.dumps([{"image": "a.npy", "caption": "C pulls it", "planing": "Plan: pull."}]))
+    with pytest.raises(ValueError, match="needs root=CLIP_FOLDER"):
+        DataSource.parse(f"egocot-captions:{release}").records()
+    assert DataSource.parse(f"egocot-captions:{release},root={tmp_path}").records()[0].conversation[-1].content == (
+        "C pulls it"
+    )
+
+
+def test_every_shipped_training_config_resolves():
+    from pathlib import Path
+
+    from embodiedgpt.training.config import TrainConfig, resolve
+
+    files = sorted((Path(__file__).parents[1] / "configs" / "train").glob("*.toml"))
+    assert len(files) >= 5
+    for path in files:
+        config = resolve(TrainConfig.load(path), {})
+        assert config.stage in (0, 1, 2, 3) and config.sources, path

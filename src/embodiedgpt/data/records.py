@@ -225,3 +225,24 @@ def read_egocot_shards(directory: str | Path) -> Iterator[Record]:
                     Message("assistant", _text(pair.get("answer"), at, "answer")),
                 ]
                 yield Record(turns, None, at, {"kind": "egovqa"}, clip)
+
+
+def read_egocot_captions(path: str | Path, clip_root: str | Path | None = None) -> Iterator[Record]:
+    """EgoCOT's video captions without their plans: the data of the paper's BLIP-2 [Ego4D] / "- CoT" model (a model
+    trained on egocentric video captions only). Reads the release's JSON (with `clip_root`) or our builder's
+    EgoCOT shards (a folder); each clip gives one record whose answer is its caption."""
+    path = Path(path)
+    plans: Iterator[Record]
+    if path.is_dir():
+        plans = (r for r in read_egocot_shards(path) if r.meta.get("kind") == "egocot")
+    else:
+        if clip_root is None:
+            raise ValueError(f"egocot-captions:{path}: the release's JSON needs root=CLIP_FOLDER")
+        plans = read_egocot_release(path, clip_root)
+    for record in plans:
+        caption = record.meta.get("caption")
+        if not isinstance(caption, str) or not caption.strip():
+            raise RecordFormatError(f"{record.source}: the clip has no caption")
+        yield Record(
+            [Message("assistant", caption.strip())], None, record.source, {"kind": "video-caption"}, record.video
+        )

@@ -19,6 +19,7 @@ from embodiedgpt.data.records import (
     Record,
     read_alpaca,
     read_coco_captions,
+    read_egocot_captions,
     read_egocot_release,
     read_egocot_shards,
     read_image_text_jsonl,
@@ -52,6 +53,7 @@ FORMATS: dict[str, Reader] = {
     "alpaca": lambda path, root: read_alpaca(path),
     "egocot": _needs_root("egocot", read_egocot_release),
     "egocot-shards": lambda path, root: read_egocot_shards(path),
+    "egocot-captions": lambda path, root: read_egocot_captions(path, root),  # captions only: BLIP-2 [Ego4D]
 }
 
 BRACES = re.compile(r"\{(\d+)\.\.(\d+)\}")

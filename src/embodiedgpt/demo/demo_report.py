@@ -55,7 +55,7 @@ def control_verdict(rows: list[dict[str, Any]]) -> list[str]:
         others = {name: m for (name, n), m in means.items() if n == demos and name != "embodiedgpt"}
         beaten = [name for name, m in others.items() if ours > m]
         behind = [name for name, m in others.items() if ours <= m]
-        verdict = f"it beats {', '.join(beaten)}" if beaten else "it beats neither"
+        verdict = f"it beats {', '.join(beaten)}" if beaten else "it beats none of the others"
         if behind:
             verdict += f"{' but not ' if beaten else ': '}{', '.join(behind)}"
         majority = "" if ours > 0.5 else ", and it does not succeed on a majority of them"

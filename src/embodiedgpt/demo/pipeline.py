@@ -4,11 +4,12 @@ result in OUT/phases/<phase>.json (a rerun skips finished phases; every phase re
     record    scripted-expert demonstrations in Meta-World, two views, with each episode's ground-truth plan
     egocot    EgoCOT and EgoVQA built from them by the project's builders (the expert's plans stand in for the LLM)
     train     a tokenizer and the model from scratch with the project's trainer: captions (stage-1 style), then
-              chain-of-thought planning and VQA on the 8-keyframe clips (stage-3 style); the vision encoder and
+              chain-of-thought planning and VQA on the 8-keyframe clips (stage-3 style), and beside it the same
+              stage 3 on the clips' captions alone (the - CoT / BLIP-2 [Ego4D] model); the vision encoder and
               the LLM train too, since no pretrained weights exist here
     plans     plans for the held-out demonstration videos: task and action-sequence accuracy
     control   the plan-queried policy by behaviour cloning on 10 and 25 demonstrations, beside the - closed-loop
-              ablation and the R3M-style baseline, evaluated on the same fresh resets
+              and - CoT ablations and the R3M-style baseline, evaluated on the same fresh resets
     report    report.md, demo.json, loss and success plots, rollout GIFs
 """
 
@@ -19,7 +20,7 @@ import shutil
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ from embodiedgpt.demo.world import (
 from embodiedgpt.fileio import write_text_atomic
 
 PHASES = ("record", "egocot", "train", "plans", "control", "report")
+CAPTION_VARIANTS = {"no-cot", "blip2"}  # the variants that read the captions-only model
 
 
 @dataclass(frozen=True)
@@ -65,7 +67,7 @@ class DemoConfig(Config):
     eval_episodes: int = 8
     horizon: int = 120
     control_view: str = "left"
-    variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "r3m")
+    variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "no-cot", "r3m")
     control_tasks: tuple[str, ...] | None = ("drawer-open-v3", "button-press-topdown-v3")  # None: all tasks
     resnet_size: int = 64  # z_global's input size (ResNet-50's cost falls with the square of it)
     resnet_layout: str = "resnet50"
@@ -243,15 +245,19 @@ class Demo:
             **common,
         )
         second = Trainer(stage3, progress=self.progress).run(resume=True)
-        model_dir = self.out / "model"
-        shutil.rmtree(model_dir, ignore_errors=True)
-        shutil.copytree(second.final, model_dir)
-        losses = {
-            name: [row["loss"] for row in result.history.get("train", [])]
-            for name, result in (("captions", first), ("plans", second))
-        }
-        val = {name: result.history.get("val", []) for name, result in (("captions", first), ("plans", second))}
-        return {"model": str(model_dir), "train_loss": losses, "val_loss": val}
+        runs = {"captions": first, "plans": second}
+        if CAPTION_VARIANTS & set(c.variants):  # BLIP-2 [Ego4D] / - CoT: the same stage 3 on the captions alone
+            stage3_captions = replace(stage3, out=str(train_dir / "captions-only"),
+                                      data=[f"egocot-captions:{world / 'egocot_train'}"])  # fmt: skip
+            runs["captions-only"] = Trainer(stage3_captions, progress=self.progress).run(resume=True)
+        folders = {"plans": self.out / "model", "captions-only": self.out / "caption_model"}
+        for name, folder in folders.items():
+            if name in runs:
+                shutil.rmtree(folder, ignore_errors=True)
+                shutil.copytree(runs[name].final, folder)
+        losses = {name: [row["loss"] for row in result.history.get("train", [])] for name, result in runs.items()}
+        val = {name: result.history.get("val", []) for name, result in runs.items()}
+        return {"model": str(folders["plans"]), "train_loss": losses, "val_loss": val}
 
     def _plans(self, results: dict[str, Any]) -> dict[str, Any]:
         """Listing 1 alone on every held-out clip (the video must show the task), scored by the evaluation suite."""
@@ -299,6 +305,7 @@ class Demo:
             "metaworld",
             c.control_tasks or c.tasks,
             model=str(self.out / "model"),
+            caption_model=str(self.out / "caption_model") if CAPTION_VARIANTS & set(c.variants) else None,
             variants=c.variants,
             demos=c.bc_demos,
             views=(c.control_view,),
