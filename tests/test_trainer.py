@@ -146,6 +146,8 @@ def test_bad_records_stop_the_run_or_are_skipped_and_listed(world, tmp_path):
         ({"betas": [0.9]}, r"betas must be a list of 2 .*got \[0\.9\]"),
         ({"betas": [0.9, 1.5]}, r"betas must each be in \[0, 1\)"),
         ({"model": 5}, "model must be a mapping, got 5"),
+        ({"seed": 2**70}, r"seed must be in 0\.\.2\*\*32 - 1"),
+        ({"data": "coco:x"}, r"data must be a list of strings, got 'coco:x' \(str\)"),
         ({"steps": "ten", "lr": "x"}, r"steps must be an integer, got 'ten' \(str\); lr must be a finite number"),
     ],
 )

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from embodiedgpt.configs import PRESETS
-from embodiedgpt.configuration import Config, at_least, one_of, read_settings
+from embodiedgpt.configuration import Config, at_least, one_of, read_settings, seed_range
 from embodiedgpt.configuration import resolve as resolve_layers
 from embodiedgpt.data.sources import DataSource
 from embodiedgpt.training.optim import OptimConfig
@@ -48,7 +48,7 @@ class TrainConfig(Config):
     tensorboard: bool = True
     wandb_project: str | None = None
     strategy: str = "ddp"  # with several processes: "ddp" (whole model per rank) or "fsdp" (sharded, e.g. 7B)
-    inflate_video_patch: bool = True  # stage 3: re-inflate the Conv3D from the (loaded) 2D patch weights
+    inflate_video_patch: bool = True  # stage 3: inflate the Conv3D from the 2D patch weights, unless it was trained
     extra_trainable: list[str] = field(default_factory=list)  # module prefixes trained beyond the stage's own
 
     def problems(self) -> list[str]:
@@ -59,6 +59,7 @@ class TrainConfig(Config):
             problems.append("model overrides apply to a fresh preset; a model from init keeps its saved config")
         counts = ("steps", "batch_size", "micro_batch_size", "save_every", "keep_last", "log_every", "eval_every")
         problems += at_least(self, 1, *counts) + at_least(self, 0, "max_grad_norm", "val_max_examples")
+        problems += seed_range(self)
         problems += one_of(self, "strategy", ("ddp", "fsdp")) + one_of(self, "on_bad_record", ("raise", "skip"))
         if self.strategy == "fsdp" and self.on_bad_record == "skip":
             problems.append("on_bad_record='skip' cannot run under strategy='fsdp' (ranks must run equal batches)")
