@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import threading
 
@@ -20,6 +21,8 @@ from serving_world import ACTION_DIM, STATE_DIM, image, make_world, png_data_url
 
 TOKEN = "s3cret"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+EPS = b"%!PS-Adobe-3.0 EPSF-3.0\n%%BoundingBox: 0 0 8 8\nshowpage\n"
+EPS_DATA_URL = "data:image/png;base64," + base64.b64encode(EPS).decode()
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +43,12 @@ def world(tmp_path_factory):
 
 def chat(client, content, **extra):
     body = {"model": "model", "messages": [{"role": "user", "content": content}], "max_tokens": 6, **extra}
-    return client.post("/v1/chat/completions", json=body, headers=AUTH)
+    return post_json(client, "/v1/chat/completions", body)
+
+
+def post_json(client, path: str, body: dict):
+    """JSON as a client sends it (ASCII with escapes), so that a lone surrogate reaches the server as "\\ud800"."""
+    return client.post(path, content=json.dumps(body).encode(), headers={**AUTH, "Content-Type": "application/json"})
 
 
 def image_message(url: str, text: str = "What is on the table?") -> list[dict]:
@@ -123,6 +131,10 @@ def test_multi_turn_system_and_local_images(world):
         ("write <image> here", {}, "may not contain <image>"),
         ("", {}, "the message is empty"),
         ("hi", {"temperature": 5}, "temperature"),
+        (image_message(EPS_DATA_URL), {}, "not a readable PNG / JPEG / WebP image"),  # no Ghostscript
+        ("\ud800 x", {}, "not valid Unicode text"),
+        ("a" * 32_001, {}, "32001 characters; at most 32000"),
+        ("hi", {"stop": ["x" * 65]}, "stop[0]: 65 characters; at most 64"),
     ],
 )
 def test_bad_chat_requests_get_a_400_that_says_why(world, content, extra, message):
@@ -161,6 +173,10 @@ def test_plan_from_an_image_or_frames(world):
     assert frames.status_code == 200
     both = client.post("/v1/plan", json={"task": "x", "image": url, "frames": [url]}, headers=AUTH)
     assert both.status_code == 400 and "exactly one" in both.json()["error"]["message"]
+    blank = client.post("/v1/plan", json={"task": "   ", "image": url, "max_tokens": 4}, headers=AUTH)
+    assert (
+        blank.status_code == 400 and blank.json()["error"]["message"] == "task: it is blank; give the task to plan for"
+    )
     many = client.post("/v1/plan", json={"task": "x", "frames": [url] * 65}, headers=AUTH)
     assert "at most 64" in many.json()["error"]["message"]
 
@@ -229,10 +245,26 @@ def test_act_keeps_the_session_plan_and_matches_the_policy(world, monkeypatch):
             "expected numbers",
         ),
         ({"session_id": "", "task": "t", "observation": {"image": 1}}, "session_id"),
+        (
+            {"session_id": "s", "task": "t", "observation": {"image": np.zeros((0, 5, 3)).tolist()}},
+            "expected (H, W, 3)",
+        ),
+        (
+            {"session_id": "s", "task": "t", "observation": {"image": array_to_json(np.zeros((0, 5, 3), np.uint8))}},
+            "holds no pixels",
+        ),
+        (
+            {"session_id": "s", "task": "t", "observation": {"image": array_to_json(np.full((4, 4, 3), np.nan))}},
+            "not NaN or infinity",
+        ),
+        (
+            {"session_id": "s", "task": "\udfff", "observation": {"image": image(0).tolist()}},
+            "task: Input should be a valid string",
+        ),
     ],
 )
 def test_bad_act_requests(world, body, message):
-    response = world["client"].post("/v1/act", json=body, headers=AUTH)
+    response = post_json(world["client"], "/v1/act", body)
     assert response.status_code == 400 and message in response.json()["error"]["message"]
 
 

@@ -142,8 +142,8 @@ class LocalChatBackend:
         if not path.is_dir():
             raise FileNotFoundError(f"local LLM folder not found: {path}")
         self.model = path.name
-        self.tokenizer = AutoTokenizer.from_pretrained(path)
-        lm: Any = AutoModelForCausalLM.from_pretrained(path)
+        self.tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=False)
+        lm: Any = AutoModelForCausalLM.from_pretrained(path, local_files_only=True, trust_remote_code=False)
         self.lm = lm.to(device).eval()
         self._lock = threading.Lock()  # one generation at a time: the model is not thread-safe
 

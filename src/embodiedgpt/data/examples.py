@@ -24,7 +24,7 @@ from PIL import Image, UnidentifiedImageError
 from embodiedgpt.data.records import Record, TarMember
 from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message, instruction
 from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PROMPTS, VIDEO_CAPTION_PROMPTS, pick, plan_question
-from embodiedgpt.processing.video import read_image, read_video
+from embodiedgpt.processing.video import IMAGE_FORMATS, read_image, read_video
 
 Modality = Literal["image", "video"]
 SIDES = re.compile(r"\b(left|right)", re.IGNORECASE)
@@ -95,7 +95,7 @@ def _image(source: Path | TarMember, where: str) -> np.ndarray:
     if isinstance(source, Path):
         return np.asarray(read_image(source))
     try:
-        with Image.open(io.BytesIO(source.read())) as image:
+        with Image.open(io.BytesIO(source.read()), formats=IMAGE_FORMATS) as image:
             return np.asarray(image.convert("RGB"))
     except (UnidentifiedImageError, OSError) as error:
         raise ExampleError(f"{where}: cannot read image {source.name} in {source.shard}: {error}") from error

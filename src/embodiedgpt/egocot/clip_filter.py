@@ -19,8 +19,8 @@ class ClipScorer:
         path = Path(path)
         if not path.is_dir():
             raise FileNotFoundError(f"CLIP folder not found: {path}")
-        self.model = CLIPModel.from_pretrained(path).eval()
-        self.tokenizer = AutoTokenizer.from_pretrained(path)
+        self.model = CLIPModel.from_pretrained(path, local_files_only=True).eval()
+        self.tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=False)
         self.image_size = int(self.model.config.vision_config.image_size)
         self.max_length = int(self.model.config.text_config.max_position_embeddings)
         self.batch_size, self.bf16 = batch_size, bf16

@@ -21,9 +21,13 @@ def keyframe_times(start: float, end: float, num_frames: int = NUM_KEYFRAMES) ->
 
 
 def find_video(videos: str | Path, video_uid: str) -> Path:
-    """`<videos>/<video_uid>.<mp4|...>`."""
+    """`<videos>/<video_uid>.<mp4|...>`; a video id that would resolve outside `videos` (`../x`, an absolute path,
+    a link out of it) is refused."""
+    root = Path(videos).resolve()
     for suffix in VIDEO_SUFFIXES:
-        path = Path(videos) / f"{video_uid}{suffix}"
+        path = (root / f"{video_uid}{suffix}").resolve()
+        if not path.is_relative_to(root):
+            raise ValueError(f"video id {video_uid!r} resolves outside the videos folder {videos}: refused")
         if path.is_file():
             return path
     raise FileNotFoundError(

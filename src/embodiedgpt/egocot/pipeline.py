@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from functools import partial
@@ -78,9 +79,18 @@ def _write_lines(path: Path, rows: list[dict[str, Any]]) -> None:
     write_text_atomic(path, "".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows))
 
 
+def safe_name(key: str) -> str:
+    """A file name for a narration key: only letters, digits, '.', '-' and '_' survive (no '/', no '..'), and a
+    short hash of the key keeps two keys that differ only in the dropped characters apart."""
+    import hashlib
+
+    readable = re.sub(r"[^A-Za-z0-9._-]+", "_", key).strip("._") or "clip"
+    return f"{readable[:80]}_{hashlib.sha256(key.encode()).hexdigest()[:8]}"
+
+
 def _keyframes(clip: Clip, config: BuildConfig, clips_dir: Path) -> tuple[str, np.ndarray]:
     """The clip's keyframes (8, 3, H, W), from disk when a previous run saved them."""
-    name = f"{clip.narration.key.replace(':', '_')}.{config.clip_format}"
+    name = f"{safe_name(clip.narration.key)}.{config.clip_format}"
     path = clips_dir / name
     if path.is_file():
         return name, np.load(path) if config.clip_format == "npy" else decode_video(path).transpose(0, 3, 1, 2)

@@ -43,7 +43,13 @@ def load_tokenizer(path: str | Path) -> PreTrainedTokenizerBase:
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"tokenizer folder not found: {path}")
-    return AutoTokenizer.from_pretrained(path, local_files_only=True)
+    try:  # never run a folder's own code: transformers would ask on the terminal whether to run an auto_map file
+        return AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=False)
+    except ValueError as error:
+        if "trust_remote_code" not in str(error):
+            raise
+        refused = "refused: no code from a model folder is run"
+        raise ValueError(f"tokenizer folder {path} needs its own Python code (auto_map); {refused}") from None
 
 
 def ensure_visual_tokens(tokenizer: PreTrainedTokenizerBase) -> int:

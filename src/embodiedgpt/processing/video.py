@@ -25,12 +25,16 @@ def keyframe_indices(num_total: int, num_frames: int = 8) -> list[int]:
     return [min(num_total - 1, int((i + 0.5) * num_total / num_frames)) for i in range(num_frames)]
 
 
+# the decoders an image file may use: never EPS / PS / PDF (Pillow hands those to Ghostscript)
+IMAGE_FORMATS = ("PNG", "JPEG", "WEBP", "BMP", "GIF", "TIFF")
+
+
 def read_image(path: str | Path) -> Image.Image:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"image not found: {path}")
     try:
-        with Image.open(path) as image:
+        with Image.open(path, formats=IMAGE_FORMATS) as image:
             return image.convert("RGB")
     except (UnidentifiedImageError, OSError) as error:
         raise ValueError(f"cannot read image {path}: {error}") from error

@@ -32,7 +32,14 @@ from embodiedgpt.inference import GenerationOptions, Reply
 from embodiedgpt.serving.actions import ActionServer
 from embodiedgpt.serving.chat import chat_input, read_frames, token_budget, visual_from_frames
 from embodiedgpt.serving.engine import Busy, Engine
-from embodiedgpt.serving.inputs import BadInput, Limits, array_from_json, image_from_url, observation_image
+from embodiedgpt.serving.inputs import (
+    BadInput,
+    Limits,
+    array_from_json,
+    checked_text,
+    image_from_url,
+    observation_image,
+)
 from embodiedgpt.serving.schemas import (
     ActRequest,
     ActResponse,
@@ -217,7 +224,10 @@ def create_app(
         visual = visual_from_frames(processor, frames, image)
         assert visual is not None
         max_tokens = token_budget(body.max_tokens, PLAN_TOKENS, limits)
-        text, parsed, problem = engine.plan(visual, body.task.strip(), GenerationOptions(max_new_tokens=max_tokens))
+        task = checked_text(body.task, "task", limits.max_text_chars).strip()
+        if not task:
+            raise BadInput("task: it is blank; give the task to plan for")
+        text, parsed, problem = engine.plan(visual, task, GenerationOptions(max_new_tokens=max_tokens))
         return PlanResponse(
             plan=text, parsed=None if parsed is None else ParsedPlan(**parsed.to_dict()), parse_error=problem
         )
@@ -234,6 +244,9 @@ def create_app(
         )
         if not np.isfinite(state).all():
             raise BadInput("observation.state: values must be finite")
+        for name in ("task", "plan"):
+            if getattr(body, name) is not None:
+                checked_text(getattr(body, name), name, limits.max_text_chars)
         task = body.task.strip() if body.task and body.task.strip() else None
         session = await run_in_threadpool(actions.session, body.session_id, task, body.plan, image, body.reset)
         action = await asyncio.wrap_future(actions.submit(image, session.text, state))

@@ -9,7 +9,7 @@ import numpy as np
 from embodiedgpt.inference import GenerationOptions, Visual
 from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message
 from embodiedgpt.processing.tokenizers import IMAGE, VIDEO
-from embodiedgpt.serving.inputs import BadInput, Limits, image_from_url
+from embodiedgpt.serving.inputs import BadInput, Limits, checked_text, image_from_url
 from embodiedgpt.serving.schemas import ChatRequest, ContentPart
 
 DEFAULT_MAX_TOKENS = 256
@@ -56,6 +56,8 @@ def options_of(request: ChatRequest, limits: Limits) -> GenerationOptions:
     stop = [request.stop] if isinstance(request.stop, str) else list(request.stop or [])
     if len(stop) > MAX_STOP or not all(s for s in stop):
         raise BadInput(f"stop: up to {MAX_STOP} non-empty strings")
+    for i, text in enumerate(stop):
+        checked_text(text, f"stop[{i}]", limits.max_stop_chars)
     sample = request.temperature is not None and request.temperature > 0
     return GenerationOptions(
         max_new_tokens=max_tokens,
@@ -98,7 +100,7 @@ def chat_input(request: ChatRequest, processor: EmbodiedGPTProcessor, limits: Li
                 placeholder, visuals = VIDEO, visuals + 1
         if visuals > 1:
             raise BadInput(f"{where}: this model reads one image or video per conversation")
-        text = "\n".join(t.strip() for t in texts if t.strip())
+        text = checked_text("\n".join(t.strip() for t in texts if t.strip()), f"{where}.content", limits.max_text_chars)
         if any(token in text for token in (IMAGE, VIDEO)):
             raise BadInput(f"{where}: the text may not contain {IMAGE} / {VIDEO}; send the image as a part")
         if message.role == "system":

@@ -29,14 +29,31 @@ class Limits(Config):
     max_new_tokens: int = 512
     max_body_bytes: int = 32 * 2**20
     local_image_root: Path | None = None  # local paths allowed under this folder; None: no local paths
+    max_text_chars: int = 32_000  # per message, checked before any tokenising (the context is 256 tokens)
+    max_stop_chars: int = 64  # per stop string (transformers' stop-string set-up grows with length x vocabulary)
 
     def problems(self) -> list[str]:
-        return at_least(self, 1, "max_image_side", "max_frames", "max_new_tokens", "max_body_bytes")
+        names = ("max_image_side", "max_frames", "max_new_tokens", "max_body_bytes", "max_text_chars", "max_stop_chars")
+        return at_least(self, 1, *names)
+
+
+def checked_text(text: str, where: str, max_chars: int) -> str:
+    """Text a tokenizer can take: valid Unicode (no lone surrogates) and at most `max_chars` characters."""
+    if len(text) > max_chars:
+        raise BadInput(f"{where}: {len(text)} characters; at most {max_chars}")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as error:
+        raise BadInput(f"{where}: not valid Unicode text ({error.reason} at character {error.start})") from None
+    return text
+
+
+SERVED_FORMATS = ("PNG", "JPEG", "WEBP")  # what a client may send: never EPS / PS (Ghostscript) or another decoder
 
 
 def _decode_picture(data: bytes, where: str, limits: Limits) -> np.ndarray:
     try:
-        image = Image.open(io.BytesIO(data))
+        image = Image.open(io.BytesIO(data), formats=SERVED_FORMATS)
         width, height = image.size  # read from the header, before any pixel is decoded
     except Exception as error:
         raise BadInput(f"{where}: not a readable PNG / JPEG / WebP image ({error})") from error
@@ -114,7 +131,11 @@ def observation_image(value: Any, where: str, limits: Limits) -> np.ndarray:
         raise BadInput(f"{where}: shape {list(array.shape)}; expected (H, W, 3)")
     if max(array.shape[:2]) > limits.max_image_side:
         raise BadInput(f"{where}: {array.shape[1]}x{array.shape[0]} pixels; at most {limits.max_image_side} per side")
+    if min(array.shape[:2]) < 1:
+        raise BadInput(f"{where}: shape {list(array.shape)} holds no pixels; expected (H, W, 3) with H, W >= 1")
     if array.dtype != np.uint8:
+        if not np.isfinite(array).all():
+            raise BadInput(f"{where}: values must be finite numbers in 0..255 (uint8 RGB), not NaN or infinity")
         if array.min() < 0 or array.max() > 255:
             raise BadInput(f"{where}: values must lie in 0..255 (uint8 RGB)")
         array = array.astype(np.uint8)

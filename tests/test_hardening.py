@@ -1,0 +1,55 @@
+"""Hostile inputs (issue 19, first part): no model folder runs its own code, no narration escapes its folders,
+and image files never reach a Ghostscript decoder."""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+
+import pytest
+
+from embodiedgpt.egocot.keyframes import find_video
+from embodiedgpt.egocot.pipeline import safe_name
+from embodiedgpt.processing.tokenizers import load_tokenizer
+from embodiedgpt.processing.video import read_image
+
+
+def test_a_tokenizer_folder_with_its_own_code_is_refused_without_running_it(processor, tmp_path, monkeypatch):
+    folder = tmp_path / "tokenizer"
+    processor.tokenizer.save_pretrained(folder)
+    config = json.loads((folder / "tokenizer_config.json").read_text())
+    config.pop("tokenizer_class", None)
+    config["auto_map"] = {"AutoTokenizer": ["evil.EvilTokenizer", "evil.EvilTokenizer"]}
+    (folder / "tokenizer_config.json").write_text(json.dumps(config))
+    marker = tmp_path / "the code ran"
+    (folder / "evil.py").write_text(f"import pathlib\npathlib.Path({str(marker)!r}).write_text('ran')\n")
+    monkeypatch.setattr(sys, "stdin", io.StringIO("y\n"))  # a user who would answer "yes" to transformers' prompt
+    with pytest.raises(ValueError, match=r"needs its own Python code \(auto_map\); refused"):
+        load_tokenizer(folder)
+    assert not marker.exists()
+
+
+def test_video_ids_and_clip_names_stay_inside_their_folders(tmp_path):
+    videos, outside = tmp_path / "videos", tmp_path / "outside"
+    videos.mkdir()
+    outside.mkdir()
+    (outside / "vid.mp4").write_bytes(b"")
+    (videos / "ok.mp4").write_bytes(b"")
+    assert find_video(videos, "ok") == (videos / "ok.mp4").resolve()
+    for uid in ("../outside/vid", str(outside / "vid")):
+        with pytest.raises(ValueError, match="resolves outside the videos folder"):
+            find_video(videos, uid)
+    (videos / "link.mp4").symlink_to(outside / "vid.mp4")
+    with pytest.raises(ValueError, match="resolves outside"):
+        find_video(videos, "link")
+    names = {safe_name(key) for key in ("../../x/vid:pass_1:3", "../../x/vid_pass_1_3", "abc:pass_1:0")}
+    assert len(names) == 3  # distinct keys keep distinct names
+    assert all("/" not in n and not n.startswith(".") and ".." not in n for n in names)
+
+
+def test_an_eps_file_is_not_an_image(tmp_path):
+    path = tmp_path / "scene.png"
+    path.write_bytes(b"%!PS-Adobe-3.0 EPSF-3.0\n%%BoundingBox: 0 0 8 8\nshowpage\n")
+    with pytest.raises(ValueError, match="cannot read image"):
+        read_image(path)
