@@ -14,7 +14,7 @@ from chat_server import ScriptedServer
 from embodiedgpt.cli import main
 from embodiedgpt.egocot.clip_filter import ClipScorer
 from embodiedgpt.egocot.generation import egocot_request
-from embodiedgpt.egocot.pipeline import BuildConfig, Builder
+from embodiedgpt.egocot.pipeline import BuildConfig, Builder, PendingClips
 from embodiedgpt.llm_client import OpenAIChatBackend, SampleCache, Sampler
 from embodiedgpt.processing.tokenizers import train_tokenizer
 from embodiedgpt.processing.video import VideoWriter, decode_video
@@ -279,3 +279,27 @@ def test_ray_runner_gives_the_same_records(world):
     assert manifest.counts["records"] == 2
     for name in ("egocot-00000.jsonl", "egocot-00001.jsonl", "rejects.jsonl"):
         assert (tmp_path / "ray" / name).read_text() == (tmp_path / "local" / name).read_text()
+
+
+def test_an_llm_that_is_down_loses_no_clip_and_a_rerun_builds_each_exactly_once(world):
+    tmp_path, server = world
+    down = {"now": True}
+    server.responder = lambda body: "500" if down["now"] else reply(body)
+    with pytest.raises(PendingClips, match=r"^3 clips are waiting for the LLM \(vid_a:") as waiting:
+        build(tmp_path, server, scorer=False)
+    assert waiting.value.count == 3  # the clips with a video; vid_gone's is rejected for good (no video)
+    out = tmp_path / "out"
+    assert not list(out.glob("records-*.jsonl"))  # no shard counts as finished
+    assert json.loads((out / "manifest.json").read_text())["pending"] == 3
+    down["now"] = False
+    manifest, sampler = build(tmp_path, server, scorer=False)
+    assert manifest.pending == 0 and sampler.requests == 3 * 5  # exactly the waiting clips' samples, once each
+    keys = [json.loads(line)["key"] for f in sorted(out.glob("records-*.jsonl")) for line in f.read_text().splitlines()]
+    reference, _ = build(tmp_path, server, scorer=False, out="reference")  # the same build with the LLM up all along
+    expected = [
+        json.loads(line)["key"]
+        for f in sorted((tmp_path / "reference").glob("records-*.jsonl"))
+        for line in f.read_text().splitlines()
+    ]
+    assert keys == expected and len(set(keys)) == len(keys)
+    assert manifest.rejected == reference.rejected

@@ -25,13 +25,19 @@ from embodiedgpt.fileio import write_text_atomic
 
 Messages = list[dict[str, str]]
 RETRY_STATUS = {408, 409, 429, 500, 502, 503, 504}
+FINAL_STATUS = {400, 413, 422}  # the request itself is wrong: sending it again can never succeed
 
 
 class LLMError(RuntimeError):
-    """A request that failed for good (after retries, or with a status that retrying cannot fix)."""
+    """A request that failed for good: the service refused the request itself, or its reply is unusable."""
 
 
-class RequestBudgetExceeded(LLMError):
+class LLMUnavailable(LLMError):
+    """No reply now, but the same request can succeed later (the service unreachable, overloaded, refusing the key,
+    or the run's budget spent): a builder keeps such clips for a rerun instead of rejecting them."""
+
+
+class RequestBudgetExceeded(LLMUnavailable):
     """The run's request budget is spent; cached samples are still served."""
 
 
@@ -111,12 +117,14 @@ class OpenAIChatBackend:
                 if response.status_code == 200:
                     return _message_text(response)
                 problem = f"HTTP {response.status_code}: {response.text[:200]}"
-                if response.status_code not in RETRY_STATUS:
+                if response.status_code in FINAL_STATUS:
                     raise LLMError(f"{self.model}: {problem}")
+                if response.status_code not in RETRY_STATUS:  # e.g. a refused key: later, not sooner
+                    raise LLMUnavailable(f"{self.model}: {problem}")
                 retry_after = response.headers.get("retry-after")
             if attempt < self.max_retries:
                 time.sleep(self._delay(attempt, retry_after))
-        raise LLMError(f"{self.model}: gave up after {self.max_retries + 1} attempts ({problem})")
+        raise LLMUnavailable(f"{self.model}: gave up after {self.max_retries + 1} attempts ({problem})")
 
     def close(self) -> None:
         self._client.close()

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 
 def cmd_ego_build(args: argparse.Namespace) -> int:
-    from embodiedgpt.egocot.pipeline import BuildConfig, Builder, Services
+    from embodiedgpt.egocot.pipeline import BuildConfig, Builder, PendingClips, Services
 
     services = Services(
         args.llm_base_url, args.llm_model, args.llm_local, args.clip, args.concurrency, args.budget, args.clip_bf16
@@ -27,7 +28,11 @@ def cmd_ego_build(args: argparse.Namespace) -> int:
         plan_threshold=args.plan_threshold,
     )
     builder = Builder(config, sampler, services.scorer())
-    manifest = builder.run(ray_services=services if args.runner == "ray" else None)
+    try:
+        manifest = builder.run(ray_services=services if args.runner == "ray" else None)
+    except PendingClips as pending:  # not an input error: the same command, later, finishes the build
+        print(f"embodiedgpt: incomplete: {pending}", file=sys.stderr)
+        return 3
     print("| stage | count |\n|---|---|")
     for name, count in manifest.counts.items():
         print(f"| {name} | {count} |")

@@ -28,7 +28,7 @@ from embodiedgpt.egocot.generation import PROMPT_VERSION, egocot_request, egovqa
 from embodiedgpt.egocot.keyframes import extract_keyframes, find_video
 from embodiedgpt.egocot.narrations import load_narrations
 from embodiedgpt.fileio import atomic_write, write_text_atomic
-from embodiedgpt.llm_client import LLMError, Sampler
+from embodiedgpt.llm_client import LLMError, LLMUnavailable, Sampler
 from embodiedgpt.processing.plan_format import PlanParseError, format_plan
 from embodiedgpt.processing.video import VideoWriter, decode_video
 
@@ -62,6 +62,15 @@ class BuildConfig(Config):
         return problems
 
 
+class PendingClips(RuntimeError):
+    """Clips the LLM could not answer yet: their shards stay unfinished, and a rerun retries exactly their requests
+    (every reply that came is cached)."""
+
+    def __init__(self, count: int, example: str) -> None:
+        self.count = count
+        super().__init__(f"{count} clips are waiting for the LLM ({example}); run the same command again to retry them")
+
+
 @dataclass
 class Manifest:
     config: dict[str, Any]
@@ -73,6 +82,7 @@ class Manifest:
     rejected: dict[str, int] = field(default_factory=dict)
     first_cleaning_percent: dict[str, float] = field(default_factory=dict)
     shards: list[str] = field(default_factory=list)
+    pending: int = 0  # clips waiting for the LLM (their shards are not finished)
 
 
 def _write_lines(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -187,19 +197,24 @@ class Builder:
             ]
             if pending:
                 run_shards_on_ray(config, ray_services, pending)
+        waiting: list[str] = []
         for number, start in enumerate(tqdm(shards, desc=f"{config.kind} shards", disable=not progress)):
             name = f"{number:05d}"
             done = self.out / f"records-{name}.jsonl"
             if not done.is_file():
-                self._shard(clips[start : start + config.shard_size], name)
+                waiting += self._shard(clips[start : start + config.shard_size], name)
+                if waiting and not done.is_file():
+                    continue
             rows = [json.loads(line) for line in done.read_text().splitlines()]
             rejects = [json.loads(line) for line in (self.out / f"rejects-{name}.jsonl").read_text().splitlines()]
             counts["records"] += len(rows)
             rejected.update(r["reason"] for r in rejects)
             manifest.shards.append(name)
-        manifest.counts, manifest.rejected = dict(counts), dict(rejected)
+        manifest.counts, manifest.rejected, manifest.pending = dict(counts), dict(rejected), len(waiting)
         self._write_rejects(manifest)
         (self.out / "manifest.json").write_text(json.dumps(asdict(manifest), indent=2) + "\n")
+        if waiting:
+            raise PendingClips(len(waiting), waiting[0])
         return manifest
 
     def _write_rejects(self, manifest: Manifest) -> None:
@@ -209,7 +224,9 @@ class Builder:
             for part in parts:
                 handle.write(part.read_text())
 
-    def _shard(self, clips: list[Clip], name: str) -> None:
+    def _shard(self, clips: list[Clip], name: str) -> list[str]:
+        """Builds the shard, or leaves it unfinished when the LLM could not answer some clips yet: returns those
+        clips ("key: why")."""
         kind = self.config.kind
         rejects: list[dict[str, Any]] = []
         usable: list[tuple[Clip, str, np.ndarray]] = []
@@ -221,6 +238,13 @@ class Builder:
                 rejects.append({"key": clip.narration.key, "reason": "video", "detail": str(error)})
         request = egocot_request if kind == "egocot" else egovqa_request
         samples = self.sampler.samples([request(clip.narration.caption) for clip, _, _ in usable])
+        waiting = [
+            f"{clip.narration.key}: {next(r for r in replies if isinstance(r, LLMUnavailable))}"
+            for (clip, _, _), replies in zip(usable, samples, strict=True)
+            if any(isinstance(r, LLMUnavailable) for r in replies)
+        ]
+        if waiting:  # nothing of the shard is final yet; its answered requests are cached for the rerun
+            return waiting
         records, released = [], []
         for (clip, image, frames), replies in zip(usable, samples, strict=True):
             record, reason, sample_rejects = self._record(clip, image, frames, replies)
@@ -242,6 +266,7 @@ class Builder:
             _write_lines(self.out / f"egocot-{name}.jsonl", released)
         _write_lines(self.out / f"rejects-{name}.jsonl", rejects)
         _write_lines(self.out / f"records-{name}.jsonl", records)  # last: its presence marks the shard done
+        return []
 
     def _record(
         self, clip: Clip, image: str, frames: np.ndarray, replies: list[str | LLMError]
