@@ -53,3 +53,34 @@ def test_an_eps_file_is_not_an_image(tmp_path):
     path.write_bytes(b"%!PS-Adobe-3.0 EPSF-3.0\n%%BoundingBox: 0 0 8 8\nshowpage\n")
     with pytest.raises(ValueError, match="cannot read image"):
         read_image(path)
+
+
+def _png_url(side: int, colour: tuple[int, int, int]) -> str:
+    import base64
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.new("RGB", (side, side), colour).save(buffer, "PNG")
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def test_many_large_video_frames_decode_only_the_keyframes_and_small(processor):
+    import tracemalloc
+
+    import numpy as np
+
+    from embodiedgpt.serving.chat import read_frames
+    from embodiedgpt.serving.inputs import Limits
+
+    urls = [_png_url(2048, (k, 0, 0)) for k in range(64)]  # solid frames: a small body, 12 MB each decoded
+    tracemalloc.start()
+    frames = read_frames(urls, "frames", Limits(), processor)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert len(frames) == processor.num_frames == 8
+    assert [int(f[0, 0, 0]) for f in frames] == [4, 12, 20, 28, 36, 44, 52, 60]  # the keyframes, in order
+    assert max(f.shape[0] for f in frames) < 4 * processor.image_size  # decoded small, not 2048 x 2048
+    assert peak < 64 * 2**20  # far below the 64 x 12 MB of decoding every frame at full size
+    pixels = processor.preprocess_videos([frames])
+    assert pixels.shape == (1, 8, 3, processor.image_size, processor.image_size) and np.isfinite(pixels.numpy()).all()

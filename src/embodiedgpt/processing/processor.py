@@ -189,10 +189,11 @@ class EmbodiedGPTProcessor:
         clips = videos if isinstance(videos, list | tuple) else [videos]
         batch = []
         for c, clip in enumerate(clips):
-            frames = [self._to_tensor(f, f"video {c} frame {t}") for t, f in enumerate(clip)]
-            if not frames:
+            if len(clip) == 0:
                 raise ValueError(f"video {c} has no frames")
-            frames = [frames[i] for i in keyframe_indices(len(frames), self.num_frames)]
+            # the keyframes first: only they are converted (a long clip of large frames never becomes floats whole)
+            picked = keyframe_indices(len(clip), self.num_frames)
+            frames = [self._to_tensor(clip[t], f"video {c} frame {t}") for t in picked]
             batch.append(self._normalise(torch.stack(frames)))
         return torch.stack(batch)
 

@@ -219,8 +219,8 @@ def create_app(
     def plan(body: PlanRequest) -> PlanResponse:
         if (body.image is None) == (body.frames is None):
             raise BadInput("give exactly one of 'image' and 'frames'")
-        image = None if body.image is None else image_from_url(body.image, "image", limits)
-        frames = None if body.frames is None else read_frames(body.frames, "frames", limits)
+        image = None if body.image is None else image_from_url(body.image, "image", limits, processor.image_size)
+        frames = None if body.frames is None else read_frames(body.frames, "frames", limits, processor)
         visual = visual_from_frames(processor, frames, image)
         assert visual is not None
         max_tokens = token_budget(body.max_tokens, PLAN_TOKENS, limits)

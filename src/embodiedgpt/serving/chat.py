@@ -9,6 +9,7 @@ import numpy as np
 from embodiedgpt.inference import GenerationOptions, Visual
 from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message
 from embodiedgpt.processing.tokenizers import IMAGE, VIDEO
+from embodiedgpt.processing.video import keyframe_indices
 from embodiedgpt.serving.inputs import BadInput, Limits, checked_text, image_from_url
 from embodiedgpt.serving.schemas import ChatRequest, ContentPart
 
@@ -32,12 +33,15 @@ def visual_from_frames(
     return None if image is None else Visual(processor.preprocess_images(image), "image")
 
 
-def read_frames(urls: list[str], where: str, limits: Limits) -> list[np.ndarray]:
+def read_frames(urls: list[str], where: str, limits: Limits, processor: EmbodiedGPTProcessor) -> list[np.ndarray]:
+    """The video's keyframes, decoded small: only the `num_frames` frames the model reads are decoded at all, each
+    straight to about twice the model's input size, so a request's memory is bounded by the model, not the client."""
     if not urls:
         raise BadInput(f"{where}: a video needs at least one frame")
     if len(urls) > limits.max_frames:
         raise BadInput(f"{where}: {len(urls)} frames; at most {limits.max_frames}")
-    return [image_from_url(u, f"{where}[{i}]", limits) for i, u in enumerate(urls)]
+    picked = keyframe_indices(len(urls), processor.num_frames)
+    return [image_from_url(urls[i], f"{where}[{i}]", limits, processor.image_size) for i in picked]
 
 
 def token_budget(requested: int | None, default: int, limits: Limits) -> int:
@@ -94,9 +98,10 @@ def chat_input(request: ChatRequest, processor: EmbodiedGPTProcessor, limits: Li
             elif part.type == "image_url":
                 if part.image_url is None:
                     raise BadInput(f"{at}: an image_url part needs 'image_url': {{'url': ...}}")
-                image, placeholder, visuals = image_from_url(part.image_url.url, at, limits), IMAGE, visuals + 1
+                image = image_from_url(part.image_url.url, at, limits, processor.image_size)
+                placeholder, visuals = IMAGE, visuals + 1
             else:
-                frames = read_frames([f.url for f in part.frames or []], f"{at}.frames", limits)
+                frames = read_frames([f.url for f in part.frames or []], f"{at}.frames", limits, processor)
                 placeholder, visuals = VIDEO, visuals + 1
         if visuals > 1:
             raise BadInput(f"{where}: this model reads one image or video per conversation")

@@ -51,7 +51,9 @@ def checked_text(text: str, where: str, max_chars: int) -> str:
 SERVED_FORMATS = ("PNG", "JPEG", "WEBP")  # what a client may send: never EPS / PS (Ghostscript) or another decoder
 
 
-def _decode_picture(data: bytes, where: str, limits: Limits) -> np.ndarray:
+def _decode_picture(data: bytes, where: str, limits: Limits, size: int | None = None) -> np.ndarray:
+    """RGB pixels; with `size` (the model's input side), a large picture is decoded small: JPEG by the decoder's own
+    scaling (`draft`), others reduced by an integer factor right away, never below 2 x `size` on the short side."""
     try:
         image = Image.open(io.BytesIO(data), formats=SERVED_FORMATS)
         width, height = image.size  # read from the header, before any pixel is decoded
@@ -60,7 +62,12 @@ def _decode_picture(data: bytes, where: str, limits: Limits) -> np.ndarray:
     if max(width, height) > limits.max_image_side:
         raise BadInput(f"{where}: {width}x{height} pixels; at most {limits.max_image_side} per side")
     try:
-        return np.asarray(image.convert("RGB"))
+        factor = min(width, height) // (2 * size) if size else 0
+        if factor >= 2 and image.format == "JPEG":
+            image.draft("RGB", (width // factor, height // factor))
+        rgb = image.convert("RGB")
+        factor = min(rgb.size) // (2 * size) if size else 0
+        return np.asarray(rgb.reduce(factor) if factor >= 2 else rgb)
     except Exception as error:
         raise BadInput(f"{where}: the image data is broken ({error})") from error
 
@@ -72,13 +79,14 @@ def _b64(text: str, where: str) -> bytes:
         raise BadInput(f"{where}: not valid base64 ({error})") from error
 
 
-def image_from_url(url: str, where: str, limits: Limits) -> np.ndarray:
-    """An OpenAI `image_url`: a data URL, or a local path (plain or file://) when local images are allowed."""
+def image_from_url(url: str, where: str, limits: Limits, size: int | None = None) -> np.ndarray:
+    """An OpenAI `image_url`: a data URL, or a local path (plain or file://) when local images are allowed; `size`
+    lets a large picture decode small (see `_decode_picture`)."""
     if url.startswith("data:"):
         header, _, payload = url.partition(",")
         if ";base64" not in header or not payload:
             raise BadInput(f"{where}: a data URL must be 'data:image/...;base64,<data>'")
-        return _decode_picture(_b64(payload, where), where, limits)
+        return _decode_picture(_b64(payload, where), where, limits, size)
     if url.startswith(("http://", "https://")):
         raise BadInput(f"{where}: remote URLs are not fetched; send the image as a data URL")
     root = limits.local_image_root
@@ -89,7 +97,7 @@ def image_from_url(url: str, where: str, limits: Limits) -> np.ndarray:
         raise BadInput(f"{where}: {path} is outside the allowed folder {root}")
     if not path.is_file():
         raise BadInput(f"{where}: no file {path}")
-    return _decode_picture(path.read_bytes(), where, limits)
+    return _decode_picture(path.read_bytes(), where, limits, size)
 
 
 def array_from_json(value: Any, where: str) -> np.ndarray:
