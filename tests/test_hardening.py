@@ -84,3 +84,34 @@ def test_many_large_video_frames_decode_only_the_keyframes_and_small(processor):
     assert peak < 64 * 2**20  # far below the 64 x 12 MB of decoding every frame at full size
     pixels = processor.preprocess_videos([frames])
     assert pixels.shape == (1, 8, 3, processor.image_size, processor.image_size) and np.isfinite(pixels.numpy()).all()
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "message"),
+    [
+        ("empty.csv", "", r"empty\.csv: not an EgoClip table with columns"),
+        ("ragged.csv", "video_uid,narration_time,clip_text\nv1,1.0\n", "not an EgoClip table"),
+        (
+            "ragged_long.csv",
+            "video_uid,narration_time,clip_text\n" + "v1,1.0,C opens it\n" * 40 + "v1,2.0\n",
+            r"ragged_long\.csv:42: the row's fields do not match the header's columns",
+        ),
+        (
+            "negative.csv",
+            "video_uid,narration_time,clip_text\nv1,-3,C opens\n",
+            r"timestamp -3\.0 s: expected a finite",
+        ),
+        ("huge.csv", "video_uid,narration_time,clip_text\nv1,1e9,C opens\n", r"timestamp 1000000000\.0 s"),
+        (
+            "nan.json",
+            '{"v": {"narration_pass_1": {"narrations": [{"timestamp_sec": NaN, "narration_text": "#C C x"}]}}}',
+            "timestamp nan s",
+        ),
+    ],
+)
+def test_bad_narration_files_are_named_not_tracebacks(tmp_path, name, text, message):
+    from embodiedgpt.egocot.narrations import NarrationFormatError, load_narrations
+
+    (tmp_path / name).write_text(text)
+    with pytest.raises(NarrationFormatError, match=message):
+        load_narrations(tmp_path / name)

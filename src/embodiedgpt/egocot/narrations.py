@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,9 @@ class NarrationFormatError(ValueError):
     """A narration file that is not in the Ego4D or EgoClip layout; the message names the file and the place."""
 
 
+MAX_TIMESTAMP = 360_000.0  # seconds (100 hours): no egocentric video runs longer
+
+
 @dataclass(frozen=True)
 class Narration:
     video_uid: str
@@ -30,6 +34,12 @@ class Narration:
     raw_text: str
     source: str = PASSES[0]
     video_duration: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.timestamp) and 0 <= self.timestamp <= MAX_TIMESTAMP):
+            raise NarrationFormatError(
+                f"timestamp {self.timestamp!r} s: expected a finite time in 0..{MAX_TIMESTAMP} s"
+            )
 
     @property
     def key(self) -> str:
@@ -86,14 +96,22 @@ def _load_ego4d(path: Path) -> list[Narration]:
 
 
 def _load_egoclip(path: Path) -> list[Narration]:
+    required = {"video_uid", "narration_time", "clip_text"}
     with path.open(newline="") as handle:
         sample = handle.read(4096)
         handle.seek(0)
-        dialect = csv.Sniffer().sniff(sample, delimiters="\t,")
+        try:
+            dialect = csv.Sniffer().sniff(sample, delimiters="\t,")
+        except csv.Error as error:  # an empty file, or one without a tab or comma
+            raise NarrationFormatError(
+                f"{path}: not an EgoClip table with columns {sorted(required)} ({error})"
+            ) from None
         rows = list(csv.DictReader(handle, dialect=dialect))
-    required = {"video_uid", "narration_time", "clip_text"}
     if not rows or not required <= set(rows[0]):
         raise NarrationFormatError(f"{path}: expected EgoClip columns {sorted(required)}")
+    for line, row in enumerate(rows, start=2):
+        if None in row or any(row.get(name) is None for name in required):  # too many or too few fields
+            raise NarrationFormatError(f"{path}:{line}: the row's fields do not match the header's columns")
     grouped: dict[tuple[str, str], list[dict[str, str]]] = {}
     for row in rows:
         grouped.setdefault((row["video_uid"], row.get("narration_source") or PASSES[0]), []).append(row)
