@@ -115,3 +115,17 @@ def test_bad_narration_files_are_named_not_tracebacks(tmp_path, name, text, mess
     (tmp_path / name).write_text(text)
     with pytest.raises(NarrationFormatError, match=message):
         load_narrations(tmp_path / name)
+
+
+def test_a_model_with_nan_weights_refuses_to_answer(model):
+    import torch
+
+    from embodiedgpt.inference import GenerationOptions, respond
+    from embodiedgpt.processing.processor import Message
+
+    with torch.no_grad():
+        model.language_model.lm_head.weight[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="the model's logits are NaN or infinite"):
+        respond(model, [Message("human", "hello")], None, GenerationOptions(max_new_tokens=3))
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        respond(model, [Message("human", "hello")], None, GenerationOptions(max_new_tokens=3, do_sample=True, top_k=2))

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from safetensors.torch import load_file, save_file, save_model
 from torch import nn
+from transformers import LogitsProcessor, LogitsProcessorList
 from transformers.modeling_outputs import CausalLMOutputWithPast
 
 from embodiedgpt.configs import EmbodiedGPTConfig
@@ -31,6 +32,18 @@ if TYPE_CHECKING:
     from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 
 CONFIG_NAME = "config.json"
+
+
+class FiniteLogits(LogitsProcessor):
+    """Refuses NaN or +inf logits: broken weights give an error, not fluent garbage with exit status 0 (-inf is
+    what top-k / top-p filtering and masks write, and stays allowed)."""
+
+    def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
+        if torch.isnan(scores).any() or torch.isposinf(scores).any():
+            raise ValueError("the model's logits are NaN or infinite: its weights (or inputs) are broken")
+        return scores
+
+
 WEIGHTS_NAME = "model.safetensors"
 
 
@@ -241,6 +254,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             "do_sample": do_sample,
             "use_cache": use_cache,
             "pad_token_id": 0,
+            "logits_processor": LogitsProcessorList([FiniteLogits()]),
         }
         if do_sample:
             kwargs.update(temperature=temperature, top_p=top_p, top_k=top_k)
