@@ -129,3 +129,17 @@ def test_a_model_with_nan_weights_refuses_to_answer(model):
         respond(model, [Message("human", "hello")], None, GenerationOptions(max_new_tokens=3))
     with pytest.raises(ValueError, match="NaN or infinite"):
         respond(model, [Message("human", "hello")], None, GenerationOptions(max_new_tokens=3, do_sample=True, top_k=2))
+
+
+def test_a_broken_processor_folder_names_its_file(model, tmp_path):
+    from embodiedgpt.processing.processor import EmbodiedGPTProcessor
+
+    model.processor.save_pretrained(tmp_path / "p")
+    settings = json.loads((tmp_path / "p/processor_config.json").read_text())
+    (tmp_path / "p/processor_config.json").write_text(json.dumps(settings | {"colour": "red"}))
+    with pytest.raises(ValueError, match=r"processor_config\.json: unexpected \['colour'\]; the processor settings"):
+        EmbodiedGPTProcessor.from_pretrained(tmp_path / "p")
+    (tmp_path / "p/processor_config.json").write_text(json.dumps(settings))
+    (tmp_path / "p/tokenizer/tokenizer.json").write_text("{broken")
+    with pytest.raises(ValueError, match=r"tokenizer folder .*tokenizer cannot be read"):
+        EmbodiedGPTProcessor.from_pretrained(tmp_path / "p")

@@ -9,6 +9,7 @@ end-of-sequence token after each), so only answers are learnt.
 
 from __future__ import annotations
 
+import inspect
 import json
 import re
 from collections.abc import Sequence
@@ -23,6 +24,7 @@ from PIL import Image
 from transformers import PreTrainedTokenizerBase
 
 from embodiedgpt.configs import EmbodiedGPTConfig
+from embodiedgpt.fileio import read_json
 from embodiedgpt.processing.tokenizers import IMAGE, VIDEO, ensure_pad_token, ensure_visual_tokens, load_tokenizer
 from embodiedgpt.processing.video import keyframe_indices
 
@@ -368,5 +370,9 @@ class EmbodiedGPTProcessor:
         settings_path = directory / PROCESSOR_CONFIG
         if not settings_path.is_file():
             raise FileNotFoundError(f"no {PROCESSOR_CONFIG} in {directory}: not a saved processor")
-        settings = json.loads(settings_path.read_text())
+        settings = read_json(settings_path, PROCESSOR_CONFIG)
+        known = set(inspect.signature(cls.__init__).parameters) - {"self", "tokenizer", "former_tokenizer"}
+        if not isinstance(settings, dict) or set(settings) - known:
+            unknown = sorted(set(settings) - known) if isinstance(settings, dict) else type(settings).__name__
+            raise ValueError(f"{settings_path}: unexpected {unknown}; the processor settings are {sorted(known)}")
         return cls(load_tokenizer(directory / "tokenizer"), load_tokenizer(directory / "former_tokenizer"), **settings)

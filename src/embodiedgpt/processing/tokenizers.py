@@ -45,9 +45,10 @@ def load_tokenizer(path: str | Path) -> PreTrainedTokenizerBase:
         raise FileNotFoundError(f"tokenizer folder not found: {path}")
     try:  # never run a folder's own code: transformers would ask on the terminal whether to run an auto_map file
         return AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=False)
-    except ValueError as error:
+    except Exception as error:  # the tokenizers library raises a bare Exception for a broken tokenizer.json
         if "trust_remote_code" not in str(error):
-            raise
+            first = str(error).splitlines()[0] if str(error) else type(error).__name__
+            raise ValueError(f"tokenizer folder {path} cannot be read: {first}") from error
         refused = "refused: no code from a model folder is run"
         raise ValueError(f"tokenizer folder {path} needs its own Python code (auto_map); {refused}") from None
 
