@@ -371,3 +371,12 @@ def test_stop_strings_cut_the_served_answer(world):
     streamed = chat(client, "Describe the scene.", max_tokens=16, stop=stop, stream=True).text
     pieces = [json.loads(line[6:]) for line in streamed.splitlines() if line.startswith("data: {")]
     assert "".join(p["choices"][0]["delta"].get("content", "") for p in pieces) == cut
+
+
+def test_the_schema_and_its_pages_need_the_token_when_one_is_set(world):
+    client = world["client"]
+    for path in ("/openapi.json", "/docs"):
+        assert client.get(path).status_code == 401
+        assert client.get(path, headers=AUTH).status_code == 200
+    assert "/v1/chat/completions" in client.get("/openapi.json", headers=AUTH).json()["paths"]
+    assert client.get("/redoc").status_code == 404

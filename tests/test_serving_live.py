@@ -84,7 +84,8 @@ def test_the_openai_client_talks_to_the_server(served):
 
 def test_schemathesis_finds_no_server_error(served):
     """Schema-generated requests for every operation (valid and invalid ones); none may get a 5xx."""
-    schema = schemathesis.openapi.from_asgi("/openapi.json", served["app"])
+    auth = {"Authorization": f"Bearer {TOKEN}"}  # with a token set, the schema itself is behind it
+    schema = schemathesis.openapi.from_asgi("/openapi.json", served["app"], headers=auth)
     failures, tested = [], []
     for result in schema.get_all_operations():
         operation = result.ok()

@@ -24,7 +24,8 @@ import numpy as np
 from fastapi import Depends, FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -106,7 +107,9 @@ def create_app(
     limits = limits or Limits()
     processor = engine.processor
     assert processor is not None
-    app = FastAPI(title="EmbodiedGPT", version="0.1.0", description=__doc__)
+    # the schema and its pages are routes of ours below, behind the same token as the API
+    app = FastAPI(title="EmbodiedGPT", version="0.1.0", description=__doc__, docs_url=None, redoc_url=None,
+                  openapi_url=None)  # fmt: skip
     app.add_middleware(BodyLimit, limit=limits.max_body_bytes)
 
     @app.exception_handler(RequestValidationError)
@@ -146,6 +149,15 @@ def create_app(
             )
 
     guarded = [Depends(authorised)]
+
+    @app.get("/openapi.json", dependencies=guarded, include_in_schema=False)
+    def openapi() -> JSONResponse:
+        return JSONResponse(app.openapi())
+
+    @app.get("/docs", dependencies=guarded, include_in_schema=False)
+    def docs() -> HTMLResponse:
+        """Swagger UI; with a token set, the page's own request for the schema needs it too (send the header)."""
+        return get_swagger_ui_html(openapi_url="/openapi.json", title="EmbodiedGPT API")
 
     @app.get("/healthz")
     def healthz() -> dict[str, Any]:

@@ -94,9 +94,9 @@ def image_from_url(url: str, where: str, limits: Limits, size: int | None = None
         raise BadInput(f"{where}: local image paths are off (start the server with --allow-local-images DIR)")
     path = Path(url.removeprefix("file://")).expanduser().resolve()
     if not path.is_relative_to(root.resolve()):
-        raise BadInput(f"{where}: {path} is outside the allowed folder {root}")
+        raise BadInput(f"{where}: {url!r} is outside the allowed folder")  # the client's words, not our paths
     if not path.is_file():
-        raise BadInput(f"{where}: no file {path}")
+        raise BadInput(f"{where}: no file {url!r}")
     return _decode_picture(path.read_bytes(), where, limits, size)
 
 
