@@ -191,7 +191,10 @@ def test_the_policy_plans_once_per_episode_or_every_k_steps(model):
         EmbodiedGPTPolicy(replace(config, variant="r3m"), extractor=extractor)
 
 
-def test_fine_tuning_trains_a_copy_of_the_queries_and_leaves_the_model_alone(model, tmp_path):
+def test_fine_tuning_trains_a_copy_of_the_queries_and_leaves_the_model_alone(model, make_model, tmp_path):
+    def make_wider_model():
+        return make_model(former={"num_query_tokens": 8})
+
     config = EmbodiedGPTPolicyConfig(state_dim=4, action_dim=4, networks=replace(TINY, loss="mse"), finetune="queries")
     policy = EmbodiedGPTPolicy(config, model)
     images = _images(16)
@@ -214,6 +217,9 @@ def test_fine_tuning_trains_a_copy_of_the_queries_and_leaves_the_model_alone(mod
     policy.save_pretrained(tmp_path / "tuned")
     reloaded = EmbodiedGPTPolicy.from_pretrained(tmp_path / "tuned", model)
     np.testing.assert_allclose(reloaded.select_action(_obs()), tuned, rtol=1e-5)
+    wider = make_wider_model()
+    with pytest.raises(ValueError, match="inputs per step; with this model its inputs are"):
+        EmbodiedGPTPolicy.from_pretrained(tmp_path / "tuned", wider)
     with pytest.raises(ValueError, match="has no Embodied-former to fine-tune"):
         EmbodiedGPTPolicy(replace(config, variant="r3m"))
     with_projection = policy.extractor.instance.trainable_copy("queries+projection")

@@ -244,6 +244,12 @@ class EmbodiedGPTPolicy(nn.Module):
         """The saved policy, in eval mode; `model` (or `extractor`) replaces loading the EmbodiedGPT folder."""
         directory = Path(directory)
         policy = cls(cls.read_config(directory), model, extractor=extractor)
+        saved_width = read_json(directory / CONFIG_FILE, "policy config").get("input_dim")
+        if saved_width is not None and saved_width != policy.head.input_dim:
+            raise ValueError(
+                f"{directory} was trained on {saved_width} inputs per step; with this model its inputs are "
+                f"{policy.head.input_dim} wide: load it with the EmbodiedGPT model it was trained on"
+            )
         tensors = load_file(str(directory / WEIGHTS_FILE))
         parts: dict[str, dict[str, torch.Tensor]] = {"head": {}, "global_encoder": {}, "instance": {}}
         for key, value in tensors.items():
