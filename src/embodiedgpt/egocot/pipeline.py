@@ -30,7 +30,7 @@ from embodiedgpt.egocot.narrations import load_narrations
 from embodiedgpt.fileio import atomic_write, write_text_atomic
 from embodiedgpt.llm_client import LLMError, LLMUnavailable, Sampler
 from embodiedgpt.processing.plan_format import PlanParseError, format_plan
-from embodiedgpt.processing.video import VideoWriter, decode_video
+from embodiedgpt.processing.video import VIDEO_SUFFIXES, VideoWriter, decode_video
 
 log = logging.getLogger(__name__)
 Kind = Literal["egocot", "egovqa"]
@@ -177,6 +177,11 @@ class Builder:
         """Build every shard not built yet; with `ray_services`, the unfinished shards run on Ray first."""
         self.progress = self.sampler.progress = progress
         config = self.config
+        videos = Path(config.videos)
+        if not videos.is_dir():
+            raise FileNotFoundError(f"videos folder not found: {videos}")
+        if not any(p.suffix.lower() in VIDEO_SUFFIXES for p in videos.iterdir()):
+            raise FileNotFoundError(f"{videos} holds no videos ({', '.join(VIDEO_SUFFIXES)}): every clip would fail")
         narrations = load_narrations(config.narrations)
         kept, dropped, report = clean(narrations, config.no_interaction_phrases)
         if config.limit is not None:
