@@ -56,10 +56,9 @@ class RecordConfig(Config):
 
 def record(config: RecordConfig, out: str | Path, progress: bool = True) -> DatasetWriter:
     """Record until `out` holds `config.episodes` episodes; returns the writer (its `episodes` rows)."""
-    to_horizon = config.steps_after_success is None
-    env = make_env(
+    env = make_env(  # the episode's end is the loop's to decide: steps after success, or the horizon
         config.suite, config.task, camera=list(config.cameras), size=config.size,
-        render_quality=config.render_quality, terminate_on_success=not to_horizon,
+        render_quality=config.render_quality, terminate_on_success=False,
     )  # fmt: skip
     try:
         spec = DatasetSpec(
