@@ -216,14 +216,14 @@ def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: boo
 def _run_cell(
     config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, dataset: EpisodeDataset, out: Path, progress: bool
 ) -> None:
-    networks = policy_config(config, cell.variant).networks
-    identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(networks)}
+    settings = policy_config(config, cell.variant, cell.view)
+    identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(settings.networks)}
     cache = out / "cache" / cell.task / fingerprint(extractor, cell.view, identity)
     tune = config.finetune != "none" and extractor.instance is not None
     episodes = list(range(cell.demos))
     demos = demonstration_features(dataset, episodes, cell.view, extractor, cache, parts=tune, progress=progress)
     policy_settings = replace(
-        policy_config(config, cell.variant, cell.view), finetune=config.finetune if tune else "none",
+        settings, finetune=config.finetune if tune else "none",
         state_dim=demos.state.shape[1] if config.proprioception else 0, action_dim=demos.action.shape[1],
         task=dataset.episode(0, []).task,
     )  # fmt: skip
