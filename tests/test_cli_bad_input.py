@@ -9,6 +9,8 @@ import pytest
 
 from embodiedgpt.cli import main
 
+pytestmark = pytest.mark.bad_input
+
 
 @pytest.fixture
 def files(tmp_path):

@@ -71,11 +71,11 @@ def test_many_large_video_frames_decode_only_the_keyframes_and_small(processor):
     import numpy as np
 
     from embodiedgpt.serving.chat import read_frames
-    from embodiedgpt.serving.inputs import Limits
+    from embodiedgpt.serving.inputs import Limits, PictureReader
 
     urls = [_png_url(2048, (k, 0, 0)) for k in range(64)]  # solid frames: a small body, 12 MB each decoded
     tracemalloc.start()
-    frames = read_frames(urls, "frames", Limits(), processor)
+    frames = read_frames(urls, "frames", PictureReader(Limits(), processor.image_size), processor.num_frames)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert len(frames) == processor.num_frames == 8
@@ -86,6 +86,7 @@ def test_many_large_video_frames_decode_only_the_keyframes_and_small(processor):
     assert pixels.shape == (1, 8, 3, processor.image_size, processor.image_size) and np.isfinite(pixels.numpy()).all()
 
 
+@pytest.mark.bad_input
 @pytest.mark.parametrize(
     ("name", "text", "message"),
     [
@@ -143,3 +144,80 @@ def test_a_broken_processor_folder_names_its_file(model, tmp_path):
     (tmp_path / "p/tokenizer/tokenizer.json").write_text("{broken")
     with pytest.raises(ValueError, match=r"tokenizer folder .*tokenizer cannot be read"):
         EmbodiedGPTProcessor.from_pretrained(tmp_path / "p")
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    from fastapi.testclient import TestClient
+
+    from embodiedgpt.serving.app import create_app
+    from embodiedgpt.serving.engine import Engine
+    from embodiedgpt.serving.inputs import Limits
+    from serving_world import make_world
+
+    model_dir, _ = make_world(tmp_path_factory.mktemp("hardening"))
+    engine = Engine.from_folder(model_dir, max_waiting=2)
+    limits = Limits(max_new_tokens=8, max_request_pixels=8 * 512 * 512)
+    return engine, TestClient(create_app(engine, limits=limits), raise_server_exceptions=False)
+
+
+def _video_chat(urls: list[str]) -> dict:
+    content = [{"type": "text", "text": "What happens?"}, {"type": "video", "frames": [{"url": u} for u in urls]}]
+    return {"model": "model", "messages": [{"role": "user", "content": content}], "max_tokens": 2}
+
+
+def test_a_full_house_refuses_many_large_frames_before_decoding_any(served, monkeypatch):
+    import tracemalloc
+
+    from embodiedgpt.serving.inputs import PictureReader
+
+    engine, client = served
+    decoded = []
+    original = PictureReader.picture
+    monkeypatch.setattr(
+        PictureReader, "picture", lambda self, data, where: decoded.append(where) or original(self, data, where)
+    )
+    urls = [_png_url(2048, (k, 0, 0)) for k in range(64)]
+    requests = {
+        "/v1/chat/completions": _video_chat(urls),
+        "/v1/plan": {"task": "t", "frames": [{"url": u} for u in urls], "max_tokens": 2},
+    }
+    engine.admission.inside = engine.admission.limit
+    tracemalloc.start()
+    try:
+        for path, payload in requests.items():
+            response = client.post(path, json=payload)
+            assert response.status_code == 503 and response.json()["error"]["type"] == "server_busy"
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+        engine.admission.inside = 0
+    assert decoded == []  # nothing was decoded for a request that could not get in
+    assert peak < 16 * 2**20  # the bodies' own size, not 64 x 12 MB of frames
+
+
+def test_a_request_over_its_decoded_pixel_budget_is_refused(served):
+    engine, client = served
+    small = client.post("/v1/chat/completions", json=_video_chat([_png_url(512, (k, 0, 0)) for k in range(8)]))
+    assert small.status_code == 200, small.text  # 8 keyframes of 512^2: the whole budget
+    big = client.post("/v1/chat/completions", json=_video_chat([_png_url(600, (k, 0, 0)) for k in range(8)]))
+    assert big.status_code == 400
+    message = big.json()["error"]["message"]
+    assert "frames[5]: 600x600 pixels would take the request over 2097152 decoded pixels" in message
+    assert engine.admission.inside == 0  # the place was given back
+
+
+def test_text_is_tokenised_outside_the_models_lock(served):
+    import threading
+
+    engine, client = served
+    answers = []
+    long_prompt = {"model": "model", "messages": [{"role": "user", "content": "drawer " * 400}], "max_tokens": 2}
+    asking = threading.Thread(target=lambda: answers.append(client.post("/v1/chat/completions", json=long_prompt)))
+    with engine.lock:  # a long generation holds the model
+        asking.start()
+        asking.join(timeout=60)
+        refused_while_busy = not asking.is_alive()
+    asking.join()
+    assert refused_while_busy  # the prompt was read, and refused, without waiting for the model
+    assert answers[0].status_code == 400 and "more than max_length=256" in answers[0].json()["error"]["message"]

@@ -118,6 +118,7 @@ def test_multi_turn_system_and_local_images(world):
     assert outside.status_code == 400 and "outside the allowed folder" in outside.json()["error"]["message"]
 
 
+@pytest.mark.bad_input
 @pytest.mark.parametrize(
     ("content", "extra", "message"),
     [
@@ -169,15 +170,17 @@ def test_plan_from_an_image_or_frames(world):
     assert response.status_code == 200
     body = response.json()
     assert isinstance(body["plan"], str) and (body["parsed"] is not None or body["parse_error"])
-    frames = client.post("/v1/plan", json={"task": "open it", "frames": [url] * 8, "max_tokens": 4}, headers=AUTH)
+    frames = client.post(
+        "/v1/plan", json={"task": "open it", "frames": [{"url": url}] * 8, "max_tokens": 4}, headers=AUTH
+    )
     assert frames.status_code == 200
-    both = client.post("/v1/plan", json={"task": "x", "image": url, "frames": [url]}, headers=AUTH)
+    both = client.post("/v1/plan", json={"task": "x", "image": url, "frames": [{"url": url}]}, headers=AUTH)
     assert both.status_code == 400 and "exactly one" in both.json()["error"]["message"]
     blank = client.post("/v1/plan", json={"task": "   ", "image": url, "max_tokens": 4}, headers=AUTH)
     assert (
         blank.status_code == 400 and blank.json()["error"]["message"] == "task: it is blank; give the task to plan for"
     )
-    many = client.post("/v1/plan", json={"task": "x", "frames": [url] * 65}, headers=AUTH)
+    many = client.post("/v1/plan", json={"task": "x", "frames": [{"url": url}] * 65, "max_tokens": 4}, headers=AUTH)
     assert "at most 64" in many.json()["error"]["message"]
 
 
@@ -223,6 +226,7 @@ def test_act_keeps_the_session_plan_and_matches_the_policy(world, monkeypatch):
     assert reset["step"] == 1 and reset["plan"] == "new plan" and len(planned) == 1
 
 
+@pytest.mark.bad_input
 @pytest.mark.parametrize(
     ("body", "message"),
     [

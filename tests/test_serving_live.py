@@ -82,6 +82,47 @@ def test_the_openai_client_talks_to_the_server(served):
             client.chat.completions.create(model="model", messages=[{"role": "user", "content": "hi"}], max_tokens=99)
 
 
+def test_the_openai_clients_remaining_parts(served):
+    """The developer role, usage in the stream, logprobs, and a named refusal of what is not implemented."""
+    import openai
+
+    with live(served["app"]) as url:
+        client = openai.OpenAI(base_url=f"{url}/v1", api_key=TOKEN, max_retries=0)
+        user = {"role": "user", "content": "What is on the table?"}
+        as_system = client.chat.completions.create(
+            model="model", messages=[{"role": "system", "content": "Be brief."}, user], max_tokens=5
+        )
+        as_developer = client.chat.completions.create(
+            model="model", messages=[{"role": "developer", "content": "Be brief."}, user], max_tokens=5
+        )
+        assert as_developer.choices[0].message.content == as_system.choices[0].message.content
+        chunks = list(
+            client.chat.completions.create(
+                model="model", messages=[user], max_tokens=5, stream=True, stream_options={"include_usage": True}
+            )
+        )
+        plain = client.chat.completions.create(model="model", messages=[user], max_tokens=5)
+        assert chunks[-1].choices == [] and chunks[-1].usage.model_dump() == plain.usage.model_dump()
+        assert all(chunk.usage is None for chunk in chunks[:-1])
+        assert "".join(c.choices[0].delta.content or "" for c in chunks[:-1]) == plain.choices[0].message.content
+        scored = client.chat.completions.create(
+            model="model", messages=[user], max_tokens=5, logprobs=True, top_logprobs=3
+        )
+        content = scored.choices[0].logprobs.content
+        assert "".join(t.token for t in content).strip() == scored.choices[0].message.content
+        for token in content:  # greedy: each token is its position's most likely one
+            assert len(token.top_logprobs) == 3 and token.top_logprobs[0].token == token.token
+            assert token.logprob == pytest.approx(token.top_logprobs[0].logprob) and token.logprob <= 0
+            assert bytes(token.bytes).decode() == token.token
+        for extra, name in (
+            ({"tools": [{"type": "function", "function": {"name": "f"}}]}, "tools"),
+            ({"response_format": {"type": "json_object"}}, "response_format"),
+            ({"presence_penalty": 0.5}, "presence_penalty"),
+        ):
+            with pytest.raises(openai.BadRequestError, match=f"{name}: this server does not implement"):
+                client.chat.completions.create(model="model", messages=[user], max_tokens=2, **extra)
+
+
 def test_schemathesis_finds_no_server_error(served):
     """Schema-generated requests for every operation (valid and invalid ones); none may get a 5xx."""
     auth = {"Authorization": f"Bearer {TOKEN}"}  # with a token set, the schema itself is behind it

@@ -3,6 +3,8 @@ disk, build the chat for a task (caption, VQA, plan, chat) and generate an answe
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -34,11 +36,14 @@ class GenerationOptions(Config):
     top_k: int = 20  # 0: off
     seed: int | None = None
     stop: tuple[str, ...] = ()  # stop strings besides the template's "###"
+    logprobs: bool = False  # the log-probability of each reply token under the model
+    top_logprobs: int = 0  # and of the most likely tokens at each position (0..20)
 
     def problems(self) -> list[str]:
         problems = (
             at_least(self, 1, "max_new_tokens") + greater_than(self, 0, "temperature") + at_least(self, 0, "top_k")
         )
+        problems += rule(0 <= self.top_logprobs <= 20, f"top_logprobs must be in 0..20, got {self.top_logprobs}")
         return problems + rule(0 < self.top_p <= 1, f"top_p must be in (0, 1], got {self.top_p}")
 
 
@@ -74,26 +79,53 @@ def plan_prompt(task: str | None) -> str:
 
 
 @dataclass
+class TokenLogprob:
+    """One reply token as OpenAI's `logprobs.content` reports it: its text, log-probability and UTF-8 bytes, with
+    the most likely alternatives at its position."""
+
+    token: str
+    logprob: float
+    top: list[tuple[str, float]]
+
+    def to_openai(self) -> dict[str, Any]:
+        def entry(token: str, logprob: float) -> dict[str, Any]:
+            return {"token": token, "logprob": logprob, "bytes": list(token.encode("utf-8"))}
+
+        return entry(self.token, self.logprob) | {"top_logprobs": [entry(t, lp) for t, lp in self.top]}
+
+
+@dataclass
 class Reply:
     text: str
     prompt_tokens: int
     completion_tokens: int
     hit_length_limit: bool  # generation stopped at max_new_tokens rather than at an end or stop string
+    logprobs: list[TokenLogprob] | None = None  # with GenerationOptions.logprobs: the tokens of `text`
 
 
-def generate_reply(
-    model: EmbodiedGPTForConditionalGeneration,
+def prepare_inputs(
+    processor: EmbodiedGPTProcessor,
     conversation: list[Message],
     visual: Visual | None,
+    system: str | None = None,
+) -> dict[str, torch.Tensor]:
+    """The model inputs of one conversation (tokenised; `system` replaces the processor's system prompt for this
+    call only). Kept apart from generation so a server can tokenise without holding the model."""
+    if system is not None:
+        processor = copy.copy(processor)  # shares the tokenizers; the caller's processor is left as it was
+        processor.system_prompt = system
+    return processor([conversation], pixel_values=None if visual is None else visual.pixels)
+
+
+def generate_from_inputs(
+    model: EmbodiedGPTForConditionalGeneration,
+    inputs: dict[str, torch.Tensor],
     options: GenerationOptions,
     streamer: Any = None,
 ) -> Reply:
-    """The assistant's next reply to `conversation` (which ends with a human message), with token counts;
-    `streamer` (a transformers streamer) receives the tokens as they are made."""
+    """The reply to already prepared inputs (`prepare_inputs`), with token counts."""
     processor = model.processor
-    if processor is None:
-        raise ValueError("the model folder has no processor (tokenizers); it cannot read text")
-    inputs = processor([conversation], pixel_values=None if visual is None else visual.pixels)
+    assert processor is not None
     device = next(model.parameters()).device
     inputs = {k: v.to(device) for k, v in inputs.items()}
     ids = model.generate(
@@ -114,7 +146,63 @@ def generate_reply(
     text = cut_at_stop(processor.decode(ids[0]), options.stop)
     eos = processor.tokenizer.eos_token_id
     ended = ids.shape[1] < options.max_new_tokens or (eos is not None and int(ids[0, -1]) == eos)
-    return Reply(text, int(inputs["input_ids"].shape[1]), int(ids.shape[1]), not ended)
+    logprobs = reply_logprobs(model, inputs, ids, text, options.top_logprobs) if options.logprobs else None
+    return Reply(text, int(inputs["input_ids"].shape[1]), int(ids.shape[1]), not ended, logprobs)
+
+
+@torch.no_grad()
+def reply_logprobs(
+    model: EmbodiedGPTForConditionalGeneration,
+    inputs: dict[str, torch.Tensor],
+    new_ids: torch.Tensor,
+    text: str,
+    top: int,
+) -> list[TokenLogprob]:
+    """The log-probabilities (log-softmax of the model's own logits, before any temperature or top-p) of the
+    generated tokens that make up `text`, from one teacher-forced pass over prompt + reply."""
+    processor = model.processor
+    assert processor is not None
+    prompt = inputs["input_ids"].shape[1]
+    ids = torch.cat([inputs["input_ids"], new_ids], dim=1)
+    mask = torch.cat([inputs["attention_mask"], torch.ones_like(new_ids)], dim=1)
+    logits = model(
+        ids, mask, inputs.get("pixel_values"), None, inputs.get("former_input_ids"), inputs.get("former_attention_mask")
+    ).logits
+    scores = torch.log_softmax(logits[0, prompt - 1 : ids.shape[1] - 1].float(), dim=-1)
+    tokens: list[TokenLogprob] = []
+    generated = new_ids[0].tolist()
+    for position, token_id in enumerate(generated):
+        if len(processor.decode(generated[:position])) >= len(text):
+            break  # the rest is the stop string or the end token, which the reply does not contain
+        best = scores[position].topk(top) if top else None
+        alternatives = [] if best is None else zip(best.indices.tolist(), best.values.tolist(), strict=True)
+        piece = _piece_after(processor, generated[:position])
+        tokens.append(
+            TokenLogprob(piece(token_id), float(scores[position, token_id]), [(piece(i), v) for i, v in alternatives])
+        )
+    return tokens
+
+
+def _piece_after(processor: EmbodiedGPTProcessor, prefix: list[int]) -> Callable[[int], str]:
+    """A token's text where it stands: what it adds to the decoded `prefix` (with its leading space, as OpenAI
+    reports tokens), so the tokens of a reply join into its text."""
+    decode = processor.tokenizer.decode
+    before = decode(prefix, skip_special_tokens=True)
+    return lambda token_id: str(decode([*prefix, token_id], skip_special_tokens=True))[len(before) :]
+
+
+def generate_reply(
+    model: EmbodiedGPTForConditionalGeneration,
+    conversation: list[Message],
+    visual: Visual | None,
+    options: GenerationOptions,
+    streamer: Any = None,
+) -> Reply:
+    """The assistant's next reply to `conversation` (which ends with a human message), with token counts;
+    `streamer` (a transformers streamer) receives the tokens as they are made."""
+    if model.processor is None:
+        raise ValueError("the model folder has no processor (tokenizers); it cannot read text")
+    return generate_from_inputs(model, prepare_inputs(model.processor, conversation, visual), options, streamer)
 
 
 def respond(

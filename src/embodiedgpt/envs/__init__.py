@@ -2,6 +2,7 @@
 
     env = make_env("metaworld", "drawer-open-v3", camera="left", size=224)
     expert = make_expert("metaworld", "drawer-open-v3")
+    env = gymnasium.make("embodiedgpt/metaworld-drawer-open-v3", camera="left")  # the same, by gymnasium id
 
 Needs the `sim` extra (metaworld, mujoco, gymnasium, gymnasium-robotics); importing this package does not.
 """
@@ -54,6 +55,9 @@ def make_env(
     `joint_noise`."""
     _check_suite(suite)
     require_sim()
+    render_mode = options.pop("render_mode", "rgb_array")  # gymnasium.make passes it
+    if render_mode != "rgb_array":
+        raise ValueError(f"render_mode {render_mode!r}: these environments render 'rgb_array' only")
     cameras = [camera] if isinstance(camera, str) else list(camera)
     if suite == "metaworld":
         from embodiedgpt.envs.metaworld import MetaWorldEnv
@@ -76,5 +80,9 @@ def make_expert(suite: str, task: str) -> Any:
 
     return KitchenExpert(task)
 
+
+from embodiedgpt.envs.registration import register_environments  # noqa: E402 (needs PAPER_TASKS above)
+
+register_environments()
 
 __all__ = ["PAPER_TASKS", "SUITES", "Policy", "Suite", "make_env", "make_expert", "require_sim"]

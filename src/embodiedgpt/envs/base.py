@@ -19,7 +19,7 @@ from embodiedgpt.keys import OBS_ENV_STATE, OBS_STATE, SUCCESS, TASK, image_key
 class SimEnv(gym.Env):
     """Base of `MetaWorldEnv` and `KitchenEnv`. `render()` returns the first camera's image."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}  # noqa: RUF012 (gymnasium declares it)
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}  # noqa: RUF012 (each env sets its own fps)
     suite: ClassVar[str]
     state_dim: ClassVar[int]
     environment_state_dim: ClassVar[int]
@@ -57,6 +57,7 @@ class SimEnv(gym.Env):
         self.task_text, self.cameras, self.size, self.horizon = task_text, list(chosen), size, horizon
         self.terminate_on_success = terminate_on_success
         self.fps = fps  # control steps per second of simulated time
+        self.metadata = {**type(self).metadata, "render_fps": fps}  # so RecordVideo writes at the sim's rate
         self.render_mode = "rgb_array"
         self._renderer = CameraRenderer(model, size, chosen)
         self._t = 0

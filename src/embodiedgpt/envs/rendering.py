@@ -8,6 +8,7 @@ in the same process), before any renderer is made.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -60,6 +61,22 @@ def apply_render_quality(model: Any, quality: RenderQuality) -> None:
     model.vis.quality.offsamples = 0
 
 
+_RENDERING_PROCESS: int | None = None  # the process that made this module's first GL context
+
+
+def _refuse_forked_rendering() -> None:
+    """A process forked from one that rendered inherits its OpenGL / EGL state, and its first render can hang for
+    ever: refuse it at once, with the way out."""
+    global _RENDERING_PROCESS
+    if _RENDERING_PROCESS is not None and os.getpid() != _RENDERING_PROCESS:
+        raise RuntimeError(
+            f"this process ({os.getpid()}) was forked from process {_RENDERING_PROCESS} after that one had rendered: "
+            "its OpenGL state is not usable here. Start simulator workers with the 'spawn' context "
+            "(gymnasium.vector.AsyncVectorEnv(..., context='spawn'), multiprocessing.get_context('spawn'))"
+        )
+    _RENDERING_PROCESS = os.getpid()
+
+
 class CameraRenderer:
     """Square RGB images of one model from several cameras; one GL context, made on first use."""
 
@@ -79,6 +96,7 @@ class CameraRenderer:
         import mujoco
 
         if self._renderer is None:
+            _refuse_forked_rendering()
             self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, self.size)
             self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, self.size)
             self._renderer = mujoco.Renderer(self.model, self.size, self.size)

@@ -82,7 +82,7 @@ class ActionServer:
             reads_plan = self.policy.extractor.variant.text == "plan"
             text: str | None = plan if reads_plan else self.policy.text_for(image, goal)
         else:
-            with self.engine.admission.enter("planning"), self.engine.lock:
+            with self.engine.admit("planning"), self.engine.lock:
                 text = self.policy.text_for(image, goal)
         made = Session(goal, text)
         with self._sessions_lock:

@@ -18,6 +18,7 @@ import json
 import time
 import uuid
 from collections.abc import Iterator
+from contextlib import ExitStack
 from typing import Any
 
 import numpy as np
@@ -36,9 +37,9 @@ from embodiedgpt.serving.engine import Busy, Engine
 from embodiedgpt.serving.inputs import (
     BadInput,
     Limits,
+    PictureReader,
     array_from_json,
     checked_text,
-    image_from_url,
     observation_image,
 )
 from embodiedgpt.serving.schemas import (
@@ -174,7 +175,17 @@ def create_app(
         if name != engine.name:
             raise StarletteHTTPException(404, f"model {name!r} is not served here; this server has {engine.name!r}")
 
+    def _usage(reply: Reply) -> dict[str, int]:
+        return {
+            "prompt_tokens": reply.prompt_tokens,
+            "completion_tokens": reply.completion_tokens,
+            "total_tokens": reply.prompt_tokens + reply.completion_tokens,
+        }
+
     def _completion(reply: Reply, request_id: str) -> dict[str, Any]:
+        logprobs = None
+        if reply.logprobs is not None:
+            logprobs = {"content": [token.to_openai() for token in reply.logprobs], "refusal": None}
         return {
             "id": request_id,
             "object": "chat.completion",
@@ -183,47 +194,65 @@ def create_app(
             "choices": [
                 {
                     "index": 0,
-                    "message": {"role": "assistant", "content": reply.text},
+                    "message": {"role": "assistant", "content": reply.text, "refusal": None},
+                    "logprobs": logprobs,
                     "finish_reason": "length" if reply.hit_length_limit else "stop",
                 }
             ],
-            "usage": {
-                "prompt_tokens": reply.prompt_tokens,
-                "completion_tokens": reply.completion_tokens,
-                "total_tokens": reply.prompt_tokens + reply.completion_tokens,
-            },
+            "usage": _usage(reply),
         }
 
-    def _chunk(request_id: str, delta: dict[str, Any], finish: str | None = None) -> str:
+    def _chunk(request_id: str, choices: list[dict[str, Any]], usage: Any = ...) -> str:
+        """One server-sent event; with `stream_options.include_usage`, every chunk carries `usage` (null until the
+        last, which has no choices), as OpenAI sends them."""
         body = {
             "id": request_id,
             "object": "chat.completion.chunk",
             "created": int(time.time()),
             "model": engine.name,
-            "choices": [{"index": 0, "delta": delta, "finish_reason": finish}],
+            "choices": choices,
         }
+        if usage is not ...:
+            body["usage"] = usage
         return f"data: {json.dumps(body)}\n\n"
+
+    def _choice(delta: dict[str, Any], finish: str | None = None) -> list[dict[str, Any]]:
+        return [{"index": 0, "delta": delta, "logprobs": None, "finish_reason": finish}]
 
     @app.post("/v1/chat/completions", dependencies=guarded)
     def chat(body: ChatRequest) -> Any:
         _check_model(body.model)
-        given = chat_input(body, processor, limits)
         request_id = f"chatcmpl-{uuid.uuid4().hex[:24]}"
-        if not body.stream:
-            return _completion(engine.reply(given.conversation, given.visual, given.options, given.system), request_id)
-        pieces = engine.stream(given.conversation, given.visual, given.options, given.system)
+        place = ExitStack()
+        place.enter_context(engine.admit())  # a full house refuses before anything is decoded
+        try:
+            given = chat_input(body, processor, limits)
+            if not body.stream:
+                with place:
+                    reply = engine.reply(given.conversation, given.visual, given.options, given.system)
+                return _completion(reply, request_id)
+            pieces = engine.stream(given.conversation, given.visual, given.options, given.system)
+        except BaseException:
+            place.close()
+            raise
+
+        with_usage: Any = None if body.stream_options and body.stream_options.include_usage else ...
 
         def events() -> Iterator[str]:
-            yield _chunk(request_id, {"role": "assistant", "content": ""})
-            try:
-                for piece in pieces:
-                    if isinstance(piece, str):
-                        yield _chunk(request_id, {"content": piece})
-                    else:
-                        yield _chunk(request_id, {}, "length" if piece.hit_length_limit else "stop")
-            except Exception as error:  # the status line is sent already: the error goes into the stream
-                yield f"data: {json.dumps({'error': {'message': str(error), 'type': 'server_error'}})}\n\n"
-            yield "data: [DONE]\n\n"
+            with place:  # held until the last piece is sent
+                yield _chunk(request_id, _choice({"role": "assistant", "content": ""}), with_usage)
+                try:
+                    for piece in pieces:
+                        if isinstance(piece, str):
+                            yield _chunk(request_id, _choice({"content": piece}), with_usage)
+                            continue
+                        finish = "length" if piece.hit_length_limit else "stop"
+                        yield _chunk(request_id, _choice({}, finish), with_usage)
+                        if with_usage is None:
+                            yield _chunk(request_id, [], _usage(piece))
+                except Exception as error:  # the status line is sent already: the error goes into the stream
+                    yield f"data: {json.dumps({'error': {'message': str(error), 'type': 'server_error'}})}\n\n"
+                yield "data: [DONE]\n\n"
 
         return StreamingResponse(events(), media_type="text/event-stream")
 
@@ -231,15 +260,18 @@ def create_app(
     def plan(body: PlanRequest) -> PlanResponse:
         if (body.image is None) == (body.frames is None):
             raise BadInput("give exactly one of 'image' and 'frames'")
-        image = None if body.image is None else image_from_url(body.image, "image", limits, processor.image_size)
-        frames = None if body.frames is None else read_frames(body.frames, "frames", limits, processor)
-        visual = visual_from_frames(processor, frames, image)
-        assert visual is not None
-        max_tokens = token_budget(body.max_tokens, PLAN_TOKENS, limits)
         task = checked_text(body.task, "task", limits.max_text_chars).strip()
         if not task:
             raise BadInput("task: it is blank; give the task to plan for")
-        text, parsed, problem = engine.plan(visual, task, GenerationOptions(max_new_tokens=max_tokens))
+        max_tokens = token_budget(body.max_tokens, PLAN_TOKENS, limits)
+        with engine.admit():  # before anything is decoded
+            reader = PictureReader(limits, processor.image_size)
+            image = None if body.image is None else reader.url(body.image, "image")
+            urls = None if body.frames is None else [frame.url for frame in body.frames]
+            frames = None if urls is None else read_frames(urls, "frames", reader, processor.num_frames)
+            visual = visual_from_frames(processor, frames, image)
+            assert visual is not None
+            text, parsed, problem = engine.plan(visual, task, GenerationOptions(max_new_tokens=max_tokens))
         return PlanResponse(
             plan=text, parsed=None if parsed is None else ParsedPlan(**parsed.to_dict()), parse_error=problem
         )

@@ -1,16 +1,25 @@
-"""The model behind the server: one generation at a time (the lock), a bound on waiting requests (a full house
-answers 503 instead of queueing forever), and streaming through a transformers streamer."""
+"""The model behind the server: one generation at a time (the lock), a bound on the requests inside (a full house
+answers 503 at once, before the request is decoded, instead of queueing forever), and streaming through a
+transformers streamer."""
 
 from __future__ import annotations
 
 import threading
 from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
-from embodiedgpt.inference import GenerationOptions, Reply, Visual, generate_reply, plan_prompt
+from embodiedgpt.inference import (
+    GenerationOptions,
+    Reply,
+    Visual,
+    generate_from_inputs,
+    plan_prompt,
+    prepare_inputs,
+)
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing.plan_format import Plan, try_parse_plan
 from embodiedgpt.processing.processor import STOP_STRINGS, EmbodiedGPTProcessor, Message, first_stop
@@ -45,11 +54,16 @@ class Admission:
 
 
 class Engine:
+    """Generation for the server. A caller first takes a place (`admit`), before it decodes anything the client
+    sent, so a full house refuses a request before it costs memory; text is tokenised under a lock of its own,
+    and only generation holds the model's lock."""
+
     def __init__(self, model: EmbodiedGPTForConditionalGeneration, name: str, *, max_waiting: int = 8) -> None:
         if model.processor is None:
             raise ValueError("the model has no processor (tokenizers): it cannot be served")
         self.model, self.name = model.eval(), name
         self.lock = threading.Lock()  # one generation at a time: the model is not re-entrant
+        self.text_lock = threading.Lock()  # one tokenisation at a time: the fast tokenizers keep state
         self.admission = Admission(max_waiting)
 
     @classmethod
@@ -61,24 +75,22 @@ class Engine:
     def processor(self) -> EmbodiedGPTProcessor | None:
         return self.model.processor
 
-    @contextmanager
-    def _system(self, system: str | None) -> Iterator[None]:
-        """A request's own system prompt, for its generation only (called under the lock)."""
-        processor = self.processor
-        assert processor is not None
-        previous = processor.system_prompt
-        processor.system_prompt = system if system is not None else previous
-        try:
-            yield
-        finally:
-            processor.system_prompt = previous
+    def admit(self, what: str = "generation") -> AbstractContextManager[None]:
+        """A place among the requests inside; raises Busy at once when they are all taken."""
+        return self.admission.enter(what)
+
+    def _inputs(self, conversation: list[Message], visual: Visual | None, system: str | None) -> dict[str, Tensor]:
+        assert self.processor is not None
+        with self.text_lock:
+            return prepare_inputs(self.processor, conversation, visual, system)
 
     @torch.no_grad()
     def reply(
         self, conversation: list[Message], visual: Visual | None, options: GenerationOptions, system: str | None = None
     ) -> Reply:
-        with self.admission.enter("generation"), self.lock, self._system(system):
-            return generate_reply(self.model, conversation, visual, options)
+        inputs = self._inputs(conversation, visual, system)
+        with self.lock:
+            return generate_from_inputs(self.model, inputs, options)
 
     def stream(
         self,
@@ -87,34 +99,31 @@ class Engine:
         options: GenerationOptions,
         system: str | None = None,
     ) -> Iterator[str | Reply]:
-        """Text pieces as they are generated, then the whole Reply. Admission is checked before the first piece."""
+        """Text pieces as they are generated, then the whole Reply. The prompt is tokenised here, before the first
+        piece, so a prompt that cannot be read fails before the response starts."""
         from transformers import TextIteratorStreamer
 
         assert self.processor is not None
-        held = ExitStack()
-        held.enter_context(self.admission.enter("generation"))  # raises Busy here, before the response starts
+        inputs = self._inputs(conversation, visual, system)
         streamer = TextIteratorStreamer(self.processor.tokenizer, skip_prompt=False, skip_special_tokens=True)
         result: list[Reply | BaseException] = []
 
         def run() -> None:
             try:
-                with self.lock, self._system(system), torch.no_grad():
-                    result.append(generate_reply(self.model, conversation, visual, options, streamer))
+                with self.lock, torch.no_grad():
+                    result.append(generate_from_inputs(self.model, inputs, options, streamer))
             except BaseException as error:  # handed to the consumer below
                 result.append(error)
                 streamer.end()
 
         def pieces() -> Iterator[str | Reply]:
-            try:
-                thread = threading.Thread(target=run, daemon=True)
-                thread.start()
-                yield from streamed_text(streamer, options.stop)
-                thread.join()
-                if isinstance(result[0], BaseException):
-                    raise result[0]
-                yield result[0]
-            finally:
-                held.close()
+            thread = threading.Thread(target=run, daemon=True)
+            thread.start()
+            yield from streamed_text(streamer, options.stop)
+            thread.join()
+            if isinstance(result[0], BaseException):
+                raise result[0]
+            yield result[0]
 
         return pieces()
 

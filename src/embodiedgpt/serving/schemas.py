@@ -1,5 +1,7 @@
 """Request and response bodies. The chat body is OpenAI's chat-completions format (text and `image_url` parts,
-plus a `video` part of frames); unknown OpenAI fields are accepted and not used, as OpenAI-compatible servers do."""
+plus a `video` part of frames). A field this server does not implement (`tools`, `response_format`, ...) is
+refused with a 400 that names it, never silently ignored; `user`, `metadata` and `store` change no answer and are
+accepted."""
 
 from __future__ import annotations
 
@@ -21,12 +23,17 @@ class ContentPart(BaseModel):
 
 
 class ChatMessage(BaseModel):
-    role: Literal["system", "user", "assistant"]
+    role: Literal["system", "developer", "user", "assistant"]  # developer: OpenAI's newer name for system
     content: str | list[ContentPart]
+    name: str | None = None  # a participant's name: accepted, not used
+
+
+class StreamOptions(BaseModel):
+    include_usage: bool = False
 
 
 class ChatRequest(BaseModel):
-    model_config = ConfigDict(extra="ignore")
+    model_config = ConfigDict(extra="allow")  # kept so that an unimplemented field is named and refused
 
     model: str
     messages: list[ChatMessage] = Field(min_length=1)
@@ -36,14 +43,25 @@ class ChatRequest(BaseModel):
     max_completion_tokens: int | None = Field(default=None, ge=1)
     stop: str | list[str] | None = None
     stream: bool = False
+    stream_options: StreamOptions | None = None
     n: int = Field(default=1, ge=1)
     seed: int | None = None
+    logprobs: bool | None = None
+    top_logprobs: int | None = Field(default=None, ge=0, le=20)
+    presence_penalty: float | None = Field(default=None, description="only 0 (no penalty) is implemented")
+    frequency_penalty: float | None = Field(default=None, description="only 0 (no penalty) is implemented")
+    logit_bias: dict[str, float] | None = Field(default=None, description="only an empty bias is implemented")
+    user: str | None = None  # these change no answer: accepted, not used
+    metadata: dict[str, str] | None = None
+    store: bool | None = None
 
 
 class PlanRequest(BaseModel):
     task: str = Field(min_length=1, max_length=2000)
     image: str | None = Field(default=None, description="a data URL (or an allowed local path)")
-    frames: list[str] | None = Field(default=None, description="a video as frame data URLs, in order")
+    frames: list[ImageURL] | None = Field(
+        default=None, description="a video as frames, in order: [{'url': data URL}, ...] as in a chat `video` part"
+    )
     max_tokens: int | None = Field(default=None, ge=1)
 
 

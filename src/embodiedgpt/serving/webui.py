@@ -55,13 +55,13 @@ def build_demo(engine: Engine, *, max_new_tokens: int = 128) -> Any:
     def chat(message: str, history: list[dict[str, Any]], image: np.ndarray | None, video: str | None) -> Any:
         if not message or not message.strip():
             raise gr.Error("Type a message first.")
-        visual = _visual(engine, image, video)
         try:
-            reply = engine.reply(
-                _conversation(history, message),
-                visual,
-                GenerationOptions(max_new_tokens=max_new_tokens),
-            )
+            with engine.admit():
+                reply = engine.reply(
+                    _conversation(history, message),
+                    _visual(engine, image, video),
+                    GenerationOptions(max_new_tokens=max_new_tokens),
+                )
         except (ValueError, Busy) as error:
             raise gr.Error(str(error)) from error
         history = [*history, {"role": "user", "content": message}, {"role": "assistant", "content": reply.text}]
@@ -70,11 +70,13 @@ def build_demo(engine: Engine, *, max_new_tokens: int = 128) -> Any:
     def plan(task: str, image: np.ndarray | None, video: str | None) -> Any:
         if not task or not task.strip():
             raise gr.Error("Describe the task to plan for.")
-        visual = _visual(engine, image, video)
-        if visual is None:
+        if image is None and not video:
             raise gr.Error("Upload an image or a video first.")
         try:
-            text, parsed, problem = engine.plan(visual, task.strip(), GenerationOptions(max_new_tokens=160))
+            with engine.admit():
+                visual = _visual(engine, image, video)
+                assert visual is not None
+                text, parsed, problem = engine.plan(visual, task.strip(), GenerationOptions(max_new_tokens=160))
         except (ValueError, Busy) as error:
             raise gr.Error(str(error)) from error
         rows = [[i, a.verb, ", ".join(a.args)] for i, a in enumerate(parsed.actions, 1)] if parsed else []
