@@ -221,3 +221,21 @@ def test_text_is_tokenised_outside_the_models_lock(served):
     asking.join()
     assert refused_while_busy  # the prompt was read, and refused, without waiting for the model
     assert answers[0].status_code == 400 and "more than max_length=256" in answers[0].json()["error"]["message"]
+
+
+def test_an_unexpected_failure_answers_500_without_the_servers_details(served, monkeypatch, caplog):
+    engine, client = served
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("cannot open /srv/models/secret/weights.bin (pid 4242)")
+
+    monkeypatch.setattr(engine, "reply", broken)
+    body = {"model": "model", "messages": [{"role": "user", "content": "hi"}], "max_tokens": 2}
+    with caplog.at_level("ERROR", logger="embodiedgpt.serving"):
+        response = client.post("/v1/chat/completions", json=body)
+    assert response.status_code == 500
+    message = response.json()["error"]["message"]
+    assert "/srv" not in message and "4242" not in message and message.startswith("internal error (RuntimeError)")
+    reference = message.rsplit(" ", 1)[-1]
+    assert any(reference in record.getMessage() and record.exc_info for record in caplog.records)
+    assert client.get("/healthz").status_code == 200  # and the server lives on

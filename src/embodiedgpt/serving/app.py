@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import json
+import logging
 import time
 import uuid
 from collections.abc import Iterator
@@ -52,6 +53,7 @@ from embodiedgpt.serving.schemas import (
 )
 
 PLAN_TOKENS = 160  # a plan's default length in tokens
+LOG = logging.getLogger("embodiedgpt.serving")
 
 
 def error_response(status: int, message: str, kind: str, headers: dict[str, str] | None = None) -> JSONResponse:
@@ -138,7 +140,10 @@ def create_app(
 
     @app.exception_handler(Exception)
     async def unexpected(_: Request, error: Exception) -> JSONResponse:
-        return error_response(500, f"internal error: {type(error).__name__}: {error}", "server_error")
+        reference = uuid.uuid4().hex[:12]  # the details stay in the server's log: they may name its files
+        LOG.error("internal error %s", reference, exc_info=error)
+        return error_response(500, f"internal error ({type(error).__name__}); the server's log has it as {reference}",
+                              "server_error")  # fmt: skip
 
     def authorised(request: Request) -> None:
         if token is None:
@@ -251,7 +256,10 @@ def create_app(
                         if with_usage is None:
                             yield _chunk(request_id, [], _usage(piece))
                 except Exception as error:  # the status line is sent already: the error goes into the stream
-                    yield f"data: {json.dumps({'error': {'message': str(error), 'type': 'server_error'}})}\n\n"
+                    reference = uuid.uuid4().hex[:12]
+                    LOG.error("internal error %s while streaming", reference, exc_info=error)
+                    message = f"internal error ({type(error).__name__}); the server's log has it as {reference}"
+                    yield f"data: {json.dumps({'error': {'message': message, 'type': 'server_error'}})}\n\n"
                 yield "data: [DONE]\n\n"
 
         return StreamingResponse(events(), media_type="text/event-stream")
