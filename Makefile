@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test lint demo bench clean
+.PHONY: venv test lint demo bench interop clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -33,5 +33,19 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_control.py
 	$(BIN)/python benchmarks/bench_serve.py
 
+# The round trip through the real lerobot 0.4.4, in an environment of its own (it pins an older torch than ours):
+# record here, load / normalise / delete / append there, check what lerobot wrote here again. Not part of CI.
+INTEROP := .venv-lerobot
+interop: $(STAMP)
+	test -x $(INTEROP)/bin/python || $(PYTHON) -m venv $(INTEROP)
+	$(INTEROP)/bin/python -m pip install -q -r interop/requirements-lerobot.txt
+	$(INTEROP)/bin/python -m pip install -q --no-deps lerobot==0.4.4
+	rm -rf runs/interop
+	$(BIN)/embodiedgpt record --suite metaworld --task drawer-open-v3 --episodes 3 --cameras left,right --size 64 \
+		--out runs/interop/recorded
+	$(INTEROP)/bin/python interop/lerobot_roundtrip.py runs/interop/recorded runs/interop/lerobot
+	$(BIN)/embodiedgpt check-dataset runs/interop/lerobot/deleted
+	$(BIN)/embodiedgpt check-dataset runs/interop/lerobot/recorded
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(INTEROP) runs

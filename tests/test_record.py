@@ -18,7 +18,7 @@ def test_record_keeps_successful_episodes_with_plans(tmp_path):
     writer = record(CONFIG, tmp_path, progress=False)
     assert writer.num_episodes == 2 and check_dataset(tmp_path) == []
     dataset = EpisodeDataset(tmp_path)
-    assert dataset.info["embodiedgpt"]["task"] == CONFIG.task and dataset.info["fps"] == pytest.approx(80.0)
+    assert dataset.spec.extra["task"] == CONFIG.task and dataset.info["fps"] == pytest.approx(80.0)
     for episode in dataset:
         assert episode.metadata["success"] and episode.success[-1]
         assert episode.success.sum() == CONFIG.steps_after_success + 1  # kept going a little after the goal

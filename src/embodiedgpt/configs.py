@@ -167,6 +167,21 @@ class AdapterConfig(Config):
         return at_least(self, 1, "num_prompt_tokens")
 
 
+MODEL_TYPE = "embodiedgpt"  # transformers' AutoConfig key (see embodiedgpt.auto)
+ARCHITECTURE = "EmbodiedGPTForConditionalGeneration"
+# keys of a config.json that belong to transformers (or to the file's format), not to the model's settings
+TRANSFORMERS_KEYS = {
+    "model_type", "architectures", "format_version", "transformers_version", "dtype", "torch_dtype", "_name_or_path",
+    "output_hidden_states", "output_attentions", "return_dict", "chunk_size_feed_forward", "is_encoder_decoder",
+    "id2label", "label2id", "problem_type",
+}  # fmt: skip
+# what transformers' Auto classes pass to `from_pretrained`; nothing is fetched, so these change nothing here
+HUB_OPTIONS = {
+    "adapter_kwargs", "cache_dir", "code_revision", "force_download", "local_files_only", "proxies", "revision",
+    "subfolder", "token", "trust_remote_code", "use_safetensors", "_commit_hash", "_from_auto", "low_cpu_mem_usage",
+}  # fmt: skip
+
+
 @dataclass
 class EmbodiedGPTConfig(Config):
     section = "model"
@@ -212,11 +227,12 @@ class EmbodiedGPTConfig(Config):
     @classmethod
     def from_dict(cls, data: Any) -> EmbodiedGPTConfig:
         if isinstance(data, dict):
-            data = {k: v for k, v in data.items() if k != "format_version"}
+            data = {k: v for k, v in data.items() if k not in TRANSFORMERS_KEYS}
         return build(cls, data)
 
     def save(self, path: str | Path) -> None:
-        payload = {"format_version": 1, **self.to_dict()}
+        """config.json, with the `model_type` and `architectures` that transformers' Auto classes read."""
+        payload = {"model_type": MODEL_TYPE, "architectures": [ARCHITECTURE], "format_version": 1, **self.to_dict()}
         Path(path).write_text(json.dumps(payload, indent=2) + "\n")
 
     @classmethod

@@ -1,9 +1,13 @@
-"""Robot episodes in a LeRobotDataset-v3-style folder, readable without our code:
+"""Robot episodes in a LeRobotDataset v3.0 folder, laid out as lerobot's own writer lays it out (lerobot reads,
+normalises, appends to and edits it), and readable without our code:
 
-    meta/info.json                                  features, fps, totals, path templates (codebase v3.0)
-    meta/tasks.parquet                              task text -> task_index
-    meta/episodes/chunk-000/file-000.parquet        one row per episode: length, frame range, files, seed, plan
-    meta/stats.json                                 mean / std / min / max of every numeric feature
+    meta/info.json                                  features (videos with their stream info), fps, totals, path
+                                                    templates, chunk and file sizes (codebase v3.0)
+    meta/tasks.parquet                              task_index, indexed by the task text (a pandas index)
+    meta/episodes/chunk-000/file-000.parquet        one row per episode: length, frame range, files, its own
+                                                    statistics (`stats/<feature>/<stat>`), seed, plan, phases
+    meta/stats.json                                 min / max / mean / std / count / q01..q99 of every feature
+    meta/embodiedgpt.json                           ours: suite, task, seed, horizon of the recording
     data/chunk-XXX/file-YYY.parquet                 frames: state, action, timestamps, indices
     videos/<image key>/chunk-XXX/file-YYY.mp4       one H.264 video per camera
 
@@ -23,17 +27,20 @@ from typing import Any
 
 import numpy as np
 
+from embodiedgpt.data.episode_stats import aggregate, flatten, image_stats, to_json, unflatten, vector_stats
 from embodiedgpt.fileio import atomic_write, temporary_sibling, write_text_atomic
 from embodiedgpt.keys import ACTION, NEXT_SUCCESS, OBS_ENV_STATE, OBS_STATE, image_key
 from embodiedgpt.processing.video import VideoWriter, decode_video
 
 CODEBASE_VERSION = "v3.0"
-CHUNK_SIZE = 1000
+CHUNK_SIZE = 1000  # files per chunk folder
+DATA_FILES_SIZE_IN_MB, VIDEO_FILES_SIZE_IN_MB = 100, 200  # lerobot's defaults (we write one episode per file)
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 INFO_PATH, TASKS_PATH, STATS_PATH = "meta/info.json", "meta/tasks.parquet", "meta/stats.json"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 RECORDING_PATH = "meta/recording.json"  # our own: attempts made so far, so a resumed run draws new seeds
+OURS_PATH = "meta/embodiedgpt.json"  # our own: what the recording was (lerobot ignores files it does not know)
 VECTOR_FEATURES = (OBS_STATE, OBS_ENV_STATE, ACTION)
 
 
@@ -59,12 +66,22 @@ class DatasetSpec:
             return {"dtype": "float32", "shape": [dim], "names": None}
 
         scalar = {"shape": [1], "names": None}
+        stream = {  # what lerobot's get_video_info reads from the file
+            "video.height": self.image_size,
+            "video.width": self.image_size,
+            "video.codec": "h264",
+            "video.pix_fmt": "yuv420p",
+            "video.is_depth_map": False,
+            "video.fps": _number(self.fps),
+            "video.channels": 3,
+            "has_audio": False,
+        }
         video = {
             image_key(c): {
                 "dtype": "video",
                 "shape": [self.image_size, self.image_size, 3],
                 "names": ["height", "width", "channels"],
-                "info": {"video.fps": self.fps, "video.codec": "h264", "video.pix_fmt": "yuv420p"},
+                "info": dict(stream),
             }
             for c in self.cameras
         }
@@ -82,39 +99,77 @@ class DatasetSpec:
         }
 
     def to_info(self, total_episodes: int, total_frames: int, total_tasks: int) -> dict[str, Any]:
+        """info.json with the keys, in the order, that lerobot's `create_empty_dataset_info` writes."""
         return {
             "codebase_version": CODEBASE_VERSION,
             "robot_type": self.robot_type,
-            "fps": self.fps,
             "total_episodes": total_episodes,
             "total_frames": total_frames,
             "total_tasks": total_tasks,
             "chunks_size": CHUNK_SIZE,
-            "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH,
+            "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
+            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+            "fps": _number(self.fps),
             "splits": {"train": f"0:{total_episodes}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if self.cameras else None,
             "features": self.features(),
-            "embodiedgpt": {"image_size": self.image_size, "cameras": list(self.cameras), **self.extra},
         }
 
     @classmethod
-    def from_info(cls, info: dict[str, Any]) -> DatasetSpec:
-        ours = dict(info.get("embodiedgpt", {}))
+    def from_info(cls, info: dict[str, Any], ours: dict[str, Any] | None = None) -> DatasetSpec:
+        """The spec of any v3.0 dataset: cameras are its video or image features (`observation.images.<cam>`),
+        and a feature it lacks (environment state) has dimension 0. `ours`: meta/embodiedgpt.json, when there."""
+        ours = dict(ours or info.get("embodiedgpt", {}))  # older folders kept it inside info.json
         features = info["features"]
+        pictures = {
+            key.removeprefix(IMAGES_PREFIX): feature
+            for key, feature in features.items()
+            if key.startswith(IMAGES_PREFIX) and feature.get("dtype") in ("video", "image")
+        }
+        cameras = tuple(ours.pop("cameras", pictures))
+        size = ours.pop("image_size", None)
+        if size is None:
+            size = int(pictures[cameras[0]]["shape"][0]) if cameras else 0
         return cls(
             fps=float(info["fps"]),
-            cameras=tuple(ours.pop("cameras")),
-            image_size=int(ours.pop("image_size")),
-            state_dim=int(features[OBS_STATE]["shape"][0]),
-            environment_state_dim=int(features[OBS_ENV_STATE]["shape"][0]),
-            action_dim=int(features[ACTION]["shape"][0]),
-            robot_type=str(info.get("robot_type", "")),
+            cameras=cameras,
+            image_size=int(size),
+            state_dim=_width(features, OBS_STATE),
+            environment_state_dim=_width(features, OBS_ENV_STATE),
+            action_dim=_width(features, ACTION),
+            robot_type=str(info.get("robot_type") or ""),
             extra=ours,
         )
 
+    def ours(self) -> dict[str, Any]:
+        """What meta/embodiedgpt.json holds."""
+        return {"image_size": self.image_size, "cameras": list(self.cameras), **self.extra}
+
+
+IMAGES_PREFIX = "observation.images."
+
+
+def _number(value: float) -> int | float:
+    """An integral rate as an int, as lerobot writes it."""
+    return int(value) if float(value).is_integer() else float(value)
+
+
+def _width(features: dict[str, Any], key: str) -> int:
+    return int(features[key]["shape"][0]) if key in features else 0
+
 
 def _location(episode_index: int) -> dict[str, int]:
-    return {"chunk_index": episode_index // CHUNK_SIZE, "file_index": episode_index}
+    """One file per episode: file_index counts up to CHUNK_SIZE - 1 within a chunk, then the next chunk begins."""
+    return {"chunk_index": episode_index // CHUNK_SIZE, "file_index": episode_index % CHUNK_SIZE}
+
+
+def _episode_of(path: Path) -> int:
+    """The episode index of a data or video file (chunk-XXX/file-YYY.*), or -1 for another name."""
+    chunk, name = path.parent.name, path.stem
+    if not (chunk.startswith("chunk-") and name.startswith("file-")):
+        return -1
+    return int(chunk.removeprefix("chunk-")) * CHUNK_SIZE + int(name.removeprefix("file-"))
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -142,6 +197,7 @@ class EpisodeBuffer:
             tmp = temporary_sibling(path)  # renamed into place by commit()
             self._videos[camera] = (VideoWriter(tmp, spec.fps, (spec.image_size, spec.image_size)), tmp, path)
         self._columns: dict[str, list[Any]] = {key: [] for key in (*VECTOR_FEATURES, NEXT_SUCCESS)}
+        self._frames: dict[str, list[np.ndarray]] = {camera: [] for camera in spec.cameras}  # for image stats
 
     def __len__(self) -> int:
         return len(self._columns[ACTION])
@@ -150,6 +206,7 @@ class EpisodeBuffer:
         """One frame: the observation the action was chosen from, the action, and success after it."""
         for camera, (video, _, _) in self._videos.items():
             video.write(obs[image_key(camera)])
+            self._frames[camera].append(np.asarray(obs[image_key(camera)], np.uint8))
         self._columns[OBS_STATE].append(np.asarray(obs[OBS_STATE], np.float32))
         self._columns[OBS_ENV_STATE].append(np.asarray(obs[OBS_ENV_STATE], np.float32))
         self._columns[ACTION].append(np.asarray(action, np.float32))
@@ -170,17 +227,22 @@ class EpisodeBuffer:
         task_index = writer.task_index(task)
         start = writer.total_frames
         vectors = {key: np.stack(self._columns[key]) for key in VECTOR_FEATURES}
+        columns: dict[str, np.ndarray] = {
+            NEXT_SUCCESS: np.asarray(self._columns[NEXT_SUCCESS], bool),
+            "timestamp": np.arange(n, dtype=np.float32) / np.float32(writer.spec.fps),
+            "frame_index": np.arange(n, dtype=np.int64),
+            "episode_index": np.full(n, self.episode_index, dtype=np.int64),
+            "index": np.arange(start, start + n, dtype=np.int64),
+            "task_index": np.full(n, task_index, dtype=np.int64),
+        }
         table = pa.table(
             {
                 **{key: pa.array(v.tolist(), pa.list_(pa.float32())) for key, v in vectors.items()},
-                NEXT_SUCCESS: pa.array(self._columns[NEXT_SUCCESS], pa.bool_()),
-                "timestamp": pa.array(np.arange(n, dtype=np.float32) / np.float32(writer.spec.fps)),
-                "frame_index": pa.array(np.arange(n, dtype=np.int64)),
-                "episode_index": pa.array(np.full(n, self.episode_index, dtype=np.int64)),
-                "index": pa.array(np.arange(start, start + n, dtype=np.int64)),
-                "task_index": pa.array(np.full(n, task_index, dtype=np.int64)),
+                **{key: pa.array(values) for key, values in columns.items()},
             }
         )
+        stats = {key: vector_stats(values) for key, values in (vectors | columns).items()}
+        stats |= {image_key(camera): image_stats(np.stack(frames)) for camera, frames in self._frames.items()}
         location = _location(self.episode_index)
         _write_table(writer.root / DATA_PATH.format(**location), table)
         for video, tmp, path in self._videos.values():
@@ -194,6 +256,8 @@ class EpisodeBuffer:
             "data/file_index": location["file_index"],
             "dataset_from_index": start,
             "dataset_to_index": start + n,
+            "meta/episodes/chunk_index": 0,  # every episode's row is in meta/episodes/chunk-000/file-000
+            "meta/episodes/file_index": 0,
         }
         for camera in writer.spec.cameras:
             key = image_key(camera)
@@ -203,7 +267,7 @@ class EpisodeBuffer:
                 f"videos/{key}/from_timestamp": 0.0,
                 f"videos/{key}/to_timestamp": n / writer.spec.fps,
             }
-        writer._append_episode(row | metadata, vectors)
+        writer._append_episode(row | flatten(stats) | metadata)
 
 
 class DatasetWriter:
@@ -213,11 +277,11 @@ class DatasetWriter:
         self.root, self.spec = Path(root), spec
         info_path = self.root / INFO_PATH
         if info_path.exists():
-            existing = DatasetSpec.from_info(json.loads(info_path.read_text()))
+            existing = DatasetSpec.from_info(json.loads(info_path.read_text()), _read_ours(self.root))
             if existing != spec:
                 raise ValueError(f"{self.root} holds a different recording ({existing}); use a new --out folder")
         self.episodes: list[dict[str, Any]] = read_table_rows(self.root / EPISODES_PATH)
-        self.tasks: list[str] = [r["task"] for r in read_table_rows(self.root / TASKS_PATH)]
+        self.tasks: list[str] = read_tasks(self.root)
         recording = self.root / RECORDING_PATH
         self.attempts = json.loads(recording.read_text())["attempts"] if recording.exists() else 0
         self.attempts = max([self.attempts, *[int(e.get("attempt", -1)) + 1 for e in self.episodes]])
@@ -248,48 +312,50 @@ class DatasetWriter:
     def _remove_unfinished(self) -> None:
         """Temporary files, and files of episodes whose metadata row was never written (killed mid-commit)."""
         for path in [*self.root.glob("data/*/*"), *self.root.glob("videos/*/*/*")]:
-            index = int(path.stem.split("-")[-1]) if path.stem.startswith("file-") else -1
-            if path.name.startswith(".") or index >= self.num_episodes:
+            if path.name.startswith(".") or _episode_of(path) >= self.num_episodes:
                 path.unlink()
 
-    def _append_episode(self, row: dict[str, Any], vectors: dict[str, np.ndarray]) -> None:
+    def _append_episode(self, row: dict[str, Any]) -> None:
         import pyarrow as pa
 
         self.episodes.append(row)
         _write_table(self.root / EPISODES_PATH, pa.Table.from_pylist(self.episodes))
-        self._update_stats(vectors)
+        self._write_stats()
         self._write_meta()
 
     def _write_meta(self) -> None:
-        import pyarrow as pa
-
         (self.root / "meta").mkdir(parents=True, exist_ok=True)
-        tasks = pa.table({"task_index": list(range(len(self.tasks))), "task": self.tasks})
-        _write_table(self.root / TASKS_PATH, tasks)
+        write_tasks(self.root, self.tasks)
+        _write_json(self.root / OURS_PATH, self.spec.ours())
         info = self.spec.to_info(self.num_episodes, self.total_frames, len(self.tasks))
         _write_json(self.root / INFO_PATH, info)
 
-    def _update_stats(self, vectors: dict[str, np.ndarray]) -> None:
-        """Running sums in stats.json, so that a new episode costs its own frames only."""
-        path = self.root / STATS_PATH
-        stats = json.loads(path.read_text()) if path.exists() else {}
-        for key in VECTOR_FEATURES:
-            values = vectors[key].astype(np.float64)
-            old = stats.get(key)
-            count = values.shape[0] + (old["count"][0] if old else 0)
-            total = values.sum(0) + (np.asarray(old["sum"]) if old else 0.0)
-            squares = (values**2).sum(0) + (np.asarray(old["sum_squares"]) if old else 0.0)
-            mean = total / count
-            stats[key] = {
-                "mean": mean.tolist(),
-                "std": np.sqrt(np.maximum(squares / count - mean**2, 0.0)).tolist(),
-                "min": np.minimum(values.min(0), old["min"] if old else np.inf).tolist(),
-                "max": np.maximum(values.max(0), old["max"] if old else -np.inf).tolist(),
-                "count": [int(count)],
-                "sum": total.tolist(),
-                "sum_squares": squares.tolist(),
-            }
-        _write_json(path, stats)
+    def _write_stats(self) -> None:
+        """stats.json: every feature's statistics over all episodes, from the episodes' own (see episode_stats)."""
+        per_episode = [unflatten(row) for row in self.episodes]
+        features = per_episode[0].keys()
+        _write_json(self.root / STATS_PATH, to_json({f: aggregate([e[f] for e in per_episode]) for f in features}))
+
+
+def write_tasks(root: Path, tasks: Sequence[str]) -> None:
+    """meta/tasks.parquet as lerobot writes it: a pandas frame of task_index indexed by the task text."""
+    import pandas as pd
+
+    frame = pd.DataFrame({"task_index": range(len(tasks))}, index=pd.Index(list(tasks), name="task"))
+    path = root / TASKS_PATH
+    with atomic_write(path) as tmp:
+        frame.to_parquet(tmp)
+
+
+def read_tasks(root: Path) -> list[str]:
+    """The task texts in task_index order (the text is the table's index, or a column in older folders)."""
+    rows = read_table_rows(root / TASKS_PATH)
+    return [row["task"] for row in sorted(rows, key=lambda row: row["task_index"])]
+
+
+def _read_ours(root: Path) -> dict[str, Any] | None:
+    path = root / OURS_PATH
+    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def read_table_rows(path: Path) -> list[dict[str, Any]]:
@@ -342,9 +408,9 @@ class EpisodeDataset:
         if problems:
             raise DatasetFormatError(f"{self.root} is not a well-formed dataset:\n  " + "\n  ".join(problems))
         self.info = json.loads((self.root / INFO_PATH).read_text())
-        self.spec = DatasetSpec.from_info(self.info)
+        self.spec = DatasetSpec.from_info(self.info, _read_ours(self.root))
         self.episodes = read_table_rows(self.root / EPISODES_PATH)
-        self.tasks = [r["task"] for r in read_table_rows(self.root / TASKS_PATH)]
+        self.tasks = read_tasks(self.root)
         self.stats = json.loads((self.root / STATS_PATH).read_text())
 
     def __len__(self) -> int:
@@ -368,20 +434,22 @@ class EpisodeDataset:
         row = self.episodes[index]
         table = self.frames(index)
 
-        def vectors(key: str) -> np.ndarray:
-            return np.asarray(table.column(key).to_pylist(), dtype=np.float32)
+        def vectors(key: str, width: int) -> np.ndarray:
+            if key not in table.column_names:  # a dataset without it (lerobot's often lack the environment state)
+                return np.zeros((table.num_rows, width), np.float32)
+            return np.asarray(table.column(key).to_pylist(), dtype=np.float32).reshape(table.num_rows, -1)
 
         images = {}
         for camera in cameras if cameras is not None else self.spec.cameras:
             images[camera] = self._video_frames(row, camera)
-        known = {"episode_index", "tasks"}
+        known = {"episode_index", "tasks"} | {k for k in row if k.startswith("stats/")}
         return Episode(
             index=int(row["episode_index"]),
             task=row["tasks"][0],
-            state=vectors(OBS_STATE),
-            environment_state=vectors(OBS_ENV_STATE),
-            action=vectors(ACTION),
-            success=np.asarray(table.column(NEXT_SUCCESS).to_pylist(), dtype=bool),
+            state=vectors(OBS_STATE, self.spec.state_dim),
+            environment_state=vectors(OBS_ENV_STATE, self.spec.environment_state_dim),
+            action=vectors(ACTION, self.spec.action_dim),
+            success=vectors(NEXT_SUCCESS, 1).reshape(-1).astype(bool),
             timestamp=np.asarray(table.column("timestamp").to_pylist(), dtype=np.float32),
             images=images,
             metadata={k: v for k, v in row.items() if k not in known},
@@ -418,9 +486,10 @@ def check_dataset(root: str | Path) -> list[str]:
     problems: list[str] = []
     try:
         info = json.loads(info_path.read_text())
-        spec = DatasetSpec.from_info(info)
+        spec = DatasetSpec.from_info(info, _read_ours(root))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
         return [f"{INFO_PATH} is not a dataset description: {error!r}"]
+    columns = [k for k, f in info["features"].items() if f.get("dtype") not in ("video", "image")]
     for name in (EPISODES_PATH, TASKS_PATH, STATS_PATH):
         if not (root / name).is_file():
             problems.append(f"missing {name}")
@@ -445,9 +514,7 @@ def check_dataset(root: str | Path) -> list[str]:
             import pyarrow.parquet as pq
 
             table = pq.read_table(data)
-            missing = [
-                k for k in (*VECTOR_FEATURES, "timestamp", "frame_index", "index") if k not in table.column_names
-            ]
+            missing = [k for k in columns if k not in table.column_names]
             rows = (
                 int(pc_sum(pa_equal(table, "episode_index", expected))) if "episode_index" in table.column_names else 0
             )

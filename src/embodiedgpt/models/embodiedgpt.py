@@ -17,15 +17,17 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
-from safetensors.torch import load_file, save_file, save_model
+from safetensors import safe_open
+from safetensors.torch import save_file, save_model
 from torch import nn
 from transformers import LogitsProcessor, LogitsProcessorList
 from transformers.modeling_outputs import CausalLMOutputWithPast
 
-from embodiedgpt.configs import EmbodiedGPTConfig
+from embodiedgpt.configs import HUB_OPTIONS, EmbodiedGPTConfig
 from embodiedgpt.models.cls_prompts import LevelTokens
 from embodiedgpt.models.embodied_former import EmbodiedFormer
 from embodiedgpt.models.language import PrefixAdapter, build_language_model
+from embodiedgpt.models.meta_init import meta_parameters, parameters_on_meta, resolve_dtype
 from embodiedgpt.models.vision import VisionEncoder
 
 if TYPE_CHECKING:
@@ -323,28 +325,55 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             self.processor.save_pretrained(directory)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> EmbodiedGPTForConditionalGeneration:
+    def from_pretrained(
+        cls,
+        directory: str | Path,
+        *,
+        config: Any = None,
+        dtype: torch.dtype | str | None = None,
+        torch_dtype: torch.dtype | str | None = None,
+        device_map: str | torch.device | None = None,
+        **hub_options: Any,
+    ) -> EmbodiedGPTForConditionalGeneration:
+        """A saved folder. The model is built on the meta device and takes the stored tensors as its own, so no
+        weight is randomly initialised first and the peak memory is about the weights' size. `dtype` (or
+        transformers' older `torch_dtype`; "auto" or None: as stored) casts the floating weights as they are read;
+        `device_map` is one device. transformers' `AutoModel.from_pretrained` calls this with `config` (its
+        `AutoConfig`) and hub options, which are accepted and unused: nothing is fetched."""
         from embodiedgpt.processing.processor import PROCESSOR_CONFIG, EmbodiedGPTProcessor
 
+        unknown = sorted(set(hub_options) - HUB_OPTIONS)
+        if unknown:
+            raise TypeError(f"from_pretrained got unexpected options {unknown}")
         directory = Path(directory)
         for name in (CONFIG_NAME, WEIGHTS_NAME):
             if not (directory / name).is_file():
                 raise FileNotFoundError(f"{directory} is not a saved EmbodiedGPT model: {name} is missing")
-        config = EmbodiedGPTConfig.load(directory / CONFIG_NAME)
-        model = cls(config, load_pretrained_llm=False)
+        if config is None:
+            config = EmbodiedGPTConfig.load(directory / CONFIG_NAME)
+        elif not isinstance(config, EmbodiedGPTConfig):
+            config = config.to_embodiedgpt()  # transformers' AutoConfig of this folder
+        cast = resolve_dtype(dtype if dtype is not None else torch_dtype)
+        with parameters_on_meta():
+            model = cls(config, load_pretrained_llm=False)
+        source = directory / WEIGHTS_NAME
         try:
-            state = load_file(str(directory / WEIGHTS_NAME))
+            with safe_open(str(source), framework="pt") as weights:
+                state = {key: _cast(weights.get_tensor(key), cast) for key in weights.keys()}  # noqa: SIM118
         except Exception as error:
-            raise ValueError(f"cannot read {directory / WEIGHTS_NAME}: {error}") from error
-        model.load_state(state, source=str(directory / WEIGHTS_NAME))
+            raise ValueError(f"cannot read {source}: {error}") from error
+        model.load_state(state, source=str(source), assign=True)
         if (directory / PROCESSOR_CONFIG).is_file():
             model.processor = EmbodiedGPTProcessor.from_pretrained(directory)
             model.processor.check_compatible(config)
+        if device_map is not None:
+            model.to(torch.device(device_map))
         model.eval()
         return model
 
-    def load_state(self, state: dict[str, torch.Tensor], *, source: str) -> None:
-        """Strict load with a readable report; tied weights may be stored once (safetensors de-duplicates)."""
+    def load_state(self, state: dict[str, torch.Tensor], *, source: str, assign: bool = False) -> None:
+        """Strict load with a readable report; tied weights may be stored once (safetensors de-duplicates). With
+        `assign`, the state's tensors become the parameters (for a model built on the meta device)."""
         own = self.state_dict()
         tied = {k for k in own if k not in state and self._is_tied(k)}
         missing = sorted(set(own) - set(state) - tied)
@@ -357,7 +386,16 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         if missing or unexpected or wrong:
             report = {"missing": missing[:20], "unexpected": unexpected[:20], "shape mismatch": wrong[:20]}
             raise ValueError(f"weights in {source} do not fit the model: {json.dumps(report)}")
-        self.load_state_dict(state, strict=False)
+        self.load_state_dict(state, strict=False, assign=assign)
+        if tied:  # the head shares the input embedding again (assign replaced the embedding's tensor)
+            self.language_model.lm_head.weight = self.language_model.get_input_embeddings().weight
+        empty = meta_parameters(self)
+        if empty:
+            raise ValueError(f"weights in {source} leave {len(empty)} parameters without data, e.g. {empty[:5]}")
 
     def _is_tied(self, key: str) -> bool:
         return self.config.language.tie_word_embeddings and key == "language_model.lm_head.weight"
+
+
+def _cast(tensor: torch.Tensor, dtype: torch.dtype | None) -> torch.Tensor:
+    return tensor.to(dtype) if dtype is not None and tensor.is_floating_point() else tensor

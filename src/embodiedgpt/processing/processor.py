@@ -23,8 +23,9 @@ import torch.nn.functional as F
 from PIL import Image
 from transformers import PreTrainedTokenizerBase
 
-from embodiedgpt.configs import EmbodiedGPTConfig
+from embodiedgpt.configs import HUB_OPTIONS, EmbodiedGPTConfig
 from embodiedgpt.fileio import read_json
+from embodiedgpt.processing.chat_template import chat_template
 from embodiedgpt.processing.tokenizers import IMAGE, VIDEO, ensure_pad_token, ensure_visual_tokens, load_tokenizer
 from embodiedgpt.processing.video import keyframe_indices
 
@@ -104,6 +105,8 @@ class EmbodiedGPTProcessor:
         self.max_length = max_length
         self.former_max_length = former_max_length
         self.system_prompt = system_prompt
+        # tokenizer.apply_chat_template writes exactly `prompt_text` (saved with the tokenizer)
+        self.tokenizer.chat_template = chat_template(system_prompt)
 
     @classmethod
     def for_config(
@@ -238,18 +241,7 @@ class EmbodiedGPTProcessor:
     ) -> dict[str, list[int]]:
         """One conversation -> input_ids and labels (answer-only). With `visual`, the first human turn carries the
         placeholder (added at its start when the text has none)."""
-        messages = _as_messages(conversation)
-        text = "".join(m.content for m in messages)
-        count = len(PLACEHOLDER.findall(text))
-        if visual is not None and count == 0:
-            token = IMAGE if visual == "image" else VIDEO
-            messages[0] = Message("human", f"{token}\n{messages[0].content}")
-            count = 1
-        expected = 0 if visual is None else 1
-        if count != expected:
-            raise ValueError(
-                f"conversation has {count} <image>/<video> placeholders but {expected} visual input(s) were given"
-            )
+        messages = self._with_placeholder(_as_messages(conversation), visual)
         ids = [self.tokenizer.bos_token_id] if self.tokenizer.bos_token_id is not None else []
         labels = [-100] * len(ids)
         for piece, is_answer in self.chat_segments(messages, add_generation_prompt=add_generation_prompt):
@@ -259,6 +251,34 @@ class EmbodiedGPTProcessor:
             ids.extend(tokens)
             labels.extend(tokens if is_answer else [-100] * len(tokens))
         return self._truncate({"input_ids": ids, "labels": labels}, truncation)
+
+    def _with_placeholder(self, messages: list[Message], visual: Literal["image", "video"] | None) -> list[Message]:
+        """The first human turn carries the visual's placeholder (added at its start when no turn has one)."""
+        count = len(PLACEHOLDER.findall("".join(m.content for m in messages)))
+        if visual is not None and count == 0:
+            token = IMAGE if visual == "image" else VIDEO
+            messages = [Message("human", f"{token}\n{messages[0].content}"), *messages[1:]]
+            count = 1
+        expected = 0 if visual is None else 1
+        if count != expected:
+            raise ValueError(
+                f"conversation has {count} <image>/<video> placeholders but {expected} visual input(s) were given"
+            )
+        return messages
+
+    def prompt_text(
+        self,
+        conversation: Sequence[Message | dict[str, str]],
+        *,
+        visual: Literal["image", "video"] | None = None,
+        add_generation_prompt: bool = False,
+    ) -> str:
+        """The text that `encode_conversation` tokenises (each placeholder before its expansion to the visual
+        prompts, the begin and end tokens as text); `tokenizer.apply_chat_template` gives the same."""
+        messages = self._with_placeholder(_as_messages(conversation), visual)
+        bos, eos = self.tokenizer.bos_token or "", self.tokenizer.eos_token or ""
+        pieces = self.chat_segments(messages, add_generation_prompt=add_generation_prompt)
+        return bos + "".join(piece + (eos if is_answer else "") for piece, is_answer in pieces)
 
     def _truncate(self, encoded: dict[str, list[int]], truncation: Truncation) -> dict[str, list[int]]:
         length = len(encoded["input_ids"])
@@ -365,7 +385,12 @@ class EmbodiedGPTProcessor:
         (directory / PROCESSOR_CONFIG).write_text(json.dumps(settings, indent=2) + "\n")
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> EmbodiedGPTProcessor:
+    def from_pretrained(cls, directory: str | Path, **hub_options: Any) -> EmbodiedGPTProcessor:
+        """A saved processor (a model folder holds one); transformers' `AutoProcessor` passes hub options, which
+        are accepted and unused: nothing is fetched."""
+        unused = sorted(set(hub_options) - HUB_OPTIONS)
+        if unused:
+            raise TypeError(f"from_pretrained got unexpected options {unused}")
         directory = Path(directory)
         settings_path = directory / PROCESSOR_CONFIG
         if not settings_path.is_file():
