@@ -16,8 +16,8 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks interop
+	$(BIN)/ruff format --check src tests benchmarks interop
 	$(BIN)/mypy
 
 test: lint
@@ -37,6 +37,9 @@ bench: $(STAMP)
 # record here, load / normalise / delete / append there, check what lerobot wrote here again. Not part of CI.
 INTEROP := .venv-lerobot
 interop: $(STAMP)
+	# torchcodec (lerobot's video decoder) needs FFmpeg's shared libraries: Debian 12's, when they are missing
+	ldconfig -p | grep -q libavutil || apt-get install -y --no-install-recommends libavutil57 libavcodec59 \
+		libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
 	test -x $(INTEROP)/bin/python || $(PYTHON) -m venv $(INTEROP)
 	$(INTEROP)/bin/python -m pip install -q -r interop/requirements-lerobot.txt
 	$(INTEROP)/bin/python -m pip install -q --no-deps lerobot==0.4.4

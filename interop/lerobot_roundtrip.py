@@ -18,6 +18,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.utils import dataset_to_policy_features
 from lerobot.processor import NormalizerProcessorStep, TransitionKey
 
+BACKEND = "torchcodec"  # needs FFmpeg 4-7 shared libraries: the Makefile installs Debian's (apt)
+
 
 def check(condition: bool, what: str) -> None:
     print(("ok   " if condition else "FAIL ") + what)
@@ -30,7 +32,7 @@ def main(source: Path, out: Path) -> None:
     out.mkdir(parents=True)
     work = out / "recorded"
     shutil.copytree(source, work)
-    dataset = LeRobotDataset("embodiedgpt/recorded", root=work)
+    dataset = LeRobotDataset("embodiedgpt/recorded", root=work, video_backend=BACKEND)
     fps = dataset.fps
     item = dataset[0]
     task = dataset.meta.episodes[0]["tasks"][0]
@@ -38,7 +40,7 @@ def main(source: Path, out: Path) -> None:
     cameras = dataset.meta.video_keys
     check(all(item[key].shape[0] == 3 for key in cameras), f"frames decode: {[tuple(item[k].shape) for k in cameras]}")
     delta = {"action": [0.0, 1 / fps, 2 / fps]}
-    windowed = LeRobotDataset("embodiedgpt/recorded", root=work, delta_timestamps=delta)
+    windowed = LeRobotDataset("embodiedgpt/recorded", root=work, delta_timestamps=delta, video_backend=BACKEND)
     check(windowed[0]["action"].shape[0] == 3, "delta_timestamps give 3 actions")
 
     features = dataset_to_policy_features(dataset.meta.features)
@@ -56,7 +58,7 @@ def main(source: Path, out: Path) -> None:
         kept.meta.total_episodes == dataset.meta.total_episodes - 1, f"delete_episodes: {kept.meta.total_episodes} left"
     )
 
-    appended = LeRobotDataset("embodiedgpt/recorded", root=work)
+    appended = LeRobotDataset("embodiedgpt/recorded", root=work, video_backend=BACKEND)
     first = appended[0]
     for _ in range(4):
         frame = {
@@ -64,12 +66,14 @@ def main(source: Path, out: Path) -> None:
             for key in appended.meta.features
             if key in first and key not in ("timestamp", "frame_index", "episode_index", "index", "task_index")
         }
-        frame = {key: (value.permute(1, 2, 0) if key in cameras else value) for key, value in frame.items()}
+        frame = {  # as a robot hands frames over: images (H, W, C), every other feature of shape (1,) or (D,)
+            key: value.permute(1, 2, 0) if key in cameras else value.reshape(-1) for key, value in frame.items()
+        }
         frame["task"] = "an appended episode"
         appended.add_frame(frame)
     appended.save_episode()
     appended.finalize() if hasattr(appended, "finalize") else None
-    again = LeRobotDataset("embodiedgpt/recorded", root=work)
+    again = LeRobotDataset("embodiedgpt/recorded", root=work, video_backend=BACKEND)
     check(again.meta.total_episodes == dataset.meta.total_episodes + 1, "add_frame + save_episode appended one")
     check(again[len(again) - 1]["task"] == "an appended episode", "the appended episode has its task")
     print(f"lerobot wrote {out / 'deleted'} and appended to {work}")

@@ -125,9 +125,10 @@ def test_file_index_starts_over_in_each_chunk(tmp_path, monkeypatch):
     assert (tmp_path / "videos" / image_key("left") / "chunk-001/file-000.mp4").is_file()
 
 
-def _write_as_lerobot(root: Path, lengths=(4, 6), fps: int = 10) -> None:
+def _write_as_lerobot(root: Path, lengths=(4, 6), fps: int = 10, *, as_edited: bool = False) -> None:
     """A dataset laid out as lerobot's writer lays it out, with nothing of ours: state, action and one video
-    camera, no environment state and no success column."""
+    camera, no environment state and no success column. `as_edited`: as lerobot leaves it after appending an
+    episode (its row in a second meta/episodes file) and after dataset_tools (tasks with an unnamed index)."""
     camera = "observation.images.top"
     features = {
         camera: {"dtype": "video", "shape": [16, 16, 3], "names": ["height", "width", "channels"],
@@ -168,10 +169,13 @@ def _write_as_lerobot(root: Path, lengths=(4, 6), fps: int = 10) -> None:
         })  # fmt: skip
         start += length
     (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    if as_edited:
+        rows[-1] |= {"meta/episodes/file_index": 1}
+        pd.DataFrame(rows[-1:]).to_parquet(root / "meta/episodes/chunk-000/file-001.parquet")
+        rows = rows[:-1]
     pd.DataFrame(rows).to_parquet(root / "meta/episodes/chunk-000/file-000.parquet")
-    pd.DataFrame({"task_index": [0]}, index=pd.Index(["push the block"], name="task")).to_parquet(
-        root / "meta/tasks.parquet"
-    )
+    index = pd.Index(["push the block"], name=None if as_edited else "task")
+    pd.DataFrame({"task_index": [0]}, index=index).to_parquet(root / "meta/tasks.parquet")
     (root / "meta/stats.json").write_text(json.dumps({ACTION: {"mean": [0.0, 0.0]}}))
     info = {"codebase_version": "v3.0", "robot_type": "so100", "total_episodes": len(lengths), "total_frames": start,
             "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
@@ -180,8 +184,9 @@ def _write_as_lerobot(root: Path, lengths=(4, 6), fps: int = 10) -> None:
     (root / "meta/info.json").write_text(json.dumps(info, indent=4))
 
 
-def test_a_dataset_lerobot_wrote_reads_back(tmp_path):
-    _write_as_lerobot(tmp_path)
+@pytest.mark.parametrize("as_edited", [False, True])
+def test_a_dataset_lerobot_wrote_reads_back(tmp_path, as_edited):
+    _write_as_lerobot(tmp_path, as_edited=as_edited)
     assert check_dataset(tmp_path) == []
     dataset = EpisodeDataset(tmp_path)
     assert dataset.spec.cameras == ("top",) and dataset.spec.image_size == 16 and dataset.spec.robot_type == "so100"
@@ -201,3 +206,20 @@ def test_check_dataset_names_a_missing_declared_column(tmp_path):
     assert any("episode 1: file-001.parquet lacks columns ['action']" in p for p in check_dataset(tmp_path))
     with pytest.raises(lerobot.DatasetFormatError, match="lacks columns"):
         EpisodeDataset(tmp_path)
+
+
+def test_our_writer_appends_to_a_folder_lerobot_edited(tmp_path):
+    _record(tmp_path, lengths=(3, 4), tasks=("a", "b"))
+    rows = pq.read_table(tmp_path / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    rows[-1] |= {"meta/episodes/file_index": 1}  # as if lerobot had appended the second episode in a new file
+    pq.write_table(pa.Table.from_pylist(rows[:-1]), tmp_path / "meta/episodes/chunk-000/file-000.parquet")
+    pq.write_table(pa.Table.from_pylist(rows[-1:]), tmp_path / "meta/episodes/chunk-000/file-001.parquet")
+    writer = DatasetWriter(tmp_path, SPEC)
+    assert writer.num_episodes == 2
+    buffer = writer.start_episode()
+    for t in range(5):
+        obs = {image_key(c): _frame(t, c) for c in SPEC.cameras} | {OBS_STATE: np.zeros(2), OBS_ENV_STATE: np.zeros(3)}
+        buffer.add(obs, np.zeros(2), success=False)
+    buffer.commit("c")
+    assert sorted(p.name for p in tmp_path.glob("meta/episodes/*/*.parquet")) == ["file-000.parquet"]
+    assert check_dataset(tmp_path) == [] and [len(e) for e in EpisodeDataset(tmp_path)] == [3, 4, 5]

@@ -1,4 +1,5 @@
-"""`control benchmark`: the paper's closed-loop protocol, cell by cell (resumable)."""
+"""`control benchmark`: the paper's closed-loop protocol, cell by cell (resumable); `control probe`: what the
+features of each variant say about where the object is."""
 
 from __future__ import annotations
 
@@ -42,11 +43,59 @@ def cmd_control_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_control_probe(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from embodiedgpt.control.policy import EmbodiedGPTPolicyConfig, build_extractor
+    from embodiedgpt.control.probe import ProbeConfig, probe_table, run_probe
+    from embodiedgpt.data.lerobot import EpisodeDataset
+    from embodiedgpt.models.policy_networks import NetworkConfig
+
+    demos = Path(args.demos)
+    tasks = names(args.tasks) if args.tasks else sorted(p.name for p in demos.iterdir() if (p / "meta").is_dir())
+    if not tasks:
+        raise ValueError(f"--demos {demos}: no recorded task folders (DIR/<task>/meta/info.json) in it")
+    datasets = {task: EpisodeDataset(demos / task) for task in tasks}
+    settings = given(args, "stride", "folds", "pixels", "max_episodes")
+    config = resolve(ProbeConfig, {}, read_settings(args.config, "probe") if args.config else {}, settings,
+                     parse_assignments(args.set))  # fmt: skip
+    networks = NetworkConfig(resnet_path=args.resnet, resnet_image_size=args.resnet_size)
+    policy = EmbodiedGPTPolicyConfig(
+        variant="embodiedgpt", camera=args.view, networks=networks, precision=args.precision,
+        plan_tokens=args.plan_tokens, model=args.model,
+    )  # fmt: skip
+    report = run_probe(build_extractor(policy), datasets, args.view, config, args.out, progress=not args.quiet)
+    print(probe_table(report["tasks"]))
+    print(f"results {args.out}/probe.json; table {args.out}/probe.md; chart {args.out}/probe.png")
+    return 0
+
+
 def register(sub: Any) -> None:
     from embodiedgpt.control.benchmark import PROTOCOLS
 
     control = sub.add_parser("control", help="closed-loop control: behaviour cloning and the paper's protocol")
-    p = control.add_subparsers(dest="action", required=True).add_parser(
+    actions = control.add_subparsers(dest="action", required=True)
+    probe = actions.add_parser(
+        "probe", help="ridge probe of the gripper-to-object offset from each feature set, cross-validated by episode"
+    )
+    probe.add_argument("--model", required=True, help="the EmbodiedGPT model folder")
+    probe.add_argument("--demos", required=True, help="a folder of recorded task folders (DIR/<task>), Meta-World")
+    probe.add_argument("--tasks", help="comma-separated (default: every task folder in --demos)")
+    probe.add_argument("--view", default="left")
+    probe.add_argument("--stride", type=int, help="probe a frame every STRIDE steps (default 5)")
+    probe.add_argument("--folds", type=int, help="cross-validation folds, by episode (default 5)")
+    probe.add_argument("--pixels", type=int, help="the pixel floor's side (default 28)")
+    probe.add_argument("--max-episodes", type=int, help="per task (default: all)")
+    probe.add_argument("--resnet", help="a local transformers ResNet-50 folder (default: random weights)")
+    probe.add_argument("--resnet-size", type=int, default=64, help="z_global's input size")
+    probe.add_argument("--precision", choices=["fp32", "bf16"], default="bf16")
+    probe.add_argument("--plan-tokens", type=int, default=128)
+    probe.add_argument("--out", default="runs/probe")
+    probe.add_argument("--quiet", action="store_true")
+    add_config_file(probe, "probe")
+    add_set(probe, "probe")
+    probe.set_defaults(handler=cmd_control_probe)
+    p = actions.add_parser(
         "benchmark", help="train and evaluate every variant x task x view x demos x seed cell (resumable)"
     )
     p.add_argument("--suite", choices=["metaworld", "kitchen"], required=True)

@@ -280,7 +280,7 @@ class DatasetWriter:
             existing = DatasetSpec.from_info(json.loads(info_path.read_text()), _read_ours(self.root))
             if existing != spec:
                 raise ValueError(f"{self.root} holds a different recording ({existing}); use a new --out folder")
-        self.episodes: list[dict[str, Any]] = read_table_rows(self.root / EPISODES_PATH)
+        self.episodes: list[dict[str, Any]] = read_episodes(self.root)
         self.tasks: list[str] = read_tasks(self.root)
         recording = self.root / RECORDING_PATH
         self.attempts = json.loads(recording.read_text())["attempts"] if recording.exists() else 0
@@ -319,7 +319,12 @@ class DatasetWriter:
         import pyarrow as pa
 
         self.episodes.append(row)
+        for episode in self.episodes:  # all rows in one file (lerobot may have appended some in others)
+            episode |= {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
         _write_table(self.root / EPISODES_PATH, pa.Table.from_pylist(self.episodes))
+        for other in self.root.glob("meta/episodes/*/*.parquet"):
+            if other != self.root / EPISODES_PATH:
+                other.unlink()
         self._write_stats()
         self._write_meta()
 
@@ -348,9 +353,22 @@ def write_tasks(root: Path, tasks: Sequence[str]) -> None:
 
 
 def read_tasks(root: Path) -> list[str]:
-    """The task texts in task_index order (the text is the table's index, or a column in older folders)."""
-    rows = read_table_rows(root / TASKS_PATH)
-    return [row["task"] for row in sorted(rows, key=lambda row: row["task_index"])]
+    """The task texts in task_index order: the table's pandas index (named "task" by lerobot's writer, unnamed
+    after its dataset_tools), or a "task" column in our older folders."""
+    import pandas as pd
+
+    path = root / TASKS_PATH
+    if not path.exists():
+        return []
+    frame = pd.read_parquet(path).sort_values("task_index")
+    texts = frame["task"] if "task" in frame.columns else frame.index
+    return [str(text) for text in texts]
+
+
+def read_episodes(root: Path) -> list[dict[str, Any]]:
+    """Every episode row of meta/episodes/*/*.parquet (lerobot starts new files as it appends), by index."""
+    rows = [row for path in sorted(root.glob("meta/episodes/*/*.parquet")) for row in read_table_rows(path)]
+    return sorted(rows, key=lambda row: row["episode_index"])
 
 
 def _read_ours(root: Path) -> dict[str, Any] | None:
@@ -409,7 +427,7 @@ class EpisodeDataset:
             raise DatasetFormatError(f"{self.root} is not a well-formed dataset:\n  " + "\n  ".join(problems))
         self.info = json.loads((self.root / INFO_PATH).read_text())
         self.spec = DatasetSpec.from_info(self.info, _read_ours(self.root))
-        self.episodes = read_table_rows(self.root / EPISODES_PATH)
+        self.episodes = read_episodes(self.root)
         self.tasks = read_tasks(self.root)
         self.stats = json.loads((self.root / STATS_PATH).read_text())
 
@@ -490,12 +508,14 @@ def check_dataset(root: str | Path) -> list[str]:
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
         return [f"{INFO_PATH} is not a dataset description: {error!r}"]
     columns = [k for k, f in info["features"].items() if f.get("dtype") not in ("video", "image")]
-    for name in (EPISODES_PATH, TASKS_PATH, STATS_PATH):
+    for name in (TASKS_PATH, STATS_PATH):
         if not (root / name).is_file():
             problems.append(f"missing {name}")
+    if not any(root.glob("meta/episodes/*/*.parquet")):
+        problems.append(f"missing {EPISODES_PATH}")
     if problems:
         return problems
-    episodes = read_table_rows(root / EPISODES_PATH)
+    episodes = read_episodes(root)
     if info["total_episodes"] != len(episodes):
         problems.append(f"info.json says {info['total_episodes']} episodes, meta/episodes has {len(episodes)}")
     frames = 0

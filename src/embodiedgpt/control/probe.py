@@ -1,0 +1,215 @@
+"""Do the features carry what control needs? A ridge probe (issue 18), before hours of behaviour cloning.
+
+From frames every `stride` steps of every recorded episode, each feature set predicts the gripper-to-object
+offset (x, y, z: where to move) and how far the object has moved since the episode began (its state: a drawer
+pulled, a button pressed), read from the privileged environment state. The feature sets:
+
+    z_instance + plan     the Embodied-former's queries reading the model's plan (the embodiedgpt variant)
+    z_instance, no text   the same queries without text (no-closed-loop)
+    z_global              the ResNet's pooled features (what every variant also gets; r3m's alone)
+    pixels                the frame at `pixels` x `pixels`, as a floor
+
+Cross-validated by episode (GroupKFold: no episode has frames on both sides), standardised features, the ridge
+strength chosen per feature set and target among `alphas` by the same folds' R^2. A probe on first frames alone
+says nothing here: with random resets every feature set, small pixels included, decodes the object's position.
+Meta-World only: its environment state holds the hand (0:3) and the object (4:7) positions.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from embodiedgpt.configuration import Config, at_least, rule
+from embodiedgpt.control.features import FeatureExtractor
+from embodiedgpt.data.lerobot import EpisodeDataset
+from embodiedgpt.fileio import write_text_atomic
+
+TARGETS = ("offset x", "offset y", "offset z", "object moved")
+FEATURE_SETS = ("z_instance + plan", "z_instance, no text", "z_global", "pixels")
+HAND, OBJECT = slice(0, 3), slice(4, 7)  # Meta-World's environment state
+
+
+@dataclass(frozen=True)
+class ProbeConfig(Config):
+    section = "probe"
+    stride: int = 5  # every how many steps a frame is probed
+    folds: int = 5
+    pixels: int = 28
+    alphas: tuple[float, ...] = (0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
+    max_episodes: int | None = None  # per task; None: all
+    batch_size: int = 32
+
+    def problems(self) -> list[str]:
+        problems = at_least(self, 1, "stride", "pixels", "batch_size") + at_least(self, 2, "folds")
+        problems += rule(bool(self.alphas) and all(a > 0 for a in self.alphas), "alphas must be > 0")
+        return problems + (at_least(self, 1, "max_episodes") if self.max_episodes is not None else [])
+
+
+@dataclass
+class ProbeData:
+    """One task's probed frames: each feature set's rows, the targets, and each row's episode."""
+
+    features: dict[str, np.ndarray]
+    targets: np.ndarray  # (N, len(TARGETS))
+    episodes: np.ndarray  # (N,)
+    plans: list[str] = field(default_factory=list)
+
+
+def targets_of(environment_state: np.ndarray) -> np.ndarray:
+    """(T, D) Meta-World environment states -> (T, 4): object minus hand, and the object's travel so far."""
+    if environment_state.shape[1] < OBJECT.stop:
+        raise ValueError(
+            f"environment state has {environment_state.shape[1]} values; the probe needs Meta-World's (hand 0:3, "
+            "object 4:7)"
+        )
+    offset = environment_state[:, OBJECT] - environment_state[:, HAND]
+    moved = np.linalg.norm(environment_state[:, OBJECT] - environment_state[:1, OBJECT], axis=1, keepdims=True)
+    return np.concatenate([offset, moved], axis=1)
+
+
+def small_pixels(frames: np.ndarray, side: int) -> np.ndarray:
+    """(B, H, W, 3) uint8 -> (B, side * side * 3) in [0, 1], area-averaged."""
+    batch = torch.as_tensor(frames).permute(0, 3, 1, 2).float() / 255.0
+    return F.adaptive_avg_pool2d(batch, side).flatten(1).numpy()
+
+
+@torch.no_grad()
+def collect(
+    extractor: FeatureExtractor, dataset: EpisodeDataset, view: str, config: ProbeConfig, progress: bool = True
+) -> ProbeData:
+    """Every feature set's rows for one task's episodes (the extractor's former reads the plan)."""
+    if extractor.instance is None or extractor.variant.text != "plan":
+        raise ValueError("the probe needs a plan-reading extractor with a former (the embodiedgpt variant)")
+    rows: dict[str, list[np.ndarray]] = {name: [] for name in FEATURE_SETS}
+    targets, episodes, plans = [], [], []
+    count = len(dataset) if config.max_episodes is None else min(config.max_episodes, len(dataset))
+    for index in tqdm(range(count), desc=f"probe {view}", disable=not progress):
+        episode = dataset.episode(index, [view])
+        frames = episode.images[view]
+        plan = extractor.plan(frames[0], episode.task)
+        plans.append(plan)
+        picked = np.arange(0, len(frames), config.stride)
+        for start in range(0, len(picked), config.batch_size):
+            chosen = picked[start : start + config.batch_size]
+            observation = extractor.observe(frames[chosen], [plan] * len(chosen))
+            assert observation.tokens is not None
+            rows["z_instance + plan"].append(
+                extractor.instance(observation.tokens, observation.text_ids, observation.text_mask).numpy()
+            )
+            rows["z_instance, no text"].append(extractor.instance(observation.tokens, None, None).numpy())
+            rows["z_global"].append(observation.global_features.float().numpy())
+            rows["pixels"].append(small_pixels(frames[chosen], config.pixels))
+        targets.append(targets_of(episode.environment_state)[picked])
+        episodes.append(np.full(len(picked), index))
+    return ProbeData(
+        {name: np.concatenate(values).astype(np.float64) for name, values in rows.items()},
+        np.concatenate(targets),
+        np.concatenate(episodes),
+        plans,
+    )
+
+
+def cross_validated_r2(
+    features: np.ndarray, targets: np.ndarray, groups: np.ndarray, config: ProbeConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """R^2 per target (with its chosen ridge strength), from predictions made on held-out episodes only."""
+    from sklearn.linear_model import Ridge
+    from sklearn.metrics import r2_score
+    from sklearn.model_selection import GroupKFold, cross_val_predict
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    folds = GroupKFold(n_splits=min(config.folds, len(np.unique(groups))))
+    scores = []
+    for alpha in config.alphas:
+        model = make_pipeline(StandardScaler(), Ridge(alpha=alpha))
+        predicted = cross_val_predict(model, features, targets, groups=groups, cv=folds)
+        scores.append(r2_score(targets, predicted, multioutput="raw_values"))
+    table = np.stack(scores)  # (alphas, targets)
+    best = table.argmax(0)
+    return table[best, np.arange(table.shape[1])], np.asarray(config.alphas)[best]
+
+
+def probe_task(data: ProbeData, config: ProbeConfig) -> dict[str, Any]:
+    """{feature set: {target: R^2}, ...} with the chosen ridge strengths, for one task."""
+    if len(np.unique(data.episodes)) < 2:
+        raise ValueError("the probe cross-validates by episode: it needs at least 2 episodes")
+    result: dict[str, Any] = {"frames": len(data.targets), "episodes": len(np.unique(data.episodes))}
+    for name, rows in data.features.items():
+        r2, alphas = cross_validated_r2(rows, data.targets, data.episodes, config)
+        result[name] = {
+            "r2": dict(zip(TARGETS, map(float, r2), strict=True)),
+            "alpha": dict(zip(TARGETS, map(float, alphas), strict=True)),
+            "dim": int(rows.shape[1]),
+        }
+    return result
+
+
+def probe_table(results: dict[str, dict[str, Any]]) -> str:
+    """Markdown: one row per task and feature set, one column per target."""
+    lines = ["| task | features | " + " | ".join(TARGETS) + " |", "|---|---|" + "---:|" * len(TARGETS)]
+    for task, result in results.items():
+        for name in FEATURE_SETS:
+            r2 = result[name]["r2"]
+            lines.append(f"| {task} | {name} | " + " | ".join(f"{r2[t]:.2f}" for t in TARGETS) + " |")
+    return "\n".join(lines)
+
+
+def plot_probe(results: dict[str, dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(results)
+    figure, axes = plt.subplots(1, len(TARGETS), figsize=(4 * len(TARGETS), 3.2), sharey=True, squeeze=False)
+    width = 0.8 / len(FEATURE_SETS)
+    for column, target in enumerate(TARGETS):
+        ax = axes[0, column]
+        for k, name in enumerate(FEATURE_SETS):
+            values = [max(results[t][name]["r2"][target], -0.2) for t in tasks]
+            ax.bar(np.arange(len(tasks)) + k * width, values, width, label=name)
+        ax.set_title(target)
+        ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, [t.removesuffix("-v3") for t in tasks], fontsize=7)
+        ax.axhline(0, color="black", linewidth=0.5)
+    axes[0, 0].set_ylabel("held-out R^2")
+    axes[0, -1].legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def run_probe(
+    extractor: FeatureExtractor,
+    datasets: dict[str, EpisodeDataset],
+    view: str,
+    config: ProbeConfig,
+    out: str | Path,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """The probe on every task; writes probe.json, probe.md and probe.png to `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for task, dataset in datasets.items():
+        data = collect(extractor, dataset, view, config, progress)
+        results[task] = probe_task(data, config) | {"plans": data.plans[:3]}
+    report = {"view": view, "config": config.to_dict(), "targets": list(TARGETS), "tasks": results}
+    write_text_atomic(out / "probe.json", json.dumps(report, indent=2) + "\n")
+    write_text_atomic(out / "probe.md", probe_table(results) + "\n")
+    plot_probe(results, out / "probe.png")
+    return report
+
+
+def summary(results: dict[str, dict[str, Any]], names: Sequence[str] = FEATURE_SETS) -> dict[str, float]:
+    """Each feature set's R^2 averaged over tasks and targets."""
+    return {name: float(np.mean([[r[name]["r2"][t] for t in TARGETS] for r in results.values()])) for name in names}
