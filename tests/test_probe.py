@@ -1,0 +1,57 @@
+"""The ridge probe: targets from Meta-World's state, cross-validation that never sees a held-out episode, and the
+command end to end on a tiny model and a tiny recording."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from embodiedgpt.cli import main
+from embodiedgpt.control.probe import FEATURE_SETS, TARGETS, ProbeConfig, cross_validated_r2, targets_of
+
+
+def test_targets_are_the_offset_to_the_object_and_its_travel():
+    state = np.zeros((3, 39))
+    state[:, 0:3] = [[0, 0, 0], [1, 0, 0], [1, 1, 0]]  # the hand
+    state[:, 4:7] = [[2, 0, 0], [2, 0, 0], [2, 3, 4]]  # the object, moved at the last step
+    np.testing.assert_allclose(targets_of(state), [[2, 0, 0, 0], [1, 0, 0, 0], [1, 2, 4, 5]])
+    with pytest.raises(ValueError, match="needs Meta-World's"):
+        targets_of(np.zeros((2, 5)))
+
+
+def test_cross_validation_keeps_episodes_apart():
+    rng = np.random.default_rng(0)
+    episodes = np.repeat(np.arange(10), 8)
+    per_episode = rng.normal(size=(10, 1))
+    targets = per_episode[episodes]  # constant within an episode, random across
+    identity = np.eye(10)[episodes]  # features that name the episode and nothing else
+    r2, _ = cross_validated_r2(identity, targets, episodes, ProbeConfig(folds=5))
+    assert r2[0] < 0.05  # an unseen episode's id says nothing: no leakage between folds
+    signal = np.concatenate([targets + 0.01 * rng.normal(size=targets.shape), rng.normal(size=(80, 3))], axis=1)
+    r2, alphas = cross_validated_r2(signal, targets, episodes, ProbeConfig(folds=5))
+    assert r2[0] > 0.95 and alphas[0] in ProbeConfig().alphas
+
+
+@pytest.mark.slow
+def test_probe_command_end_to_end(model, tmp_path, capsys):
+    from embodiedgpt.control.record import RecordConfig, record
+
+    record(RecordConfig("metaworld", "drawer-open-v3", episodes=3, cameras=("left",), size=32), tmp_path / "demos/drawer-open-v3", progress=False)  # fmt: skip
+    model.save_pretrained(tmp_path / "model")
+    args = ["control", "probe", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "demos"),
+            "--stride", "10", "--folds", "3", "--pixels", "8", "--resnet-size", "32", "--plan-tokens", "4",
+            "--precision", "fp32", "--out", str(tmp_path / "probe"), "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads((tmp_path / "probe/probe.json").read_text())
+    result = report["tasks"]["drawer-open-v3"]
+    assert result["episodes"] == 3 and result["frames"] > 10
+    for name in FEATURE_SETS:
+        assert set(result[name]["r2"]) == set(TARGETS) and all(np.isfinite(list(result[name]["r2"].values())))
+    assert result["pixels"]["dim"] == 8 * 8 * 3
+    assert (tmp_path / "probe/probe.png").stat().st_size > 1000
+    out = capsys.readouterr().out
+    assert "| drawer-open-v3 | z_instance + plan |" in out
+    assert main(["control", "probe", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "probe")]) == 2
+    assert "no recorded task folders" in capsys.readouterr().err
