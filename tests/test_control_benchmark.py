@@ -51,7 +51,7 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
         values = [c["test_success"] for c in cells if c["variant"] == name]
         assert float(rows[name]["test_mean"]) == pytest.approx(np.mean(values), abs=1e-4)
         assert int(rows[name]["cells"]) == 2
-        assert f"| {name} | {100 * np.mean(values):.1f} ±" in (out / "table.md").read_text()
+        assert f"| {name} | {100 * np.mean(values):.1f} [" in (out / "table.md").read_text()
     assert "skipped no-cot" in (out / "table.md").read_text()
     assert (out / "success_metaworld_2demos.png").stat().st_size > 0
     assert (out / "videos/best.mp4").stat().st_size > 0 and (out / "videos/worst.mp4").is_file()
@@ -86,3 +86,58 @@ def test_a_fine_tuned_cell_saves_its_queries(tmp_path, model):
     tensors = {k for k in load_file(str(folder / "policy/model.safetensors")) if not k.startswith("head.")}
     assert tensors == {"instance.former.query_tokens"} | {k for k in tensors if k.startswith("global_encoder.")}
     assert list((tmp_path / "out/cache/drawer-open-v3").glob("*/episode_000000_parts.safetensors"))
+
+
+def _comparable(cells: list[dict]) -> list[tuple]:
+    keys = ("variant", "task", "view", "demos", "seed", "test_success")
+    return sorted((*(c[k] for k in keys), json.dumps(c["history"])) for c in cells)
+
+
+@pytest.mark.slow
+def test_local_workers_and_ray_give_the_sequential_results(tmp_path, model):
+    import torch
+
+    model.save_pretrained(tmp_path / "model")
+    config = protocol(
+        "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"),
+        variants=("embodiedgpt", "r3m"), demos=(2,), seeds=2, episodes=2, horizon=20, num_envs=1, plan_tokens=4,
+        bc=BCConfig(steps=40, eval_every=40), networks=NetworkConfig(resnet_layout="tiny", resnet_image_size=32),
+        size=32,
+    )  # fmt: skip
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as each of two workers on this machine's two cores
+    try:
+        sequential = run_benchmark(config, tmp_path / "sequential", progress=False)["cells"]
+    finally:
+        torch.set_num_threads(threads)
+    demos = str(tmp_path / "sequential" / "demos")
+    spread = run_benchmark(replace(config, demos_dir=demos), tmp_path / "workers", progress=False, workers=2)
+    assert len(sequential) == 4 and _comparable(spread["cells"]) == _comparable(sequential)
+
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        on_ray = run_benchmark(replace(config, demos_dir=demos), tmp_path / "ray", progress=False, runner="ray")
+    finally:
+        ray.shutdown()
+    assert _comparable(on_ray["cells"]) == _comparable(sequential)
+    with pytest.raises(ValueError, match="runner 'slurm'"):
+        run_benchmark(config, tmp_path / "sequential", progress=False, runner="slurm")
+
+
+def test_bootstrap_interval_matches_the_binomial_interval_and_respects_strata():
+    from embodiedgpt.control.benchmark_report import bootstrap_interval
+
+    outcomes = [1] * 60 + [0] * 40
+    low, high = bootstrap_interval([{"task": "t", "view": "v", "test_success": 0.6, "test_episodes": outcomes}])
+    half = 1.96 * np.sqrt(0.6 * 0.4 / 100)  # the normal approximation, computed independently
+    assert low == pytest.approx(0.6 - half, abs=0.02) and high == pytest.approx(0.6 + half, abs=0.02)
+    same = [{"task": "t", "view": "v", "test_success": 1.0, "test_episodes": [1] * 5}]
+    assert bootstrap_interval(same) == (1.0, 1.0)
+    seeds = [{"task": "t", "view": "v", "test_success": s, "test_episodes": [int(s)] * 8} for s in (0.0, 1.0)]
+    wide = bootstrap_interval(seeds)
+    assert wide[0] == 0.0 and wide[1] == 1.0  # seeds that disagree: the interval spans both
+    strata = [{"task": task, "view": "v", "test_success": s, "test_episodes": [int(s)] * 8}
+              for task, s in (("a", 0.0), ("b", 1.0))]  # fmt: skip
+    assert bootstrap_interval(strata) == (0.5, 0.5)  # one cell per task: each task always drawn once

@@ -55,7 +55,7 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
         row = re.search(rf"^\| {variant} \| (.+) \|$", report, re.M)
         assert row is not None
         values = [c["test_success"] for c in cells if c["variant"] == variant and c["demos"] == 1]
-        assert row.group(1).startswith(f"{100 * sum(values) / len(values):.1f} ±")
+        assert row.group(1).startswith(f"{100 * sum(values) / len(values):.1f} [")
     for name in ("loss.png", "success_metaworld_1demos.png", "rollout_best.gif", "rollout_worst.gif"):
         assert (out / name).stat().st_size > 0, name
     assert "## Closed-loop control" in printed and "elapsed" in printed

@@ -38,7 +38,8 @@ def test_cross_validation_keeps_episodes_apart():
 def test_probe_command_end_to_end(model, tmp_path, capsys):
     from embodiedgpt.control.record import RecordConfig, record
 
-    record(RecordConfig("metaworld", "drawer-open-v3", episodes=3, cameras=("left",), size=32), tmp_path / "demos/drawer-open-v3", progress=False)  # fmt: skip
+    recording = RecordConfig("metaworld", "drawer-open-v3", episodes=3, cameras=("left",), size=32)
+    record(recording, tmp_path / "demos/drawer-open-v3", progress=False)
     model.save_pretrained(tmp_path / "model")
     args = ["control", "probe", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "demos"),
             "--stride", "10", "--folds", "3", "--pixels", "8", "--resnet-size", "32", "--plan-tokens", "4",

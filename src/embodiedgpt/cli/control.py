@@ -33,7 +33,7 @@ def cmd_control_benchmark(args: argparse.Namespace) -> int:
     from embodiedgpt.control.benchmark_report import benchmark_table
 
     config = benchmark_config(args)
-    report = run_benchmark(config, args.out, progress=not args.quiet)
+    report = run_benchmark(config, args.out, progress=not args.quiet, workers=args.workers, runner=args.runner)
     if report["cells"]:
         print(benchmark_table(report["cells"], config.suite)[0])
     for name, why in report["skipped"].items():
@@ -123,6 +123,8 @@ def register(sub: Any) -> None:
     p.add_argument("--pooling", choices=["flatten", "mean"])
     p.add_argument("--projected", action="store_true", help="z_instance after the language mapping layer (z')")
     p.add_argument("--finetune", choices=["none", "queries", "queries+projection"], help="default: frozen")
+    p.add_argument("--workers", type=int, default=1, help="cells at once, in spawned local processes")
+    p.add_argument("--runner", choices=["local", "ray"], default="local", help="ray: each cell a Ray task")
     p.add_argument("--out", default="runs/control")
     p.add_argument("--quiet", action="store_true")
     add_set(p, "benchmark")

@@ -16,11 +16,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
+import numpy as np
 
 from embodiedgpt.configuration import Config, at_least, one_of, rule
 from embodiedgpt.control.bc import BCConfig, demonstration_features, evaluation_steps, fingerprint, train_policy
 from embodiedgpt.control.benchmark_report import write_benchmark_report
+from embodiedgpt.control.cell_runners import run_cells
 from embodiedgpt.control.evaluate import evaluate
 from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, check_former_reads_text, variant
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig, build_extractor
@@ -155,8 +156,11 @@ def _check_models_read_text(config: BenchmarkConfig) -> None:
             check_former_reads_text(variant(name), text_input)
 
 
-def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
-    """Runs every missing cell, then writes the tables, plots, videos and results.json; returns the results."""
+def run_benchmark(
+    config: BenchmarkConfig, out: str | Path, *, progress: bool = True, workers: int = 1, runner: str = "local"
+) -> dict[str, Any]:
+    """Runs every missing cell (in this process, in `workers` spawned processes, or as Ray tasks: see
+    cell_runners), then writes the tables, plots, videos and results.json; returns the results."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = _jsonable(config)
@@ -167,18 +171,10 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = 
             raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
     write_text_atomic(out / "config.json", json.dumps(settings, indent=2) + "\n")
     _check_models_read_text(config)  # before hours of recording, not after
-    datasets = {task: _demonstrations(config, task, out, progress) for task in config.tasks}
-    skipped: dict[str, str] = {}
+    for task in config.tasks:  # recorded (or checked) once, before any cell
+        _demonstrations(config, task, out, progress)
     todo = [c for c in cells(config) if not (c.path(out) / "result.json").is_file()]
-    extractors: dict[str, FeatureExtractor | None] = {}
-    for cell in tqdm(todo, desc="cells", disable=not progress):
-        if cell.variant not in extractors:
-            extractors[cell.variant], why = _extractor(config, cell.variant)
-            if why:
-                skipped[cell.variant] = why
-        extractor = extractors[cell.variant]
-        if extractor is not None:
-            _run_cell(config, cell, extractor, datasets[cell.task], out, progress)
+    skipped = run_cells(run_one_cell, config, todo, out, workers=workers, runner=runner, progress=progress)
     results = [json.loads((c.path(out) / "result.json").read_text()) for c in cells(config)
                if (c.path(out) / "result.json").is_file()]  # fmt: skip
     encoder = (
@@ -193,6 +189,25 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, *, progress: bool = 
     write_text_atomic(out / "results.json", json.dumps(report, indent=2) + "\n")
     write_benchmark_report(report, out)
     return report
+
+
+_EXTRACTORS: dict[tuple[str, str], tuple[FeatureExtractor | None, str]] = {}  # per process: built once
+
+
+def run_one_cell(config: BenchmarkConfig, cell: Cell, out: Path) -> str:
+    """One cell, in whatever process a runner chose; the variant's extractor is built once per process. Returns
+    why the variant cannot run ("" when the cell ran)."""
+    key = (json.dumps(_jsonable(config), sort_keys=True), cell.variant)
+    if key not in _EXTRACTORS:
+        _EXTRACTORS[key] = _extractor(config, cell.variant)
+    extractor, why = _EXTRACTORS[key]
+    if extractor is not None:
+        _run_cell(config, cell, extractor, EpisodeDataset(_demos_folder(config, out) / cell.task), out, False)
+    return why
+
+
+def _demos_folder(config: BenchmarkConfig, out: Path) -> Path:
+    return Path(config.demos_dir) if config.demos_dir is not None else out / "demos"
 
 
 def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: bool) -> EpisodeDataset:
@@ -233,31 +248,36 @@ def _run_cell(
     bc = replace(config.bc, seed=cell.seed)
     select = len(evaluation_steps(bc)) > 1  # a choice among checkpoints is made on validation resets only
 
-    def run(trained: EmbodiedGPTPolicy, seed: int, folder: Path) -> float:
+    def run(trained: EmbodiedGPTPolicy, seed: int, folder: Path) -> list[int]:
+        """The policy's successes (1 / 0) on `episodes` resets from `seed`."""
         result = evaluate(
             trained, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
             num_envs=config.num_envs, out=folder, max_videos=1, horizon=config.horizon, progress=False,
             terminate_on_success=config.terminate_on_success,
         )  # fmt: skip
-        return result.success_rate
+        return [int(e.success) for e in result.episodes]
 
     shutil.rmtree(directory / "evals", ignore_errors=True)
     shutil.rmtree(directory / "eval", ignore_errors=True)
     rollouts: list[Path] = []  # one folder of videos per evaluation, in order
+    outcomes: list[list[int]] = []  # and its successes
 
     def evaluate_policy(trained: EmbodiedGPTPolicy) -> float:
         rollouts.append(directory / "evals" / f"{len(rollouts):03d}")
-        return run(trained, validation_seed if select else test_seed, rollouts[-1])
+        outcomes.append(run(trained, validation_seed if select else test_seed, rollouts[-1]))
+        return float(np.mean(outcomes[-1]))
 
     result = train_policy(policy, demos, bc, evaluate_policy, progress=progress)
     if select:  # the chosen (best on validation) policy, once, on the test resets
-        test_success = run(policy, test_seed, directory / "eval")
+        test_episodes = run(policy, test_seed, directory / "eval")
     else:  # one evaluation: nothing was chosen, it ran on the test resets
         rollouts[-1].rename(directory / "eval")
-        test_success = result.final_success
+        test_episodes = outcomes[-1]
+    test_success = float(np.mean(test_episodes))
     shutil.rmtree(directory / "evals")
     policy.save_pretrained(directory / "policy")
-    row = asdict(cell) | result.to_dict() | {"test_success": test_success, "plans": demos.texts[:3]}
+    row = asdict(cell) | result.to_dict() | {"test_success": test_success, "test_episodes": test_episodes}
+    row["plans"] = demos.texts[:3]
     row["folder"] = str(directory.relative_to(out))
     write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done
 

@@ -35,25 +35,52 @@ def success_bar_chart(results: Sequence[EvalResult], path: str | Path, title: st
 
 def benchmark_table(rows: list[dict[str, Any]], suite: str) -> tuple[str, str]:
     """The paper's Table 2 layout: a row per variant, a column per number of demonstrations, each cell the mean
-    +- std (percent) over tasks x views x seeds of the test success (the checkpoint chosen on validation resets,
-    evaluated once on separate test resets); the chosen checkpoint's validation success in brackets. (Markdown, CSV)"""
+    test success (percent) over tasks x views x seeds with its 95 % bootstrap interval over resets and seeds (the
+    checkpoint chosen on validation resets, evaluated once on separate test resets); the chosen checkpoint's
+    validation success in brackets. (Markdown, CSV)"""
     demos = sorted({r["demos"] for r in rows})
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     test, chosen = summarise(rows, "test_success"), summarise(rows, "best_success")
     header = "| method | " + " | ".join(f"{suite} ({n} demos)" for n in demos) + " |"
     lines = [header, "|---|" + "---|" * len(demos)]
-    csv = ["method,demos,test_mean,test_std,validation_mean,validation_std,cells"]
+    csv = ["method,demos,test_mean,test_ci_low,test_ci_high,test_std,validation_mean,validation_std,cells,resets"]
     for name in variants:
         cells = []
         for n in demos:
             if (name, n) not in test:
                 cells.append("-")
                 continue
+            group = [r for r in rows if r["variant"] == name and r["demos"] == n]
             (tm, ts, count), (vm, vs, _) = test[(name, n)], chosen[(name, n)]
-            cells.append(f"{100 * tm:.1f} ± {100 * ts:.1f} ({100 * vm:.1f})")
-            csv.append(f"{name},{n},{tm:.4f},{ts:.4f},{vm:.4f},{vs:.4f},{count}")
+            low, high = bootstrap_interval(group)
+            resets = sum(len(r.get("test_episodes") or [0]) for r in group)
+            cells.append(f"{100 * tm:.1f} [{100 * low:.1f}, {100 * high:.1f}] ({100 * vm:.1f})")
+            csv.append(f"{name},{n},{tm:.4f},{low:.4f},{high:.4f},{ts:.4f},{vm:.4f},{vs:.4f},{count},{resets}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n", "\n".join(csv) + "\n"
+
+
+def bootstrap_interval(
+    rows: Sequence[dict[str, Any]], level: float = 0.95, samples: int = 2000, seed: int = 0
+) -> tuple[float, float]:
+    """The `level` percentile interval of the mean test success, by a two-stage bootstrap: seeds (cells) drawn
+    with replacement within each task and view, then each drawn cell's test resets with replacement. Rows without
+    per-reset outcomes count as one reset of their success rate."""
+    rng = np.random.default_rng(seed)
+    strata: dict[tuple[str, str], list[np.ndarray]] = {}
+    for row in rows:
+        outcomes = np.asarray(row.get("test_episodes") or [row["test_success"]], dtype=np.float64)
+        strata.setdefault((row["task"], row["view"]), []).append(outcomes)
+    means = np.empty(samples)
+    for k in range(samples):
+        drawn = []
+        for cells in strata.values():
+            for pick in rng.integers(0, len(cells), len(cells)):
+                cell = cells[pick]
+                drawn.append(cell[rng.integers(0, len(cell), len(cell))])
+        means[k] = np.concatenate(drawn).mean()
+    tail = 100 * (1 - level) / 2
+    return float(np.percentile(means, tail)), float(np.percentile(means, 100 - tail))
 
 
 def summarise(rows: list[dict[str, Any]], key: str) -> dict[tuple[str, int], tuple[float, float, int]]:
@@ -66,7 +93,8 @@ def summarise(rows: list[dict[str, Any]], key: str) -> dict[tuple[str, int], tup
 
 def write_benchmark_report(report: dict[str, Any], out: Path) -> None:
     """table.md, table.csv, success_<suite>_<n>demos.png per number of demonstrations (figures 5-6: a cluster per
-    task, a bar per variant, the mean and std over views and seeds), and the rollouts of the best and worst cell."""
+    task, a bar per variant, the mean over views and seeds with its 95 % bootstrap interval), and the rollouts of
+    the best and worst cell."""
     rows, suite = report["cells"], report["config"]["suite"]
     if not rows:
         return
@@ -78,14 +106,15 @@ def write_benchmark_report(report: dict[str, Any], out: Path) -> None:
     for n in sorted({r["demos"] for r in rows}):
         chosen = [r for r in rows if r["demos"] == n]
         means: dict[str, dict[str, float]] = {}
-        spread: dict[str, dict[str, float]] = {}
+        spread: dict[str, dict[str, tuple[float, float]]] = {}
         for name in dict.fromkeys(r["variant"] for r in chosen):
             for task in tasks:
-                values = [100 * r["test_success"] for r in chosen if r["variant"] == name and r["task"] == task]
-                if values:
-                    means.setdefault(name, {})[task] = float(np.mean(values))
-                    spread.setdefault(name, {})[task] = float(np.std(values))
-        title = f"{suite}: success with {n} demonstrations"
+                group = [r for r in chosen if r["variant"] == name and r["task"] == task]
+                if group:
+                    means.setdefault(name, {})[task] = 100 * float(np.mean([r["test_success"] for r in group]))
+                    low, high = bootstrap_interval(group)
+                    spread.setdefault(name, {})[task] = (100 * low, 100 * high)
+        title = f"{suite}: success with {n} demonstrations (95 % intervals)"
         grouped_bars(tasks, means, out / f"success_{suite}_{n}demos.png", title, "method", spread)
     ranked = sorted(rows, key=lambda r: r["test_success"])
     for label, row in (("worst", ranked[0]), ("best", ranked[-1])):

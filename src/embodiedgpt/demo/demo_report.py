@@ -130,7 +130,8 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
         f"expected:  {example['expected']}",
         "```",
         "",
-        "## Closed-loop control (test success ± std; the chosen checkpoint's validation success in brackets)",
+        "## Closed-loop control (test success [95 % bootstrap interval over resets and seeds]; the chosen "
+        "checkpoint's validation success in parentheses)",
         "",
         table,
         *control_verdict(control["cells"]),

@@ -38,6 +38,7 @@ class NetworkConfig(Config):
     r3m_path: str | None = None  # or R3M's released r3m_50/model.pt: R3M's own ResNet-50 (models/r3m.py)
     resnet_layout: str = "resnet50"  # built with random weights when resnet_path is None
     resnet_image_size: int = 224
+    resnet_seed: int = 0  # a random ResNet's initialisation: the same in every variant, cell and process
     hidden_sizes: tuple[int, ...] = (256, 256)
     loss: str = "gaussian"
     log_std_bounds: tuple[float, float] = (-5.0, 1.0)
@@ -73,7 +74,9 @@ class GlobalEncoder(nn.Module):
                     f"{config.r3m_path}: not a ResNet-50 (missing {missing[:3]}, unexpected {unexpected[:3]})"
                 )
         else:
-            self.resnet = ResNetModel(ResNetConfig(**RESNET_LAYOUTS[config.resnet_layout]))
+            with torch.random.fork_rng(devices=[]):  # not whatever the global generator holds at this moment
+                torch.manual_seed(config.resnet_seed)
+                self.resnet = ResNetModel(ResNetConfig(**RESNET_LAYOUTS[config.resnet_layout]))
         self.image_size = config.resnet_image_size
         self.mean: torch.Tensor
         self.std: torch.Tensor
