@@ -82,8 +82,8 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
             gifs.append(f"rollout_{label}.gif")
     table, _ = benchmark_table(control["cells"], "metaworld") if control["cells"] else ("(no cells)\n", "")
     phases = ["| phase | seconds |", "|---|---:|"]
-    phases += [f"| {name} | {results[name]['elapsed_s']:.1f} |" for name in ("record", "egocot", "train", "plans")]
-    phases.append(f"| control | {control['elapsed_s']:.1f} |")
+    timed = ("record", "egocot", "train", "plans", "probe", "control")
+    phases += [f"| {name} | {results[name]['elapsed_s']:.1f} |" for name in timed if name in results]
     losses = ["| stage | first logged loss | last logged loss |", "|---|---:|---:|"]
     losses += [f"| {name} | {v[0]:.4f} | {v[-1]:.4f} |" for name, v in train["train_loss"].items() if v]
     per_task = ["| task | held-out videos | task accuracy | action-sequence accuracy |", "|---|---:|---:|---:|"]
@@ -92,6 +92,18 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
         for task, row in plans["per_task"].items()
     ]
     example = plans["plans"][0]
+    grounding = plans.get("grounding", {"accuracy": {}, "count": {}})
+    grounded = ["| question | held-out frames | exact answers |", "|---|---:|---:|"]
+    grounded += [
+        f"| {kind} ... | {grounding['count'][kind]} | {100 * value:.1f} % |"
+        for kind, value in grounding["accuracy"].items()
+    ]
+    probe_lines = []
+    if "probe" in results:
+        from embodiedgpt.control.probe import probe_table
+
+        means = ", ".join(f"{name} {value:.2f}" for name, value in results["probe"]["summary"].items())
+        probe_lines = [probe_table(results["probe"]["tasks"]), "", f"Mean R^2 over tasks and targets: {means}."]
     lines = [
         "# EmbodiedGPT demo report",
         "",
@@ -129,6 +141,16 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
         f"generated: {example['generated']}",
         f"expected:  {example['expected']}",
         "```",
+        "",
+        "## Grounding: the simulator's state in words, asked on held-out resets",
+        "",
+        *grounded,
+        "",
+        "## Probe: held-out R^2 of a ridge probe, cross-validated by episode (offset = object minus gripper)",
+        "",
+        *probe_lines,
+        "",
+        "![probe](probe/probe.png)",
         "",
         "## Closed-loop control (test success [95 % bootstrap interval over resets and seeds]; the chosen "
         "checkpoint's validation success in parentheses)",

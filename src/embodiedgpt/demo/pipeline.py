@@ -25,9 +25,6 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from PIL import Image
-
 from embodiedgpt.configs import PRESETS as MODEL_PRESETS
 from embodiedgpt.configuration import Config, at_least, greater_than, one_of, override, rule, seed_range
 from embodiedgpt.control.bc import BCConfig
@@ -35,6 +32,7 @@ from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.demo.world import (
     ExpertPlanBackend,
+    grounded_frames,
     recorded_plans,
     video_uid,
     write_episode_videos,
@@ -42,7 +40,7 @@ from embodiedgpt.demo.world import (
 )
 from embodiedgpt.fileio import write_text_atomic
 
-PHASES = ("record", "egocot", "train", "plans", "control", "report")
+PHASES = ("record", "egocot", "train", "plans", "probe", "control", "report")
 CAPTION_VARIANTS = {"no-cot", "blip2"}  # the variants that read the captions-only model
 
 
@@ -56,13 +54,17 @@ class DemoConfig(Config):
     size: int = 112
     model_preset: str = "demo"
     model_overrides: dict[str, Any] = field(default_factory=dict)
-    caption_steps: int = 200
-    plan_steps: int = 100
+    caption_steps: int = 160
+    grounding_stride: int = 6  # every how many steps a frame is captioned from the simulator's state (stage 1)
+    grounding_questions: int = 60  # held-out grounded questions asked after training
+    probe_stride: int = 5
+    workers: int = 2  # control cells at once (spawned processes, an equal share of the cores each)
+    plan_steps: int = 70
     batch_size: int = 16
     lr: float = 1e-3
     plan_tokens: int = 128
     bc_demos: tuple[int, ...] = (10, 25)
-    bc_steps: int = 1000
+    bc_steps: int = 600
     bc_eval_every: int | None = None  # None: only at the end (then the best is the final)
     eval_episodes: int = 8
     horizon: int = 120
@@ -86,7 +88,8 @@ class DemoConfig(Config):
         problems += rule(
             self.control_view in self.views, f"control_view {self.control_view!r} is not among {self.views}"
         )
-        counts = ("caption_steps", "plan_steps", "batch_size", "plan_tokens", "bc_steps", "eval_episodes", "horizon")
+        counts = ("caption_steps", "plan_steps", "batch_size", "plan_tokens", "bc_steps", "eval_episodes", "horizon",
+                  "grounding_stride", "grounding_questions", "probe_stride", "workers")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
         problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
         return problems + one_of(self, "model_preset", sorted(MODEL_PRESETS))
@@ -205,8 +208,23 @@ class Demo:
                 size=c.size,
             )
             manifests[f"{kind}_{split}"] = Builder(build, sampler).run(progress=self.progress).counts
-        _caption_images(world / "egocot_train", world / "captions")
-        return {"builds": manifests, "captions": len(list((world / "captions" / "images").glob("*.png")))}
+        counts = {}
+        for split, episodes in (
+            ("train", range(c.episodes - c.held_out)),
+            ("heldout", range(c.episodes - c.held_out, c.episodes)),
+        ):
+            captions, questions = [], []
+            for task in c.tasks:
+                rows = grounded_frames(EpisodeDataset(self.out / "demos" / task), task, episodes, c.control_view,
+                                       c.grounding_stride, world / "grounded" / "images")  # fmt: skip
+                captions += rows[0]
+                questions += rows[1]
+            write_text_atomic(
+                world / "grounded" / f"captions_{split}.jsonl", "".join(json.dumps(r) + "\n" for r in captions)
+            )
+            write_text_atomic(world / "grounded" / f"questions_{split}.json", json.dumps(questions) + "\n")
+            counts[split] = {"frames": len(captions), "questions": len(questions)}
+        return {"builds": manifests, "grounded": counts}
 
     def _train(self, results: dict[str, Any]) -> dict[str, Any]:
         from embodiedgpt.training.config import TrainConfig
@@ -229,7 +247,10 @@ class Demo:
             out=str(train_dir / "captions"),
             preset=c.model_preset,
             model=dict(c.model_overrides),
-            data=[f"image-text:{world / 'captions' / 'pairs.jsonl'},root={world / 'captions' / 'images'}"],
+            data=[
+                f"image-text:{world / 'grounded' / 'captions_train.jsonl'},root={world / 'grounded' / 'images'}",
+                f"llava:{world / 'grounded' / 'questions_train.json'},root={world / 'grounded' / 'images'}",
+            ],
             steps=c.caption_steps,
             extra_trainable=["vision", "language_model"],
             **common,
@@ -294,7 +315,49 @@ class Demo:
             "action_f1": scores["mean_f1"],
             "per_task": per_task,
             "plans": plans,
+            "grounding": self._grounding_accuracy(),
         }
+
+    def _grounding_accuracy(self) -> dict[str, Any]:
+        """The grounded questions on held-out resets' frames, answered greedily and scored by exact match, per
+        question kind (where the object is, how far, its state): does the model say what the state says?"""
+        from embodiedgpt.inference import GenerationOptions, Visual, respond
+        from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+        from embodiedgpt.processing.processor import Message
+        from embodiedgpt.processing.video import read_image
+
+        model = EmbodiedGPTForConditionalGeneration.from_pretrained(self.out / "model")
+        assert model.processor is not None
+        grounded = self.out / "world" / "grounded"
+        questions = json.loads((grounded / "questions_heldout.json").read_text())
+        kinds: dict[str, list[bool]] = {}
+        examples: list[dict[str, str]] = []
+        for row in questions[:: max(1, len(questions) // self.config.grounding_questions)]:
+            asked, expected = (turn["value"] for turn in row["conversations"])
+            visual = Visual(model.processor.preprocess_images(read_image(grounded / "images" / row["image"])), "image")
+            answer = respond(model, [Message("human", asked)], visual, GenerationOptions(max_new_tokens=16))
+            kind = asked.split("\n", 1)[1].split(" ")[0:2]
+            kinds.setdefault(" ".join(kind), []).append(answer.strip().rstrip(".") == expected)
+            if len(examples) < 3:
+                examples.append({"question": asked.split("\n", 1)[1], "expected": expected, "answer": answer})
+        accuracy = {kind: sum(hits) / len(hits) for kind, hits in kinds.items()}
+        return {"accuracy": accuracy, "count": {k: len(v) for k, v in kinds.items()}, "examples": examples}
+
+    def _probe(self, results: dict[str, Any]) -> dict[str, Any]:
+        from embodiedgpt.control.policy import EmbodiedGPTPolicyConfig, build_extractor
+        from embodiedgpt.control.probe import ProbeConfig, run_probe, summary
+        from embodiedgpt.models.policy_networks import NetworkConfig
+
+        c = self.config
+        networks = NetworkConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size)
+        policy = EmbodiedGPTPolicyConfig(
+            variant="embodiedgpt", camera=c.control_view, networks=networks, precision=c.precision,
+            plan_tokens=c.plan_tokens, model=str(self.out / "model"),
+        )  # fmt: skip
+        datasets = {task: EpisodeDataset(self.out / "demos" / task) for task in c.tasks}
+        config = ProbeConfig(stride=c.probe_stride, max_episodes=c.episodes)
+        report = run_probe(build_extractor(policy), datasets, c.control_view, config, self.out / "probe", self.progress)
+        return {"tasks": report["tasks"], "summary": summary(report["tasks"])}
 
     def _control(self, results: dict[str, Any]) -> dict[str, Any]:
         from embodiedgpt.control.benchmark import BenchmarkConfig, run_benchmark
@@ -319,7 +382,7 @@ class Demo:
             bc=BCConfig(steps=c.bc_steps, eval_every=c.bc_eval_every or c.bc_steps, seed=c.seed),
             networks=NetworkConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size),
         )
-        report = run_benchmark(config, self.out / "control", progress=self.progress)
+        report = run_benchmark(config, self.out / "control", progress=self.progress, workers=c.workers)
         return {"cells": report["cells"], "skipped": report["skipped"], "global_encoder": report["global_encoder"]}
 
     def _report(self, results: dict[str, Any]) -> dict[str, Any]:
@@ -330,24 +393,6 @@ class Demo:
 
 def _record_job(job: tuple[RecordConfig, Path]) -> None:
     record(job[0], job[1], progress=False)
-
-
-def _caption_images(egocot: Path, out: Path) -> None:
-    """Stage-1 style pairs: the first, middle and last keyframe of every training clip, with its caption."""
-    from embodiedgpt.data.records import read_egocot_shards
-
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    rows = []
-    for clip_record in read_egocot_shards(egocot):
-        assert clip_record.video is not None
-        clip = np.load(clip_record.video)  # (8, 3, H, W) uint8
-        caption = clip_record.meta["caption"]
-        for k in (0, len(clip) // 2, len(clip) - 1):
-            name = f"{clip_record.video.stem}_{k}.png"
-            if not (out / "images" / name).is_file():
-                Image.fromarray(clip[k].transpose(1, 2, 0)).save(out / "images" / name)
-            rows.append({"image": name, "caption": f"a robot arm about to {caption.split(' ', 1)[1]}"})
-    write_text_atomic(out / "pairs.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
 
 
 def run_demo(

@@ -7,6 +7,9 @@ demo's training data comes out of the same builder code path as the real dataset
     ExpertPlanBackend              the "LLM" of the build: it answers Listing 2 with the expert's own plan of that
                                   task (a different recorded paraphrase per sample) and Listing 3 with questions
                                   about the task and its object, so every plan says what the robot really did
+    grounded/                      frames from every few steps of each episode, captioned and questioned from the
+                                  simulator's state (envs/grounding.py): where the object is relative to the
+                                  gripper, how far, and its state; the image-text and LLaVA formats of stage 1
 """
 
 from __future__ import annotations
@@ -17,8 +20,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from embodiedgpt.data.lerobot import EpisodeDataset
+from embodiedgpt.envs.grounding import describe
 from embodiedgpt.fileio import write_text_atomic
 from embodiedgpt.llm_client import Messages, Sampling
 from embodiedgpt.processing.plan_format import Plan
@@ -90,3 +95,26 @@ class ExpertPlanBackend:
             f"question: What is the robot doing?\nanswer: It is going to {plan.task}.\n"
             f"question: Which object does the robot handle first?\nanswer: The {thing}."
         )
+
+
+def grounded_frames(
+    dataset: EpisodeDataset, task: str, episodes: Sequence[int], camera: str, stride: int, out: Path
+) -> tuple[list[dict[str, str]], list[dict[str, object]]]:
+    """Every `stride`-th frame of `episodes` as a PNG in `out`, with (image-text rows: a caption that says where
+    the object is and in what state) and (LLaVA rows: one question-answer turn about it)."""
+    out.mkdir(parents=True, exist_ok=True)
+    captions: list[dict[str, str]] = []
+    questions: list[dict[str, object]] = []
+    for index in episodes:
+        episode = dataset.episode(index, [camera])
+        frames, states = episode.images[camera], episode.environment_state
+        for t in range(0, len(frames), stride):
+            name = f"{video_uid(task, index)}_{t:04d}.png"
+            if not (out / name).is_file():
+                Image.fromarray(frames[t]).save(out / name)
+            scene = describe(task, states[t], states[0])
+            captions.append({"image": name, "caption": f"a robot arm about to {episode.task}; {scene.caption()}"})
+            for k, (question, answer) in enumerate(scene.questions()):
+                turns = [{"from": "human", "value": f"<image>\n{question}"}, {"from": "gpt", "value": answer}]
+                questions.append({"id": f"{name}#{k}", "image": name, "conversations": turns})
+    return captions, questions
