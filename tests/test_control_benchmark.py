@@ -141,3 +141,13 @@ def test_bootstrap_interval_matches_the_binomial_interval_and_respects_strata():
     strata = [{"task": task, "view": "v", "test_success": s, "test_episodes": [int(s)] * 8}
               for task, s in (("a", 0.0), ("b", 1.0))]  # fmt: skip
     assert bootstrap_interval(strata) == (0.5, 0.5)  # one cell per task: each task always drawn once
+
+
+def test_the_cpu_protocol_is_the_one_issue_18_asks_for():
+    from embodiedgpt.control.bc import evaluation_steps
+
+    config = protocol("cpu", "metaworld")
+    assert len(config.tasks) >= 3 and {"hammer-v3", "assembly-v3"} & set(config.tasks)
+    assert config.demos == (10, 25) and config.seeds >= 3 and config.episodes >= 25
+    assert len(evaluation_steps(config.bc)) > 1  # a checkpoint is chosen on validation resets
+    assert set(config.variants) == {"embodiedgpt", "no-closed-loop", "no-cot", "r3m"}

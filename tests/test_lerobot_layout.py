@@ -223,3 +223,15 @@ def test_our_writer_appends_to_a_folder_lerobot_edited(tmp_path):
     buffer.commit("c")
     assert sorted(p.name for p in tmp_path.glob("meta/episodes/*/*.parquet")) == ["file-000.parquet"]
     assert check_dataset(tmp_path) == [] and [len(e) for e in EpisodeDataset(tmp_path)] == [3, 4, 5]
+
+
+def test_image_stats_from_histograms_equal_numpys_on_the_pixels():
+    from embodiedgpt.data.episode_stats import vector_stats
+
+    frames = np.random.default_rng(3).integers(0, 256, (37, 20, 24, 3), dtype=np.uint8)
+    frames[:, :5] = 9  # many ties
+    fast = image_stats(frames)
+    direct = vector_stats(frames[sample_indices(37)].reshape(-1, 3).astype(np.float64) / 255)
+    for key, value in direct.items():
+        if key != "count":
+            np.testing.assert_allclose(fast[key].reshape(3), value, rtol=1e-12, atol=1e-12)

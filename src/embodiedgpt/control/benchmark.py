@@ -79,16 +79,27 @@ class BenchmarkConfig(Config):
         return problems + one_of(self, "precision", ("fp32", "bf16"))
 
 
-PROTOCOLS = ("paper", "quick")
+PROTOCOLS = ("paper", "cpu", "quick")
+CPU_TASKS = ("drawer-open-v3", "button-press-topdown-v3", "hammer-v3")  # hammer needs vision; the others barely
 
 
 def protocol(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
-    """`paper`: the full protocol; `quick`: two tasks, one view and seed, a few demonstrations, minutes on CPU."""
+    """`paper`: the full protocol; `cpu`: the protocol at CPU scale (issue 18: 3 Meta-World tasks, one of which
+    needs vision, 10 and 25 demonstrations, 3 seeds, 25 test resets, checkpoints chosen on 25 validation resets,
+    the paper's four methods; an hour or two on 2 cores with --workers 2); `quick`: two tasks, one view and seed,
+    a few demonstrations, minutes on CPU."""
     tasks = PAPER_TASKS.get(suite, ())
     if name == "paper":
         config = BenchmarkConfig(  # section 4.3 and appendix A: 100 random evaluations, only visual observations,
             suite, tuple(tasks), episodes=100, terminate_on_success=False, proprioception=False,
             demo_steps_after_success=None,  # demonstrations of the whole horizon (Meta-World 500, kitchen 50)
+        )  # fmt: skip
+    elif name == "cpu":
+        config = BenchmarkConfig(
+            suite, CPU_TASKS if suite == "metaworld" else tuple(tasks[:3]),
+            variants=("embodiedgpt", "no-closed-loop", "no-cot", "r3m"), views=("left",), seeds=3, episodes=25,
+            size=112, horizon=150 if suite == "metaworld" else None, precision="bf16", plan_tokens=128,
+            bc=BCConfig(steps=1500, eval_every=500), networks=NetworkConfig(resnet_image_size=64),
         )  # fmt: skip
     elif name == "quick":
         config = BenchmarkConfig(

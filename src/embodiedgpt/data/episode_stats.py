@@ -39,16 +39,38 @@ def sample_indices(length: int, least: int = 100, most: int = 10_000, power: flo
 
 def image_stats(frames: np.ndarray) -> Stats:
     """(T, H, W, 3) uint8 frames -> per-channel statistics of shape (3, 1, 1) in [0, 1]; `count` is the number
-    of sampled frames. Frames of 300 pixels a side or more are subsampled to about 150 first, as LeRobot does."""
+    of sampled frames. Frames of 300 pixels a side or more are subsampled to about 150 first, as LeRobot does.
+    Computed from each channel's 256-bin histogram: exact (the quantiles as numpy's linear interpolation gives
+    them), and without sorting a million pixel values per episode."""
     sampled = frames[sample_indices(len(frames))]
     height, width = sampled.shape[1:3]
     if max(height, width) >= 300:
         step = int(max(height, width) / 150)
         sampled = sampled[:, ::step, ::step]
-    pixels = sampled.reshape(-1, sampled.shape[-1]).astype(np.float64) / 255.0
-    stats = vector_stats(pixels)
-    shaped = {key: value.reshape(-1, 1, 1) for key, value in stats.items() if key != "count"}
-    return shaped | {"count": np.array([len(sampled)])}
+    channels = sampled.reshape(-1, sampled.shape[-1])
+    columns = [_histogram_stats(np.bincount(channels[:, c], minlength=256)) for c in range(channels.shape[1])]
+    stats = {key: np.array([column[key] for column in columns]).reshape(-1, 1, 1) / 255.0 for key in columns[0]}
+    return stats | {"count": np.array([len(sampled)])}
+
+
+def _histogram_stats(counts: np.ndarray) -> dict[str, float]:
+    """min, max, mean, std and the quantiles of integer values 0..255 given by their counts."""
+    values = np.arange(len(counts), dtype=np.float64)
+    total = counts.sum()
+    mean = float((values * counts).sum() / total)
+    stats = {
+        "min": float(values[counts > 0][0]),
+        "max": float(values[counts > 0][-1]),
+        "mean": mean,
+        "std": float(np.sqrt(((values - mean) ** 2 * counts).sum() / total)),
+    }
+    cumulative = np.cumsum(counts)
+    for key, q in QUANTILES.items():
+        position = q * (total - 1)
+        low, high = int(np.floor(position)), int(np.ceil(position))
+        below, above = np.searchsorted(cumulative, [low + 1, high + 1])  # the values at sorted ranks low, high
+        stats[key] = float(below + (position - low) * (above - below))
+    return stats
 
 
 def aggregate(episodes: Sequence[Stats]) -> Stats:
