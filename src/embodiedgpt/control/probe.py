@@ -9,8 +9,10 @@ pulled, a button pressed), read from the privileged environment state. The featu
     z_global              the ResNet's pooled features (what every variant also gets; r3m's alone)
     pixels                the frame at `pixels` x `pixels`, as a floor
 
-Cross-validated by episode (GroupKFold: no episode has frames on both sides), standardised features, the ridge
-strength chosen per feature set and target among `alphas` by the same folds' R^2. A probe on first frames alone
+Cross-validated by episode (GroupKFold: no episode has frames on both sides); each feature is centred and the
+feature set scaled as a whole to unit variance (standardising each feature would blow up the near-constant
+background pixels of a held-out episode); the ridge strength is chosen per feature set and target among `alphas`
+by the same folds' R^2. A probe on first frames alone
 says nothing here: with random resets every feature set, small pixels included, decodes the object's position.
 Meta-World only: its environment state holds the hand (0:3) and the object (4:7) positions.
 """
@@ -44,7 +46,7 @@ class ProbeConfig(Config):
     stride: int = 5  # every how many steps a frame is probed
     folds: int = 5
     pixels: int = 28
-    alphas: tuple[float, ...] = (0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
+    alphas: tuple[float, ...] = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)  # the features have unit total variance
     max_episodes: int | None = None  # per task; None: all
     batch_size: int = 32
 
@@ -128,10 +130,12 @@ def cross_validated_r2(
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
+    spread = float(np.sqrt(features.var(axis=0).sum()))
+    features = features / (spread if spread > 0 else 1.0)  # the set as a whole at unit total variance
     folds = GroupKFold(n_splits=min(config.folds, len(np.unique(groups))))
     scores = []
     for alpha in config.alphas:
-        model = make_pipeline(StandardScaler(), Ridge(alpha=alpha))
+        model = make_pipeline(StandardScaler(with_std=False), Ridge(alpha=alpha))
         predicted = cross_val_predict(model, features, targets, groups=groups, cv=folds)
         scores.append(r2_score(targets, predicted, multioutput="raw_values"))
     table = np.stack(scores)  # (alphas, targets)

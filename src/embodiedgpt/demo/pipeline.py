@@ -54,16 +54,17 @@ class DemoConfig(Config):
     size: int = 112
     model_preset: str = "demo"
     model_overrides: dict[str, Any] = field(default_factory=dict)
-    caption_steps: int = 160
+    caption_steps: int = 120
     grounding_stride: int = 6  # every how many steps a frame is captioned from the simulator's state (stage 1)
     grounding_questions: int = 60  # held-out grounded questions asked after training
-    probe_stride: int = 5
-    workers: int = 2  # control cells at once (spawned processes, an equal share of the cores each)
+    probe_stride: int = 8
+    probe_episodes: int = 15  # per task
+    workers: int = 1  # control cells at once (spawned processes; on 2 cores 2 workers were no faster)
     plan_steps: int = 70
     batch_size: int = 16
     lr: float = 1e-3
     plan_tokens: int = 128
-    bc_demos: tuple[int, ...] = (10, 25)
+    bc_demos: tuple[int, ...] = (25,)  # the paper's 25-demonstration column (10 too at the large scale)
     bc_steps: int = 600
     bc_eval_every: int | None = None  # None: only at the end (then the best is the final)
     eval_episodes: int = 8
@@ -89,7 +90,7 @@ class DemoConfig(Config):
             self.control_view in self.views, f"control_view {self.control_view!r} is not among {self.views}"
         )
         counts = ("caption_steps", "plan_steps", "batch_size", "plan_tokens", "bc_steps", "eval_episodes", "horizon",
-                  "grounding_stride", "grounding_questions", "probe_stride", "workers")  # fmt: skip
+                  "grounding_stride", "grounding_questions", "probe_stride", "probe_episodes", "workers")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
         problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
         return problems + one_of(self, "model_preset", sorted(MODEL_PRESETS))
@@ -124,8 +125,10 @@ SCALES: dict[str, DemoConfig] = {
         size=224,
         caption_steps=1500,
         plan_steps=3000,
+        bc_demos=(10, 25),
         bc_steps=20_000,
         bc_eval_every=1000,
+        probe_episodes=30,
         eval_episodes=50,
         horizon=500,
         control_tasks=None,
@@ -260,7 +263,11 @@ class Demo:
             stage=3,
             out=str(train_dir / "plans"),
             init=str(first.final),
-            data=[f"egocot-shards:{world / 'egocot_train'}", f"egocot-shards:{world / 'egovqa_train'},weight=0.5"],
+            data=[  # the grounded questions stay in the mix, so that planning does not erase them
+                f"egocot-shards:{world / 'egocot_train'}",
+                f"egocot-shards:{world / 'egovqa_train'},weight=0.5",
+                f"llava:{world / 'grounded' / 'questions_train.json'},root={world / 'grounded' / 'images'},weight=0.3",
+            ],
             steps=c.plan_steps,
             extra_trainable=["vision", "language_model"],  # the former keeps its stage-1 reading, as in the paper
             **common,
@@ -355,7 +362,7 @@ class Demo:
             plan_tokens=c.plan_tokens, model=str(self.out / "model"),
         )  # fmt: skip
         datasets = {task: EpisodeDataset(self.out / "demos" / task) for task in c.tasks}
-        config = ProbeConfig(stride=c.probe_stride, max_episodes=c.episodes)
+        config = ProbeConfig(stride=c.probe_stride, max_episodes=min(c.probe_episodes, c.episodes))
         report = run_probe(build_extractor(policy), datasets, c.control_view, config, self.out / "probe", self.progress)
         return {"tasks": report["tasks"], "summary": summary(report["tasks"])}
 
