@@ -60,12 +60,12 @@ class DemoConfig(Config):
     probe_stride: int = 8
     probe_episodes: int = 15  # per task
     workers: int = 1  # control cells at once (spawned processes; on 2 cores 2 workers were no faster)
-    plan_steps: int = 70
+    plan_steps: int = 90
     batch_size: int = 16
     lr: float = 1e-3
     plan_tokens: int = 128
     bc_demos: tuple[int, ...] = (25,)  # the paper's 25-demonstration column (10 too at the large scale)
-    bc_steps: int = 600
+    bc_steps: int = 1000  # 600 was measured too few: r3m on drawer-open fell from 6 / 8 to 1 / 8 resets
     bc_eval_every: int | None = None  # None: only at the end (then the best is the final)
     eval_episodes: int = 8
     horizon: int = 120
@@ -266,7 +266,7 @@ class Demo:
             data=[  # the grounded questions stay in the mix, so that planning does not erase them
                 f"egocot-shards:{world / 'egocot_train'}",
                 f"egocot-shards:{world / 'egovqa_train'},weight=0.5",
-                f"llava:{world / 'grounded' / 'questions_train.json'},root={world / 'grounded' / 'images'},weight=0.3",
+                f"llava:{world / 'grounded' / 'questions_train.json'},root={world / 'grounded' / 'images'},weight=0.15",
             ],
             steps=c.plan_steps,
             extra_trainable=["vision", "language_model"],  # the former keeps its stage-1 reading, as in the paper
