@@ -1,0 +1,76 @@
+"""Paper-size decoding at batch 1 against this machine's memory-bandwidth bound (issue 21): the `paper` preset's
+language model (LLaMA-7B layout with the prefix adapter, bf16) decodes greedily from a KV cache; every token reads
+every weight once, so bytes of weights / measured bandwidth is the fastest a token can be.
+
+    python benchmarks/bench_paper_decode.py [--folder runs/paper-zeros] [--tokens 8] [--copy-gib 2]
+
+The weights are zeros (paper_folder.py writes them without memory); a matrix product takes as long on zeros as
+on any other values. Weights are read once before timing, so the first token does not pay for page faults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from paper_folder import write_zero_folder
+
+
+def bandwidth(gib: float, repeats: int = 3) -> float:
+    """Bytes per second of a large tensor copy (read + write counted), best of `repeats`."""
+    source = torch.ones(int(gib * 2**30) // 4, dtype=torch.float32)
+    target = torch.empty_like(source)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        target.copy_(source)
+        best = min(best, time.perf_counter() - start)
+    return 2 * source.numel() * 4 / best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--folder", type=Path, default=Path("runs/paper-zeros"))
+    parser.add_argument("--tokens", type=int, default=8)
+    parser.add_argument("--copy-gib", type=float, default=2.0)
+    args = parser.parse_args()
+    from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+
+    write_zero_folder(args.folder, dtype=torch.bfloat16)
+    rate = bandwidth(args.copy_gib)
+    model = EmbodiedGPTForConditionalGeneration.from_pretrained(args.folder, dtype=torch.bfloat16)
+    llm = model.language_model
+    weights = sum(p.numel() * p.element_size() for p in llm.parameters())
+    if model.adapter is not None:
+        weights += sum(p.numel() * p.element_size() for p in model.adapter.parameters())
+    with torch.no_grad():
+        for p in model.parameters():  # page every weight in before timing
+            p.sum()
+        ids = torch.ones(1, 16, dtype=torch.long)
+        out = llm(input_ids=ids, use_cache=True)
+        cache, step_times = out.past_key_values, []
+        token = out.logits[:, -1:].argmax(-1)
+        for _ in range(args.tokens):
+            start = time.perf_counter()
+            out = llm(input_ids=token, past_key_values=cache, use_cache=True)
+            step_times.append(time.perf_counter() - start)
+            cache, token = out.past_key_values, out.logits[:, -1:].argmax(-1)
+    per_token = sorted(step_times)[len(step_times) // 2]
+    bound = weights / rate
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(f"paper preset LLM + adapter, bf16, batch 1, {args.tokens} tokens after a 16-token prompt ({args.folder})")
+    print("| memory bandwidth GB/s | weights read per token GiB | bound s/token | measured s/token (median) | "
+          "tokens/s | of the bound | peak RSS GiB |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| {rate / 1e9:.1f} | {weights / 2**30:.2f} | {bound:.3f} | {per_token:.3f} | {1 / per_token:.2f} | "
+          f"{100 * bound / per_token:.0f} % | {peak / 2**30:.2f} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
