@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import io
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -37,3 +38,13 @@ def make_world(root: Path, preset: str = "tiny", seed: int = 0) -> tuple[Path, P
     )
     EmbodiedGPTPolicy(settings, model).save_pretrained(root / "policy")
     return root / "model", root / "policy"
+
+
+def served_world(root: Path, max_waiting: int = 8) -> tuple[Any, Any, Path]:
+    """(engine, action server, model folder) over a fresh `make_world` in `root`; close the action server after."""
+    from embodiedgpt.serving.actions import ActionServer
+    from embodiedgpt.serving.engine import Engine
+
+    model_dir, policy_dir = make_world(root)
+    engine = Engine.from_folder(model_dir, max_waiting=max_waiting)
+    return engine, ActionServer(engine, policy_dir), model_dir

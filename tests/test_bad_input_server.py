@@ -14,11 +14,9 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from embodiedgpt.serving.actions import ActionServer
 from embodiedgpt.serving.app import create_app
-from embodiedgpt.serving.engine import Engine
 from embodiedgpt.serving.inputs import Limits, array_to_json
-from serving_world import STATE_DIM, image, make_world, png_data_url
+from serving_world import STATE_DIM, image, png_data_url, served_world
 
 pytestmark = pytest.mark.bad_input
 
@@ -430,9 +428,7 @@ CASES: list[tuple[str, str, str, Any, int, str]] = [
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
     root = tmp_path_factory.mktemp("corpus")
-    model_dir, policy_dir = make_world(root)
-    engine = Engine.from_folder(model_dir)
-    actions = ActionServer(engine, policy_dir)
+    engine, actions, _ = served_world(root)
     (root / "images").mkdir()
     limits = Limits(
         max_new_tokens=16, max_body_bytes=300_000, max_image_side=SIDE, max_frames=8, local_image_root=root / "images"

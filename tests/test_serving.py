@@ -15,9 +15,9 @@ from embodiedgpt.inference import GenerationOptions, Visual, respond
 from embodiedgpt.processing.processor import Message
 from embodiedgpt.serving.actions import ActionServer
 from embodiedgpt.serving.app import create_app
-from embodiedgpt.serving.engine import Busy, Engine, streamed_text
+from embodiedgpt.serving.engine import Busy, streamed_text
 from embodiedgpt.serving.inputs import Limits, array_to_json
-from serving_world import ACTION_DIM, STATE_DIM, image, make_world, png_data_url
+from serving_world import ACTION_DIM, STATE_DIM, image, png_data_url, served_world
 
 TOKEN = "s3cret"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -28,9 +28,7 @@ EPS_DATA_URL = "data:image/png;base64," + base64.b64encode(EPS).decode()
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("serving")
-    model_dir, policy_dir = make_world(root)
-    engine = Engine.from_folder(model_dir)
-    actions = ActionServer(engine, policy_dir)
+    engine, actions, model_dir = served_world(root)
     (root / "images").mkdir()
     from PIL import Image
 

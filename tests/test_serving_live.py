@@ -19,11 +19,9 @@ import uvicorn
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
 
-from embodiedgpt.serving.actions import ActionServer
 from embodiedgpt.serving.app import create_app
-from embodiedgpt.serving.engine import Engine
 from embodiedgpt.serving.inputs import Limits
-from serving_world import STATE_DIM, image, make_world, png_data_url
+from serving_world import STATE_DIM, image, png_data_url, served_world
 
 TOKEN = "live-token"
 
@@ -49,9 +47,7 @@ def live(app):
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
-    model_dir, policy_dir = make_world(tmp_path_factory.mktemp("live"))
-    engine = Engine.from_folder(model_dir, max_waiting=64)
-    actions = ActionServer(engine, policy_dir)
+    engine, actions, _ = served_world(tmp_path_factory.mktemp("live"), max_waiting=64)
     app = create_app(engine, actions=actions, limits=Limits(max_new_tokens=8), token=TOKEN)
     yield {"engine": engine, "actions": actions, "app": app}
     actions.close()
