@@ -20,10 +20,20 @@ pytest.importorskip("metaworld")
 
 
 @pytest.mark.slow
-def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, model):
+def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, model, monkeypatch):
+    import embodiedgpt.control.benchmark as benchmark
+
+    evaluations: list[tuple[int, int]] = []  # (first reset's seed, resets) of every evaluation
+
+    def counted(*args, **kwargs):
+        evaluations.append((args[5], args[4]))
+        return evaluate(*args, **kwargs)
+
+    evaluate = benchmark.evaluate
+    monkeypatch.setattr(benchmark, "evaluate", counted)
     model.save_pretrained(tmp_path / "model")
     config = protocol(
-        "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"),
+        "quick", "metaworld", tasks=("drawer-open-v3",), model=str(tmp_path / "model"), validation_episodes=1,
         variants=("embodiedgpt", "no-cot", "r3m"), demos=(2,), seeds=2, episodes=2, horizon=40, num_envs=1,
         plan_tokens=8, bc=BCConfig(steps=300, eval_every=150), terminate_on_success=False, proprioception=False,
         networks=NetworkConfig(resnet_layout="tiny", resnet_image_size=64),
@@ -33,8 +43,11 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
     assert report["skipped"] == {"no-cot": "variant no-cot needs --caption-model (a saved EmbodiedGPT folder)"}
     assert "randomly initialised tiny" in report["global_encoder"]
     cells = report["cells"]
-    assert sorted((c["variant"], c["seed"]) for c in cells) == [("embodiedgpt", 0), ("embodiedgpt", 1), ("r3m", 0),
-                                                                ("r3m", 1)]  # fmt: skip
+    assert [(c["variant"], c["seed"]) for c in cells] == [("embodiedgpt", 0), ("r3m", 0), ("embodiedgpt", 1),
+                                                          ("r3m", 1)]  # seed by seed  # fmt: skip
+    for seed in (0, 0, 1, 1):  # two checkpoints on 1 validation reset, the chosen one on 2 test resets
+        assert evaluations[:3] == [(20_000 + 1000 * seed, 1)] * 2 + [(10_000 + 1000 * seed, 2)]
+        del evaluations[:3]
     for cell in cells:
         losses = [row["loss"] for row in cell["history"] if "loss" in row]
         assert losses[-1] < losses[0]  # behaviour cloning fits the demonstrations
@@ -149,5 +162,5 @@ def test_the_cpu_protocol_is_the_one_issue_18_asks_for():
     config = protocol("cpu", "metaworld")
     assert len(config.tasks) >= 3 and {"hammer-v3", "assembly-v3"} & set(config.tasks)
     assert config.demos == (10, 25) and config.seeds >= 3 and config.episodes >= 25
-    assert len(evaluation_steps(config.bc)) > 1  # a checkpoint is chosen on validation resets
+    assert len(evaluation_steps(config.bc)) > 1 and config.validation_episodes  # chosen on validation resets
     assert set(config.variants) == {"embodiedgpt", "no-closed-loop", "no-cot", "r3m"}

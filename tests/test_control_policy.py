@@ -251,3 +251,22 @@ def test_a_policy_on_a_random_global_encoder_reloads_with_that_encoder(tmp_path)
         EmbodiedGPTPolicy.from_pretrained(tmp_path)
     with pytest.raises(ValueError, match="needs an EmbodiedGPT model folder"):
         EmbodiedGPTPolicy(EmbodiedGPTPolicyConfig())
+
+
+def test_a_reset_planned_again_reuses_its_greedy_plan(model, monkeypatch):
+    import embodiedgpt.control.features as features
+
+    replies: list[str] = []
+
+    def respond(*args, **kwargs):
+        replies.append(f"plan {len(replies)}")
+        return replies[-1]
+
+    monkeypatch.setattr(features, "respond", respond)
+    extractor = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model)
+    frame, other = _obs()[image_key("left")]
+    assert extractor.plan(frame, "open the drawer") == "plan 0"
+    assert extractor.plan(frame.copy(), "open the drawer") == "plan 0"  # same pixels: remembered
+    assert extractor.plan(other, "open the drawer") == "plan 1"
+    assert extractor.plan(frame, "press the button") == "plan 2"  # the task is part of the key
+    assert len(replies) == 3

@@ -49,7 +49,8 @@ class BenchmarkConfig(Config):
     demos: tuple[int, ...] = (10, 25)
     views: tuple[str, ...] = ("left", "right")
     seeds: int = 5
-    episodes: int = 50  # evaluation episodes at each evaluation
+    episodes: int = 50  # test resets of the chosen policy
+    validation_episodes: int | None = None  # resets of each evaluation that chooses the checkpoint (None: episodes)
     size: int = 224
     horizon: int | None = None  # None: the suite's (Meta-World 500, kitchen 50 / 80)
     terminate_on_success: bool = True  # False: every episode runs its whole horizon (the paper's protocol)
@@ -72,6 +73,8 @@ class BenchmarkConfig(Config):
                      if name not in VARIANTS]  # fmt: skip
         problems += rule(bool(self.tasks and self.demos and self.views), "tasks, demos and views must not be empty")
         problems += at_least(self, 1, "seeds", "episodes", "num_envs", "plan_tokens") + at_least(self, 8, "size")
+        if self.validation_episodes is not None:
+            problems += at_least(self, 1, "validation_episodes")
         problems += rule(all(n >= 1 for n in self.demos), f"demos must each be >= 1, got {self.demos}")
         if self.horizon is not None:
             problems += at_least(self, 1, "horizon")
@@ -86,7 +89,8 @@ CPU_TASKS = ("drawer-open-v3", "button-press-topdown-v3", "hammer-v3")  # hammer
 def protocol(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
     """`paper`: the full protocol; `cpu`: the protocol at CPU scale (issue 18: 3 Meta-World tasks, one of which
     needs vision, 10 and 25 demonstrations, 3 seeds, 25 test resets, checkpoints chosen on 25 validation resets,
-    the paper's four methods; an hour or two on 2 cores with --workers 2); `quick`: two tasks, one view and seed,
+    the paper's four methods; checkpoints after 750 and 1500 steps chosen on 10 validation resets; about 3 minutes
+    a cell, 72 cells, on 2 cores); `quick`: two tasks, one view and seed,
     a few demonstrations, minutes on CPU."""
     tasks = PAPER_TASKS.get(suite, ())
     if name == "paper":
@@ -98,8 +102,9 @@ def protocol(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
         config = BenchmarkConfig(
             suite, CPU_TASKS if suite == "metaworld" else tuple(tasks[:3]),
             variants=("embodiedgpt", "no-closed-loop", "no-cot", "r3m"), views=("left",), seeds=3, episodes=25,
-            size=112, horizon=150 if suite == "metaworld" else None, precision="bf16", plan_tokens=128,
-            bc=BCConfig(steps=1500, eval_every=500), networks=NetworkConfig(resnet_image_size=64),
+            validation_episodes=10, num_envs=5, size=112, horizon=150 if suite == "metaworld" else None,
+            precision="bf16", plan_tokens=128, bc=BCConfig(steps=1500, eval_every=750),
+            networks=NetworkConfig(resnet_image_size=64),
         )  # fmt: skip
     elif name == "quick":
         config = BenchmarkConfig(
@@ -124,13 +129,15 @@ class Cell:
 
 
 def cells(config: BenchmarkConfig) -> list[Cell]:
+    """Seed by seed: a benchmark stopped part-way holds whole tables of its first seeds, every variant side by
+    side on the same resets, rather than every seed of its first variants."""
     return [
         Cell(v, t, view, n, s)
-        for v in config.variants
+        for s in range(config.seeds)
+        for n in config.demos
         for t in config.tasks
         for view in config.views
-        for n in config.demos
-        for s in range(config.seeds)
+        for v in config.variants
     ]
 
 
@@ -259,10 +266,10 @@ def _run_cell(
     bc = replace(config.bc, seed=cell.seed)
     select = len(evaluation_steps(bc)) > 1  # a choice among checkpoints is made on validation resets only
 
-    def run(trained: EmbodiedGPTPolicy, seed: int, folder: Path) -> list[int]:
+    def run(trained: EmbodiedGPTPolicy, seed: int, folder: Path, episodes: int) -> list[int]:
         """The policy's successes (1 / 0) on `episodes` resets from `seed`."""
         result = evaluate(
-            trained, config.suite, cell.task, cell.view, config.episodes, seed, size=config.size,
+            trained, config.suite, cell.task, cell.view, episodes, seed, size=config.size,
             num_envs=config.num_envs, out=folder, max_videos=1, horizon=config.horizon, progress=False,
             terminate_on_success=config.terminate_on_success,
         )  # fmt: skip
@@ -275,12 +282,15 @@ def _run_cell(
 
     def evaluate_policy(trained: EmbodiedGPTPolicy) -> float:
         rollouts.append(directory / "evals" / f"{len(rollouts):03d}")
-        outcomes.append(run(trained, validation_seed if select else test_seed, rollouts[-1]))
+        if select:
+            outcomes.append(run(trained, validation_seed, rollouts[-1], config.validation_episodes or config.episodes))
+        else:
+            outcomes.append(run(trained, test_seed, rollouts[-1], config.episodes))
         return float(np.mean(outcomes[-1]))
 
     result = train_policy(policy, demos, bc, evaluate_policy, progress=progress)
     if select:  # the chosen (best on validation) policy, once, on the test resets
-        test_episodes = run(policy, test_seed, directory / "eval")
+        test_episodes = run(policy, test_seed, directory / "eval", config.episodes)
     else:  # one evaluation: nothing was chosen, it ran on the test resets
         rollouts[-1].rename(directory / "eval")
         test_episodes = outcomes[-1]

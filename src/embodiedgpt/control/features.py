@@ -17,6 +17,7 @@ behaviour cloning and in rollouts alike, and cached.
 from __future__ import annotations
 
 import copy
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -62,6 +63,7 @@ def variant(name: str) -> Variant:
 
 
 FINETUNE = ("none", "queries", "queries+projection")
+PLAN_MEMO = 4096  # plans remembered per extractor (a few hundred bytes each)
 
 
 def check_former_reads_text(spec: Variant, text_input: bool) -> None:
@@ -146,6 +148,7 @@ class FeatureExtractor:
         self.projected = projected
         self.dtype = dtype
         self.plan_tokens = plan_tokens
+        self._plans: dict[tuple[str, str], str] = {}  # (first frame's digest, task) -> plan: greedy, so exact
 
     @property
     def dim(self) -> int:
@@ -163,6 +166,15 @@ class FeatureExtractor:
         assert self.model is not None and self.model.processor is not None
         if observation.ndim != 3:
             raise ValueError(f"a plan is made from one observation (H, W, 3), got shape {observation.shape}")
+        key = (hashlib.sha256(np.ascontiguousarray(observation).tobytes()).hexdigest(), task)
+        if key not in self._plans:  # the same reset is planned again at every evaluation of a benchmark cell
+            if len(self._plans) >= PLAN_MEMO:
+                self._plans.clear()
+            self._plans[key] = self._generate_plan(observation, task)
+        return self._plans[key]
+
+    def _generate_plan(self, observation: np.ndarray, task: str) -> str:
+        assert self.model is not None and self.model.processor is not None
         visual = Visual(self.model.processor.preprocess_images(observation), "image")
         conversation = [Message("human", plan_question(task))]
         reply = respond(self.model, conversation, visual, GenerationOptions(max_new_tokens=self.plan_tokens))
