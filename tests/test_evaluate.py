@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from embodiedgpt.control import evaluate as evaluation
 from embodiedgpt.control.benchmark_report import success_bar_chart, success_table
 from embodiedgpt.control.evaluate import EVAL_INFO, EpisodeResult, EvalResult, RandomPolicy, evaluate
 from embodiedgpt.envs import make_expert
@@ -52,6 +53,25 @@ def test_per_env_policies_are_copies_and_results_match_a_single_env():
     assert policy.steps == 0  # the original was copied, never stepped
     assert [e.steps for e in two.episodes] == [7, 7, 7]
     assert [(e.seed, e.success) for e in two.episodes] == [(e.seed, e.success) for e in one.episodes]
+
+
+def test_kept_envs_are_reused_and_give_the_fresh_envs_results():
+    expert = make_expert("metaworld", "drawer-open-v3")
+    settings = {"size": 16, "horizon": 60, "num_envs": 2, "progress": False}
+    fresh = evaluate(expert, "metaworld", "drawer-open-v3", "left", 3, seed=3, **settings)
+    try:
+        kept = [evaluate(expert, "metaworld", "drawer-open-v3", "left", 3, seed=s, keep_envs=True, **settings)
+                for s in (9, 3)]  # fmt: skip
+        assert len(evaluation._KEPT) == 1
+        envs = next(iter(evaluation._KEPT.values()))
+        evaluate(expert, "metaworld", "drawer-open-v3", "left", 2, seed=3, keep_envs=True, **settings)
+        assert next(iter(evaluation._KEPT.values())) is envs  # the same processes, a third time
+    finally:
+        evaluation.close_kept_envs()
+    assert not evaluation._KEPT
+    steps = [(e.seed, e.steps, e.success) for e in fresh.episodes]
+    assert [(e.seed, e.steps, e.success) for e in kept[1].episodes] == steps  # after other resets: no trace of them
+    assert [e.seed for e in kept[0].episodes] == [9, 10, 11]
 
 
 def test_bad_counts_are_errors():

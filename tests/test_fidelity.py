@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from embodiedgpt.control.bc import demonstration_features
+from embodiedgpt.control.bc import SharedParts, demonstration_features
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
 from embodiedgpt.data.examples import conversation_for
@@ -83,6 +83,28 @@ def test_a_demonstration_replayed_as_a_rollout_gets_the_same_plan_and_features(m
     torch.testing.assert_close(policy.extractor.features(observed), demos.features[:1])  # ... and features
     with pytest.raises(ValueError, match="a plan is made from one observation"):
         policy.extractor.plan(frames[:8], "open the drawer")
+
+
+def test_variants_sharing_encoder_outputs_get_exactly_their_own_features(model, tmp_path, monkeypatch):
+    frames = np.random.default_rng(1).integers(0, 255, (40, 40, 40, 3), dtype=np.uint8)  # two chunks of frames
+    shared = SharedParts(tmp_path / "tokens", tmp_path / "global")
+    alone = {}
+    for name in ("embodiedgpt", "no-closed-loop", "r3m"):
+        extractor = FeatureExtractor(name, GlobalEncoder(TINY), model if name != "r3m" else None, plan_tokens=6)
+        alone[name] = demonstration_features(_Dataset(frames), [0], "left", extractor, tmp_path / name, progress=False)
+    first = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model, plan_tokens=6)
+    computed = demonstration_features(
+        _Dataset(frames), [0], "left", first, tmp_path / "a", shared=shared, progress=False
+    )
+    assert torch.equal(computed.features, alone["embodiedgpt"].features)
+    for name in ("no-closed-loop", "r3m"):  # these read the stored tokens and z_global: no encoder runs
+        reader = FeatureExtractor(name, GlobalEncoder(TINY), model if name != "r3m" else None)
+        monkeypatch.setattr(reader, "visual_tokens", lambda images: pytest.fail("the ViT ran again"))
+        monkeypatch.setattr(reader, "global_features", lambda images: pytest.fail("the ResNet ran again"))
+        read = demonstration_features(_Dataset(frames), [0], "left", reader, tmp_path / f"b-{name}", shared=shared,
+                                      progress=False)  # fmt: skip
+        assert torch.equal(read.features, alone[name].features)
+    assert not torch.equal(alone["embodiedgpt"].features, alone["no-closed-loop"].features)  # the plan matters
 
 
 def test_frozen_modules_stay_in_eval_mode_while_the_stage_trains(make_model):

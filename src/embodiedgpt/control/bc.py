@@ -12,6 +12,7 @@ import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from embodiedgpt.configuration import Config, at_least, greater_than, seed_range
-from embodiedgpt.control.features import FeatureExtractor
+from embodiedgpt.control.features import FeatureExtractor, Observation
 from embodiedgpt.control.policy import EmbodiedGPTPolicy
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.fileio import atomic_write
@@ -37,6 +38,7 @@ from embodiedgpt.keys import (
 )
 
 LOG_EVERY = 100
+CHUNK = 32  # frames through the encoders at once
 
 
 @dataclass(frozen=True)
@@ -87,15 +89,59 @@ def fingerprint(extractor: FeatureExtractor, camera: str, extra: dict[str, Any])
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _episode_tensors(extractor: FeatureExtractor, frames: np.ndarray, text: str | None, parts: bool) -> dict:
-    """Features (or, with `parts`, visual tokens and z_global) of every frame, 32 at a time."""
-    chunks = [
-        extractor.observe(frames[i : i + 32], [text] * len(frames[i : i + 32])) for i in range(0, len(frames), 32)
-    ]
-    if not parts:
-        return {"features": torch.cat([extractor.features(o) for o in chunks])}
-    tokens = torch.cat([o.tokens for o in chunks]).half()  # type: ignore[misc]
-    return {"features": torch.cat([o.global_features for o in chunks]), "tokens": tokens}
+@dataclass(frozen=True)
+class SharedParts:
+    """Where encoder outputs that several variants share are kept, per episode: the visual tokens of one model
+    (embodiedgpt and no-closed-loop read the same ViT) and the z_global of one global encoder (every variant's),
+    each in the extractor's precision, so a variant reading them computes exactly what it would compute itself."""
+
+    tokens: Path | None  # None: not shared (the variant has no former, or no other variant reads its model)
+    global_features: Path
+
+    def load(
+        self, extractor: FeatureExtractor, index: int, frames: np.ndarray
+    ) -> tuple[torch.Tensor | None, torch.Tensor]:
+        name = f"episode_{index:06d}.safetensors"
+        tokens = None
+        if extractor.model is not None:
+            encode = partial(_chunked, extractor.visual_tokens, frames)
+            tokens = encode() if self.tokens is None else _stored(self.tokens / name, encode)
+        return tokens, _stored(self.global_features / name, partial(_chunked, extractor.global_features, frames))
+
+
+def _chunked(encode: Callable[[np.ndarray], torch.Tensor | None], frames: np.ndarray) -> torch.Tensor:
+    return torch.cat([encode(frames[i : i + CHUNK]) for i in range(0, len(frames), CHUNK)])  # type: ignore[misc]
+
+
+def _stored(path: Path, compute: Callable[[], torch.Tensor]) -> torch.Tensor:
+    if path.is_file():
+        return load_file(str(path))["value"]
+    value = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as tmp:
+        save_file({"value": value.contiguous()}, str(tmp))
+    return value
+
+
+@torch.no_grad()
+def _episode_tensors(
+    extractor: FeatureExtractor, frames: np.ndarray, text: str | None, parts: bool, shared: SharedParts | None, i: int
+) -> dict:
+    """Features (or, with `parts`, visual tokens and z_global) of every frame, CHUNK at a time."""
+    if shared is not None:
+        tokens, global_features = shared.load(extractor, i, frames)
+    else:
+        tokens = _chunked(extractor.visual_tokens, frames) if extractor.model is not None else None
+        global_features = _chunked(extractor.global_features, frames)
+    if parts:
+        return {"features": global_features, "tokens": tokens.half()}  # type: ignore[union-attr]
+    features = []
+    for start in range(0, len(frames), CHUNK):
+        rows = slice(start, start + CHUNK)
+        ids, mask = extractor.encode_texts([text] * len(frames[rows]))
+        chunk = tokens[rows] if tokens is not None else None
+        features.append(extractor.features(Observation(chunk, ids, mask, global_features[rows])))
+    return {"features": torch.cat(features)}
 
 
 def demonstration_features(
@@ -106,10 +152,12 @@ def demonstration_features(
     cache: Path,
     *,
     parts: bool = False,
+    shared: SharedParts | None = None,
     progress: bool = True,
 ) -> Demonstrations:
     """The features of `episodes` (with `parts`: visual tokens and z_global, to fine-tune the instance encoder),
-    from the cache where present; an episode is written whole or not at all."""
+    from the cache where present; an episode is written whole or not at all. With `shared`, the encoders' outputs
+    are read from (or left in) the folders other variants share."""
     if parts and extractor.instance is None:
         raise ValueError(f"variant {extractor.variant.name} has no Embodied-former to fine-tune")
     cache.mkdir(parents=True, exist_ok=True)
@@ -121,7 +169,7 @@ def demonstration_features(
             episode = dataset.episode(index, [camera])
             frames = episode.images[camera]
             text = extractor.text_for(frames[0], episode.task)  # what a rollout of this reset plans from
-            tensors = _episode_tensors(extractor, frames, text, parts)
+            tensors = _episode_tensors(extractor, frames, text, parts, shared, index)
             tensors |= {"state": torch.from_numpy(episode.state), "action": torch.from_numpy(episode.action)}
             with atomic_write(path) as tmp:
                 save_file(tensors, str(tmp), metadata={"text": json.dumps(text)})

@@ -4,12 +4,14 @@ Cell by cell, resumable: a cell with its result.json is never run again.
 
     OUT/demos/<task>/                 the expert demonstrations (recorded once, all views, resumable)
     OUT/cache/<task>/<fingerprint>/   per-episode features of one variant and view
+    OUT/cache/<task>/{tokens,global}/<digest>/   encoder outputs the variants share (bc.SharedParts)
     OUT/cells/<variant>/<task>/<view>/demos-<n>/seed-<s>/   result.json, policy/, eval/ (its final rollouts)
     OUT/table.md, table.csv, results.json, success_<suite>.png, videos/{best,worst}.mp4
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from dataclasses import asdict, dataclass, field, replace
@@ -19,10 +21,17 @@ from typing import Any
 import numpy as np
 
 from embodiedgpt.configuration import Config, at_least, one_of, rule
-from embodiedgpt.control.bc import BCConfig, demonstration_features, evaluation_steps, fingerprint, train_policy
+from embodiedgpt.control.bc import (
+    BCConfig,
+    SharedParts,
+    demonstration_features,
+    evaluation_steps,
+    fingerprint,
+    train_policy,
+)
 from embodiedgpt.control.benchmark_report import write_benchmark_report
 from embodiedgpt.control.cell_runners import run_cells
-from embodiedgpt.control.evaluate import evaluate
+from embodiedgpt.control.evaluate import close_kept_envs, evaluate
 from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, check_former_reads_text, variant
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig, build_extractor
 from embodiedgpt.control.record import RecordConfig, record
@@ -192,7 +201,10 @@ def run_benchmark(
     for task in config.tasks:  # recorded (or checked) once, before any cell
         _demonstrations(config, task, out, progress)
     todo = [c for c in cells(config) if not (c.path(out) / "result.json").is_file()]
-    skipped = run_cells(run_one_cell, config, todo, out, workers=workers, runner=runner, progress=progress)
+    try:
+        skipped = run_cells(run_one_cell, config, todo, out, workers=workers, runner=runner, progress=progress)
+    finally:
+        close_kept_envs()  # the sequential runner's (a worker's close when it exits)
     results = [json.loads((c.path(out) / "result.json").read_text()) for c in cells(config)
                if (c.path(out) / "result.json").is_file()]  # fmt: skip
     encoder = (
@@ -254,7 +266,10 @@ def _run_cell(
     cache = out / "cache" / cell.task / fingerprint(extractor, cell.view, identity)
     tune = config.finetune != "none" and extractor.instance is not None
     episodes = list(range(cell.demos))
-    demos = demonstration_features(dataset, episodes, cell.view, extractor, cache, parts=tune, progress=progress)
+    shared = _shared_parts(config, settings, extractor, out / "cache" / cell.task)
+    demos = demonstration_features(
+        dataset, episodes, cell.view, extractor, cache, parts=tune, shared=shared, progress=progress
+    )
     policy_settings = replace(
         settings, finetune=config.finetune if tune else "none",
         state_dim=demos.state.shape[1] if config.proprioception else 0, action_dim=demos.action.shape[1],
@@ -271,7 +286,7 @@ def _run_cell(
         result = evaluate(
             trained, config.suite, cell.task, cell.view, episodes, seed, size=config.size,
             num_envs=config.num_envs, out=folder, max_videos=1, horizon=config.horizon, progress=False,
-            terminate_on_success=config.terminate_on_success,
+            terminate_on_success=config.terminate_on_success, keep_envs=True,
         )  # fmt: skip
         return [int(e.success) for e in result.episodes]
 
@@ -301,6 +316,24 @@ def _run_cell(
     row["plans"] = demos.texts[:3]
     row["folder"] = str(directory.relative_to(out))
     write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done
+
+
+def _shared_parts(
+    config: BenchmarkConfig, settings: EmbodiedGPTPolicyConfig, extractor: FeatureExtractor, root: Path
+) -> SharedParts:
+    """The folders of the encoder outputs this variant shares: z_global with every variant on the same global
+    encoder, the visual tokens with the other variants that read the same model (kept only where one does: they
+    are the large part)."""
+    precision = {"camera": settings.camera, "dtype": str(extractor.dtype)}
+    folders = [policy_config(config, v).model for v in config.variants if variant(v).uses_former]
+    tokens = None
+    if extractor.model is not None and folders.count(settings.model) > 1:
+        tokens = root / "tokens" / _digest(precision | {"model": settings.model})
+    return SharedParts(tokens, root / "global" / _digest(precision | {"networks": asdict(settings.networks)}))
+
+
+def _digest(key: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _jsonable(config: BenchmarkConfig) -> dict[str, Any]:

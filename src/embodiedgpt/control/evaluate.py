@@ -11,6 +11,7 @@ at the last step of a 500-step episode: pass `terminate_on_success=False` and re
 
 from __future__ import annotations
 
+import atexit
 import copy
 import json
 from collections.abc import Callable, Sequence
@@ -104,24 +105,29 @@ def evaluate(
     terminate_on_success: bool = True,
     horizon: int | None = None,
     progress: bool = True,
+    keep_envs: bool = False,
 ) -> EvalResult:
     """Success rate of `policy` (`reset()` / `select_action(obs)`) on `episodes` fresh resets. With `out`, writes
-    `eval_info.json` and the first `max_videos` rollouts as mp4 there."""
-    import gymnasium as gym
-
+    `eval_info.json` and the first `max_videos` rollouts as mp4 there. With `keep_envs`, the env processes stay for
+    the next call with the same settings (every episode is reset with its seed, so results do not change; starting
+    them costs seconds a call); `close_kept_envs` ends them, as does the interpreter's exit."""
     if episodes < 1 or num_envs < 1:
         raise ValueError(f"episodes {episodes} and num_envs {num_envs}: expected at least 1 each")
     num_envs = min(num_envs, episodes)
     options: dict[str, Any] = {"terminate_on_success": terminate_on_success}
     if horizon is not None:
         options["horizon"] = horizon
-    factory = partial(make_env, suite, task, camera, size, **options)
-    vector_cls = gym.vector.AsyncVectorEnv if num_envs > 1 else gym.vector.SyncVectorEnv
-    # spawn, not fork: a forked worker inherits the parent's EGL/OpenGL state and can hang on its first render.
-    # Shared memory stays on: without it gymnasium 1.4's worker does not clear its autoreset flag on reset(), and
-    # the first step of the next round would be an autoreset instead of a step.
-    extra: dict[str, Any] = {"context": "spawn"} if num_envs > 1 else {}
-    envs = vector_cls([factory] * num_envs, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP, **extra)
+    key = (suite, task, camera, size, tuple(sorted(options.items())), num_envs)
+    envs = _KEPT.get(key) if keep_envs else None
+    if envs is None:
+        envs = _vector_envs(partial(make_env, suite, task, camera, size, **options), num_envs)
+        if keep_envs:
+            close_kept_envs()  # one set kept at a time: each holds num_envs processes
+            _KEPT[key] = envs
+            # registered now, after mujoco's own exit handler (they run last-in first-out): an in-process
+            # renderer must be closed before mujoco terminates EGL
+            atexit.unregister(close_kept_envs)
+            atexit.register(close_kept_envs)
     out_dir = Path(out) if out is not None else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -136,12 +142,35 @@ def evaluate(
             result.episodes.extend(round_results)
             bar.update(count)
         bar.close()
-    finally:
+    except BaseException:  # a round broken off leaves its envs mid-episode: never reuse them
+        _KEPT.pop(key, None)
+        envs.close()
+        raise
+    if not keep_envs:
         envs.close()
     if out_dir is not None:
         info = result.to_dict() | {"environment": run_environment(), "size": size, "horizon": horizon}
         (out_dir / EVAL_INFO).write_text(json.dumps(info, indent=2) + "\n")
     return result
+
+
+_KEPT: dict[tuple[Any, ...], Any] = {}  # settings -> the vector env kept by evaluate(keep_envs=True)
+
+
+def close_kept_envs() -> None:
+    while _KEPT:
+        _KEPT.popitem()[1].close()
+
+
+def _vector_envs(factory: Callable[[], Any], num_envs: int) -> Any:
+    import gymnasium as gym
+
+    vector_cls = gym.vector.AsyncVectorEnv if num_envs > 1 else gym.vector.SyncVectorEnv
+    # spawn, not fork: a forked worker inherits the parent's EGL/OpenGL state and can hang on its first render.
+    # Shared memory stays on: without it gymnasium 1.4's worker does not clear its autoreset flag on reset(), and
+    # the first step of the next round would be an autoreset instead of a step.
+    extra: dict[str, Any] = {"context": "spawn"} if num_envs > 1 else {}
+    return vector_cls([factory] * num_envs, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP, **extra)
 
 
 def _run_round(

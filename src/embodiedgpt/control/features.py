@@ -195,15 +195,22 @@ class FeatureExtractor:
         return encoded["former_input_ids"], encoded["former_attention_mask"]
 
     @torch.no_grad()
-    def observe(self, images: np.ndarray | torch.Tensor, texts: Sequence[str | None]) -> Observation:
+    def visual_tokens(self, images: np.ndarray | torch.Tensor) -> torch.Tensor | None:
+        """The frozen ViT's tokens (B, L, Dv) of images (B, H, W, 3) uint8; None without a former."""
+        if self.model is None:
+            return None
+        assert self.model.processor is not None
         batch = torch.as_tensor(np.asarray(images)).permute(0, 3, 1, 2)  # (B, 3, H, W) uint8
-        tokens = None
-        if self.model is not None:
-            processor = self.model.processor
-            assert processor is not None
-            tokens = self.model.encode_visual(processor.preprocess_images(list(batch)).to(self.dtype))
+        return self.model.encode_visual(self.model.processor.preprocess_images(list(batch)).to(self.dtype))
+
+    @torch.no_grad()
+    def global_features(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """z_global (B, G) of images (B, H, W, 3) uint8."""
+        return self.global_encoder(torch.as_tensor(np.asarray(images)).permute(0, 3, 1, 2))
+
+    def observe(self, images: np.ndarray | torch.Tensor, texts: Sequence[str | None]) -> Observation:
         text_ids, text_mask = self.encode_texts(texts)
-        return Observation(tokens, text_ids, text_mask, self.global_encoder(batch))
+        return Observation(self.visual_tokens(images), text_ids, text_mask, self.global_features(images))
 
     def features(self, observation: Observation, instance: InstanceEncoder | None = None) -> torch.Tensor:
         """[z_instance, z_global]; `instance` replaces the frozen encoder with a fine-tuned copy."""

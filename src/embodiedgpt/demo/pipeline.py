@@ -1,7 +1,8 @@
 """`embodiedgpt demo`: the whole EmbodiedGPT loop on a world the demo builds itself, in phases that each leave their
 result in OUT/phases/<phase>.json (a rerun skips finished phases; every phase resumes its own partial work too).
 
-    record    scripted-expert demonstrations in Meta-World, two views, with each episode's ground-truth plan
+    record    scripted-expert demonstrations in Meta-World (the standard scale records the control view alone, the
+              large one two views), with each episode's ground-truth plan
     egocot    EgoCOT and EgoVQA built from them by the project's builders (the expert's plans stand in for the LLM)
     train     a tokenizer and the model from scratch with the project's trainer: captions (stage-1 style), then
               chain-of-thought planning and VQA on the 8-keyframe clips (stage-3 style), and beside it the same
@@ -68,6 +69,7 @@ class DemoConfig(Config):
     bc_steps: int = 1000  # 600 was measured too few: r3m on drawer-open fell from 6 / 8 to 1 / 8 resets
     bc_eval_every: int | None = None  # None: only at the end (then the best is the final)
     eval_episodes: int = 8
+    eval_envs: int = 4  # env processes at once: the policy's encoders run on batches this large
     horizon: int = 120
     control_view: str = "left"
     variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "no-cot", "r3m")
@@ -89,8 +91,9 @@ class DemoConfig(Config):
         problems += rule(
             self.control_view in self.views, f"control_view {self.control_view!r} is not among {self.views}"
         )
-        counts = ("caption_steps", "plan_steps", "batch_size", "plan_tokens", "bc_steps", "eval_episodes", "horizon",
-                  "grounding_stride", "grounding_questions", "probe_stride", "probe_episodes", "workers")  # fmt: skip
+        counts = ("caption_steps", "plan_steps", "batch_size", "plan_tokens", "bc_steps", "eval_episodes", "eval_envs",
+                  "horizon", "grounding_stride", "grounding_questions", "probe_stride", "probe_episodes",
+                  "workers")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
         problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
         return problems + one_of(self, "model_preset", sorted(MODEL_PRESETS))
@@ -98,7 +101,7 @@ class DemoConfig(Config):
 
 # the demo's scales (named apart from the model presets: a scale picks the world, the steps and a model preset)
 SCALES: dict[str, DemoConfig] = {
-    "standard": DemoConfig(),
+    "standard": DemoConfig(views=("left",)),  # the control view: the right one would cost 30 s of recording
     "smoke": DemoConfig(
         tasks=("drawer-open-v3", "button-press-topdown-v3"),
         episodes=3,
@@ -218,10 +221,11 @@ class Demo:
         ):
             captions, questions = [], []
             for task in c.tasks:
-                rows = grounded_frames(EpisodeDataset(self.out / "demos" / task), task, episodes, c.control_view,
-                                       c.grounding_stride, world / "grounded" / "images")  # fmt: skip
-                captions += rows[0]
-                questions += rows[1]
+                for view in c.views:  # grounded frames from every recorded view
+                    rows = grounded_frames(EpisodeDataset(self.out / "demos" / task), task, episodes, view,
+                                           c.grounding_stride, world / "grounded" / "images")  # fmt: skip
+                    captions += rows[0]
+                    questions += rows[1]
             write_text_atomic(
                 world / "grounded" / f"captions_{split}.jsonl", "".join(json.dumps(r) + "\n" for r in captions)
             )
@@ -381,6 +385,7 @@ class Demo:
             views=(c.control_view,),
             seeds=1,
             episodes=c.eval_episodes,
+            num_envs=c.eval_envs,
             size=c.size,
             horizon=c.horizon,
             precision=c.precision,

@@ -109,7 +109,7 @@ def grounded_frames(
         episode = dataset.episode(index, [camera])
         frames, states = episode.images[camera], episode.environment_state
         for t in range(0, len(frames), stride):
-            name = f"{video_uid(task, index)}_{t:04d}.png"
+            name = f"{video_uid(task, index)}_{camera}_{t:04d}.png"
             if not (out / name).is_file():
                 Image.fromarray(frames[t]).save(out / name)
             scene = describe(task, states[t], states[0])

@@ -77,7 +77,7 @@ class GlobalEncoder(nn.Module):
             with torch.random.fork_rng(devices=[]):  # not whatever the global generator holds at this moment
                 torch.manual_seed(config.resnet_seed)
                 self.resnet = ResNetModel(ResNetConfig(**RESNET_LAYOUTS[config.resnet_layout]))
-        self.resnet.to(memory_format=torch.channels_last)  # oneDNN's fast convolutions (3-4x in bf16 at batch 8)
+        self.resnet.to(memory_format=torch.channels_last)  # type: ignore[call-arg]  # oneDNN: 3-4x in bf16
         self.image_size = config.resnet_image_size
         self.mean: torch.Tensor
         self.std: torch.Tensor
