@@ -63,6 +63,37 @@ def test_prefix_attention_matches_an_independent_computation():
     torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-4)
 
 
+def test_prompt_keys_and_values_are_computed_once_per_set_of_weights(model, open_gates):
+    open_gates(model)
+    adapter, ids = model.adapter, torch.randint(6, 400, (1, 8))
+    projections = [model.language_model.model.layers[adapter.first_layer + i].self_attn.k_proj
+                   for i in range(adapter.num_layers)]  # fmt: skip
+    calls = []
+    hooks = [p.register_forward_hook(lambda m, i, o: calls.append(i[0].dim())) for p in projections]
+    try:
+        with torch.no_grad():
+            first = logits(model, ids)
+            calls.clear()
+            assert torch.equal(logits(model, ids), first)  # from the cache ...
+            assert calls == [3] * adapter.num_layers  # ... k_proj ran on the (B, S, D) tokens, never the (n, D) prompts
+            adapter.prompts.add_(0.5)  # an in-place change (what an optimiser step does): recomputed
+            moved = logits(model, ids)
+            projections[0].weight.mul_(1.1)  # a changed LLM weight too
+            scaled = logits(model, ids)
+        assert not torch.equal(moved, first) and not torch.equal(scaled, moved)
+        adapter._prompt_cache.clear()
+        with torch.no_grad():
+            torch.testing.assert_close(logits(model, ids), scaled, rtol=0, atol=0)  # what a fresh computation gives
+        calls.clear()
+        loss = model.language_model(input_ids=ids, labels=ids).loss  # with autograd: never cached
+        assert calls.count(2) == adapter.num_layers
+        loss.backward()
+        assert adapter.prompts.grad is not None and adapter.prompts.grad.abs().sum() > 0
+    finally:
+        for hook in hooks:
+            hook.remove()
+
+
 def test_adapter_only_trains_prompts_and_gates(model, open_gates):
     open_gates(model)
     ids = torch.randint(6, 400, (1, 8))

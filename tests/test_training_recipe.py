@@ -112,3 +112,23 @@ def test_extra_trainable_modules_join_the_stage(make_model):
     assert set(stage_delta(model.state_dict(), 1, ["vision"])) >= {"vision.vit.embeddings.class_embedding"}
     with pytest.raises(ValueError, match=r"extra trainable modules \['visoin'\] are not in the model"):
         apply_stage(model, 1, ["visoin"])
+
+
+def test_gradient_clipping_measures_and_scales_like_torchs_own():
+    from embodiedgpt.training.distributed import Distributed
+
+    torch.manual_seed(0)
+    ours = [torch.nn.Parameter(torch.randn(shape)) for shape in ((3, 4), (7,), (2, 2, 2))]
+    theirs = [torch.nn.Parameter(p.detach().clone()) for p in ours]
+    for a, b in zip(ours, theirs, strict=True):
+        a.grad = torch.randn(a.shape) * 3
+        b.grad = a.grad.clone()
+    ours.append(torch.nn.Parameter(torch.zeros(2)))  # no gradient: left out
+    norm = Distributed(0, 1, torch.device("cpu")).clip_grad_norm(ours, 1.0)
+    expected = torch.nn.utils.clip_grad_norm_(theirs, 1.0)
+    assert norm == pytest.approx(float(expected), rel=1e-6)
+    for a, b in zip(ours, theirs, strict=False):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-7)
+    assert Distributed(0, 1, torch.device("cpu")).clip_grad_norm([], 1.0) == 0.0
+    measured = Distributed(0, 1, torch.device("cpu")).clip_grad_norm(theirs, 0.0)  # 0: measure only
+    assert measured == pytest.approx(1.0, rel=1e-5)

@@ -101,7 +101,12 @@ class DemoConfig(Config):
 
 # the demo's scales (named apart from the model presets: a scale picks the world, the steps and a model preset)
 SCALES: dict[str, DemoConfig] = {
-    "standard": DemoConfig(views=("left",)),  # the control view: the right one would cost 30 s of recording
+    # 10 minutes on 2 cores: the control view alone (the right one cost 30 s of recording), control on one task
+    # with the three variants that need no captions-only model (- CoT's model and cells cost ~135 s); the `cpu`
+    # protocol of `control benchmark` is the measurement of all four methods on three tasks
+    "standard": DemoConfig(
+        views=("left",), control_tasks=("drawer-open-v3",), variants=("embodiedgpt", "no-closed-loop", "r3m")
+    ),
     "smoke": DemoConfig(
         tasks=("drawer-open-v3", "button-press-topdown-v3"),
         episodes=3,

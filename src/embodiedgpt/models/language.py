@@ -88,6 +88,7 @@ class PrefixAdapter(nn.Module):
         self.gates = nn.Parameter(torch.zeros(config.num_layers, language.num_attention_heads))
         self.enabled = True
         self._handles: list[Any] = []
+        self._prompt_cache: dict[int, tuple[tuple, tuple[torch.Tensor, torch.Tensor]]] = {}  # layer -> (key, k/v)
 
     def attach(self, model: LlamaForCausalLM) -> None:
         """Hook the adapter into the top layers of `model` (idempotent)."""
@@ -121,6 +122,29 @@ class PrefixAdapter(nn.Module):
 
         return hook
 
+    def _prompt_keys_values(
+        self, attention: Any, index: int, dtype: torch.dtype, heads: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values (H, n, d) of this layer's prompts. They do not depend on the input, so without autograd
+        they are computed once per set of weights: the cache key holds each weight's identity and in-place version
+        counter, which every optimiser step and load_state_dict bumps."""
+        weights = (self.prompts, attention.k_proj.weight, attention.v_proj.weight)
+        key = (dtype, heads, *((id(w), w.data_ptr(), w._version) for w in weights))
+        use_cache = not (torch.is_grad_enabled() and any(w.requires_grad for w in weights))
+        if use_cache and self._prompt_cache.get(index, (None,))[0] == key:
+            return self._prompt_cache[index][1]
+        head_dim: int = attention.head_dim
+        prompt = self.prompts[index].to(dtype)  # (n, D)
+        k = attention.k_proj(prompt).view(prompt.shape[0], -1, head_dim).transpose(0, 1)  # (Hkv, n, d)
+        v = attention.v_proj(prompt).view(prompt.shape[0], -1, head_dim).transpose(0, 1)
+        groups = heads // k.shape[0]
+        k, v = k.repeat_interleave(groups, dim=0), v.repeat_interleave(groups, dim=0)  # (H, n, d)
+        if use_cache:
+            self._prompt_cache[index] = (key, (k.detach(), v.detach()))
+        else:
+            self._prompt_cache.pop(index, None)
+        return k, v
+
     def prefix_attention(
         self, attention: Any, index: int, hidden: torch.Tensor, position_embeddings: tuple
     ) -> torch.Tensor:
@@ -130,11 +154,7 @@ class PrefixAdapter(nn.Module):
         q = attention.q_proj(hidden).view(batch, length, -1, head_dim).transpose(1, 2)  # (B, H, S, d)
         cos, sin = position_embeddings
         q = _rotate(q, cos, sin)
-        prompt = self.prompts[index].to(hidden.dtype)  # (n, D)
-        k = attention.k_proj(prompt).view(prompt.shape[0], -1, head_dim).transpose(0, 1)  # (Hkv, n, d)
-        v = attention.v_proj(prompt).view(prompt.shape[0], -1, head_dim).transpose(0, 1)
-        groups = q.shape[1] // k.shape[0]
-        k, v = k.repeat_interleave(groups, dim=0), v.repeat_interleave(groups, dim=0)  # (H, n, d)
+        k, v = self._prompt_keys_values(attention, index, hidden.dtype, q.shape[1])  # (H, n, d) each
         scores = torch.matmul(q, k.transpose(-1, -2)) * attention.scaling  # (B, H, S, n)
         probs = torch.softmax(scores.float(), dim=-1).to(q.dtype)
         gate = torch.tanh(self.gates[index]).to(q.dtype).view(1, -1, 1, 1)

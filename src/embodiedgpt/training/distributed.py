@@ -55,23 +55,24 @@ class Distributed:
         FSDP gradients are shards (DTensors): their squares are summed over ranks, the rest counted once."""
         from torch.distributed.tensor import DTensor
 
-        sharded = torch.zeros((), dtype=torch.float64)
-        whole = torch.zeros((), dtype=torch.float64)
         grads = [p.grad for p in parameters if p.grad is not None]
-        for grad in grads:
-            if isinstance(grad, DTensor):
-                sharded += grad.to_local().double().pow(2).sum().cpu()
-            else:
-                whole += grad.double().pow(2).sum().cpu()
-        norm = float((self.all_sum(sharded) + whole).sqrt())
+        shards = [g.to_local() for g in grads if isinstance(g, DTensor)]
+        whole = [g for g in grads if not isinstance(g, DTensor)]
+        norm = float((self.all_sum(_sum_of_squares(shards)) + _sum_of_squares(whole)).sqrt())
         if max_norm > 0 and norm > max_norm:
-            for grad in grads:
-                grad.mul_(max_norm / (norm + 1e-6))
+            torch._foreach_mul_(shards + whole, max_norm / (norm + 1e-6))
         return norm
 
     def barrier(self) -> None:
         if self.world_size > 1:
             dist.barrier()
+
+
+def _sum_of_squares(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """Sum of squares of every element, in float64: per-tensor norms in one multi-tensor kernel per device."""
+    if not tensors:
+        return torch.zeros((), dtype=torch.float64)
+    return torch.stack([n.double().cpu() for n in torch._foreach_norm(tensors)]).pow(2).sum()
 
 
 def init_distributed() -> Distributed:
