@@ -2,6 +2,9 @@
 the same sizes, in the same process, fp32 and bf16, on this CPU. Prints a Markdown table with ratios.
 
     python benchmarks/bench_generate.py [--preset demo] [--new-tokens 32] [--repeats 5]
+
+The rows "prompts recomputed" are ours with the prefix adapter recomputing its prompts' keys and values at every
+step (`adapter.cache_prompts = False`, the path before issue 21), measured in the same run.
 """
 
 from __future__ import annotations
@@ -65,7 +68,9 @@ def main() -> None:
     }
     gen = {"max_new_tokens": args.new_tokens, "min_new_tokens": args.new_tokens, "do_sample": False}
     rows = []
-    for dtype in (torch.float32, torch.bfloat16):
+    assert ours.adapter is not None
+    for dtype, cached in ((torch.float32, False), (torch.float32, True), (torch.bfloat16, False), (torch.bfloat16, True)):
+        ours.adapter.cache_prompts = cached
         ours.to(dtype)
         theirs.to(dtype)
         pixels = inputs["pixel_values"].to(dtype)
@@ -85,7 +90,7 @@ def main() -> None:
                 lambda p=pixels: theirs.generate(**{**hf_inputs, "pixel_values": p}, pad_token_id=0, **gen),
                 args.repeats,
             )
-        name = str(dtype).removeprefix("torch.")
+        name = str(dtype).removeprefix("torch.") + ("" if cached else ", prompts recomputed")
         rows.append((name, forward_ours, forward_theirs, args.new_tokens / gen_ours, args.new_tokens / gen_theirs))
     counts = ours.parameter_counts()
     total = sum(c["total"] for c in counts.values())

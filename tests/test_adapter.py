@@ -84,6 +84,12 @@ def test_prompt_keys_and_values_are_computed_once_per_set_of_weights(model, open
         adapter._prompt_cache.clear()
         with torch.no_grad():
             torch.testing.assert_close(logits(model, ids), scaled, rtol=0, atol=0)  # what a fresh computation gives
+        adapter.cache_prompts = False  # the old path, kept for benchmarks: recomputed at every call, same logits
+        calls.clear()
+        with torch.no_grad():
+            assert torch.equal(logits(model, ids), scaled)
+        assert calls.count(2) == adapter.num_layers
+        adapter.cache_prompts = True
         calls.clear()
         loss = model.language_model(input_ids=ids, labels=ids).loss  # with autograd: never cached
         assert calls.count(2) == adapter.num_layers

@@ -121,11 +121,12 @@ def test_fast_render_quality_is_set_on_the_model(drawer):
 
 
 def test_kitchen_random_start_within_bounds(microwave):
-    starts = []
+    starts, offsets = [], []
     for seed in range(5):
         obs, _ = microwave.reset(seed=seed)
         offset = obs[OBS_ENV_STATE][-3:]
         assert np.all(np.abs(offset) <= microwave.desk_shift + 1e-6)
+        offsets.append(offset)
         desk = microwave.model.body("desk").id
         np.testing.assert_allclose(microwave.model.body_pos[desk], microwave._desk_home + offset, atol=1e-6)
         arm = microwave.data.qpos[:7]
@@ -133,6 +134,7 @@ def test_kitchen_random_start_within_bounds(microwave):
         assert np.all(np.abs(arm - home) <= np.abs(home) * microwave.joint_noise + 1e-9)
         starts.append(arm.copy())
     assert not np.allclose(starts[0], starts[1])
+    assert microwave.desk_shift == 0.05 and np.abs(offsets).max() > 0.03  # the task's reach, past the old 3 cm
 
 
 def test_kitchen_success_needs_more_than_five_steps_in_goal_and_others_untouched(microwave):

@@ -1,9 +1,10 @@
 """Franka Kitchen (gymnasium-robotics `FrankaKitchen-v1`), one task per env, with R3M-style random starts.
 
 The stock env starts every episode from the same pose. Like R3M's "random desk" we shift the whole kitchen (the
-`desk` body and the free kettle) by up to `desk_shift` metres per axis and scale the arm's start joints by
-1 ± `joint_noise` at each reset. The shift is a change of the model, not of the state, so it is appended to the
-privileged state: a policy or expert that is given `observation.environment_state` sees all there is.
+`desk` body and the free kettle) by up to `desk_shift` metres per axis (R3M: 10 cm; here per task as far as the
+scripted expert still solves 90 % of resets: `KitchenTask.desk_shift`, 10 / 5 / 3 cm) and scale the arm's start
+joints by 1 ± `joint_noise` at each reset. The shift is a change of the model, not of the state, so it is appended
+to the privileged state: a policy or expert that is given `observation.environment_state` sees all there is.
 """
 
 from __future__ import annotations
@@ -36,13 +37,17 @@ class KitchenTask:
     handle_site: str
     text: str
     horizon: int = 50
+    # the random desk's reach, metres per axis: as close to R3M's 10 cm as the scripted expert still solves >= 90 %
+    # of resets (measured, 40 resets: at 10 cm slide cabinet 100 %, bottom burner 82 %; at 5 cm microwave 95 %,
+    # hinge cabinet 85 %, light switch 88 %; at 3 cm all >= 95 % over 100)
+    desk_shift: float = 0.03
 
 
 KITCHEN_TASKS = {
     t.name: t
     for t in (
-        KitchenTask("microwave", "microwave", "microhandle_site", "open the microwave door"),
-        KitchenTask("slide-cabinet", "slide cabinet", "slide_site", "slide the cabinet door open"),
+        KitchenTask("microwave", "microwave", "microhandle_site", "open the microwave door", desk_shift=0.05),
+        KitchenTask("slide-cabinet", "slide cabinet", "slide_site", "slide the cabinet door open", desk_shift=0.1),
         # The env's "hinge cabinet" goal is on the RIGHT door (joint 21); its docstring says left. From the start
         # pose the door cannot be swung far enough in 50 steps (a scripted expert needs ~60): 80 steps.
         KitchenTask("hinge-cabinet", "hinge cabinet", "hinge_site2", "open the right door of the hinge cabinet", 80),
@@ -90,7 +95,7 @@ class KitchenEnv(SimEnv):
         render_quality: str = "fast",
         terminate_on_success: bool = False,
         horizon: int | None = None,
-        desk_shift: float = 0.03,
+        desk_shift: float | None = None,  # None: the task's (KitchenTask.desk_shift)
         joint_noise: float = 0.05,
     ) -> None:
         from gymnasium_robotics.envs.franka_kitchen.kitchen_env import (
@@ -101,6 +106,7 @@ class KitchenEnv(SimEnv):
         from gymnasium_robotics.envs.franka_kitchen.kitchen_env import KitchenEnv as _Kitchen
 
         self.spec_task = kitchen_task(task)
+        desk_shift = self.spec_task.desk_shift if desk_shift is None else desk_shift
         if desk_shift < 0 or joint_noise < 0:
             raise ValueError(f"desk_shift {desk_shift} and joint_noise {joint_noise} must be non-negative")
         self._env = _Kitchen(

@@ -87,6 +87,7 @@ class PrefixAdapter(nn.Module):
         self.prompts = nn.Parameter(torch.randn(config.num_layers, config.num_prompt_tokens, language.hidden_size))
         self.gates = nn.Parameter(torch.zeros(config.num_layers, language.num_attention_heads))
         self.enabled = True
+        self.cache_prompts = True  # False: recompute the prompts' keys and values at every call (the old path)
         self._handles: list[Any] = []
         self._prompt_cache: dict[int, tuple[tuple, tuple[torch.Tensor, torch.Tensor]]] = {}  # layer -> (key, k/v)
 
@@ -130,7 +131,7 @@ class PrefixAdapter(nn.Module):
         counter, which every optimiser step and load_state_dict bumps."""
         weights = (self.prompts, attention.k_proj.weight, attention.v_proj.weight)
         key = (dtype, heads, *((id(w), w.data_ptr(), w._version) for w in weights))
-        use_cache = not (torch.is_grad_enabled() and any(w.requires_grad for w in weights))
+        use_cache = self.cache_prompts and not (torch.is_grad_enabled() and any(w.requires_grad for w in weights))
         if use_cache and self._prompt_cache.get(index, (None,))[0] == key:
             return self._prompt_cache[index][1]
         head_dim: int = attention.head_dim
