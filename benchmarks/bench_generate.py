@@ -69,7 +69,7 @@ def main() -> None:
     gen = {"max_new_tokens": args.new_tokens, "min_new_tokens": args.new_tokens, "do_sample": False}
     rows = []
     assert ours.adapter is not None
-    for dtype, cached in ((torch.float32, False), (torch.float32, True), (torch.bfloat16, False), (torch.bfloat16, True)):
+    for dtype, cached in [(dtype, cached) for dtype in (torch.float32, torch.bfloat16) for cached in (False, True)]:
         ours.adapter.cache_prompts = cached
         ours.to(dtype)
         theirs.to(dtype)

@@ -52,24 +52,34 @@ def main() -> None:
     with torch.no_grad():
         for p in model.parameters():  # page every weight in before timing
             p.sum()
-        ids = torch.ones(1, 16, dtype=torch.long)
-        out = llm(input_ids=ids, use_cache=True)
-        cache, step_times = out.past_key_values, []
-        token = out.logits[:, -1:].argmax(-1)
-        for _ in range(args.tokens):
-            start = time.perf_counter()
-            out = llm(input_ids=token, past_key_values=cache, use_cache=True)
-            step_times.append(time.perf_counter() - start)
-            cache, token = out.past_key_values, out.logits[:, -1:].argmax(-1)
-    per_token = sorted(step_times)[len(step_times) // 2]
+    rows = []
+    for cached in (False, True):  # the adapter recomputing its prompts' keys and values (the old path), then not
+        if model.adapter is not None:
+            model.adapter.cache_prompts = cached
+        rows.append(("prompts cached" if cached else "prompts recomputed", decode_seconds(llm, args.tokens)))
     bound = weights / rate
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(f"paper preset LLM + adapter, bf16, batch 1, {args.tokens} tokens after a 16-token prompt ({args.folder})")
-    print("| memory bandwidth GB/s | weights read per token GiB | bound s/token | measured s/token (median) | "
-          "tokens/s | of the bound | peak RSS GiB |")  # fmt: skip
-    print("|---:|---:|---:|---:|---:|---:|---:|")
-    print(f"| {rate / 1e9:.1f} | {weights / 2**30:.2f} | {bound:.3f} | {per_token:.3f} | {1 / per_token:.2f} | "
-          f"{100 * bound / per_token:.0f} % | {peak / 2**30:.2f} |")  # fmt: skip
+    print("| adapter | memory bandwidth GB/s | weights read per token GiB | bound s/token | measured s/token "
+          "(median) | tokens/s | of the bound | peak RSS GiB |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for name, per_token in rows:
+        print(f"| {name} | {rate / 1e9:.1f} | {weights / 2**30:.2f} | {bound:.3f} | {per_token:.3f} | "
+              f"{1 / per_token:.2f} | {100 * bound / per_token:.0f} % | {peak / 2**30:.2f} |")  # fmt: skip
+
+
+@torch.no_grad()
+def decode_seconds(llm: torch.nn.Module, tokens: int) -> float:
+    """Median seconds per greedy token from a KV cache after a 16-token prompt."""
+    out = llm(input_ids=torch.ones(1, 16, dtype=torch.long), use_cache=True)
+    cache, step_times = out.past_key_values, []
+    token = out.logits[:, -1:].argmax(-1)
+    for _ in range(tokens):
+        start = time.perf_counter()
+        out = llm(input_ids=token, past_key_values=cache, use_cache=True)
+        step_times.append(time.perf_counter() - start)
+        cache, token = out.past_key_values, out.logits[:, -1:].argmax(-1)
+    return sorted(step_times)[len(step_times) // 2]
 
 
 if __name__ == "__main__":
