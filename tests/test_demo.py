@@ -28,6 +28,13 @@ def test_the_expert_backend_answers_the_builders_prompts_in_their_formats():
     assert pairs[1] == ("Which object does the robot handle first?", "The drawer handle.")
     with pytest.raises(KeyError, match="no expert plan for the caption 'C fly'"):
         backend.complete(egocot_request("C fly"), Sampling(), 0)
+    grounded = "C open the drawer; the drawer handle is near the gripper: to the left; the drawer is closed"
+    scene = [("Where is the drawer handle relative to the gripper?", "to the left")]
+    backend = ExpertPlanBackend({"open the drawer": [plan]}, {grounded: scene})
+    assert parse_cot(backend.complete(egocot_request(grounded), Sampling(), 0), grounded) == plan
+    assert parse_qa(backend.complete(egovqa_request(grounded), Sampling(), 0))[2] == scene[0]
+    with pytest.raises(KeyError, match="no expert plan for the caption 'C open the drawer; it is gone'"):
+        backend.complete(egovqa_request("C open the drawer; it is gone"), Sampling(), 0)  # a scene it was not told
 
 
 @pytest.mark.slow
@@ -39,7 +46,18 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
         assert (out / "phases" / f"{phase}.json").is_file()
     summary = json.loads((out / "demo.json").read_text())
     assert summary["record"]["episodes"] == {"drawer-open-v3": 3, "button-press-topdown-v3": 3}
-    assert summary["egocot"]["builds"]["egocot_heldout"]["records"] == 2  # one held-out video per task
+    builds = summary["egocot"]["builds"]
+    assert builds["egocot_heldout"]["records"] == 8  # 2 tasks x 1 held-out episode x 2 views x 2 grounded moments
+    narrations = json.loads((out / "world/narrations_heldout.json").read_text())
+    assert sorted(narrations) == ["button-press-topdown-v3-002", "button-press-topdown-v3-002-right",
+                                  "drawer-open-v3-002", "drawer-open-v3-002-right"]  # fmt: skip
+    timed = narrations["drawer-open-v3-002"]["narration_pass_1"]["narrations"]
+    assert [n["timestamp_sec"] for n in timed] == [0.25, 0.75]
+    assert timed[0]["narration_text"].startswith("#C C open the drawer; the drawer handle is ")
+    questions = [
+        json.loads(line) for shard in (out / "world/egovqa_train").glob("records-*.jsonl") for line in shard.open()
+    ]
+    assert any("relative to the gripper" in json.dumps(row) for row in questions)  # the scene's own questions
     assert (out / "model/config.json").is_file() and list((out / "world/egocot_train/clips").glob("*.npy"))
     assert all(len(losses) > 1 for losses in summary["train"]["train_loss"].values())
     report = (out / "report.md").read_text()

@@ -33,8 +33,11 @@ from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.demo.world import (
     ExpertPlanBackend,
+    Narrations,
     grounded_frames,
+    grounded_narrations,
     recorded_plans,
+    task_narrations,
     video_uid,
     write_episode_videos,
     write_narrations,
@@ -57,6 +60,7 @@ class DemoConfig(Config):
     model_overrides: dict[str, Any] = field(default_factory=dict)
     caption_steps: int = 120
     grounding_stride: int = 6  # every how many steps a frame is captioned from the simulator's state (stage 1)
+    narration_moments: int = 1  # > 1: that many grounded narrations (and clips) per video, through the builders
     grounding_questions: int = 60  # held-out grounded questions asked after training
     probe_stride: int = 8
     probe_episodes: int = 15  # per task
@@ -93,7 +97,7 @@ class DemoConfig(Config):
         )
         counts = ("caption_steps", "plan_steps", "batch_size", "plan_tokens", "bc_steps", "eval_episodes", "eval_envs",
                   "horizon", "grounding_stride", "grounding_questions", "probe_stride", "probe_episodes",
-                  "workers")  # fmt: skip
+                  "workers", "narration_moments")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
         problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
         return problems + one_of(self, "model_preset", sorted(MODEL_PRESETS))
@@ -110,6 +114,7 @@ SCALES: dict[str, DemoConfig] = {
     "smoke": DemoConfig(
         tasks=("drawer-open-v3", "button-press-topdown-v3"),
         episodes=3,
+        narration_moments=2,
         held_out=1,
         size=32,
         model_preset="tiny",
@@ -127,9 +132,10 @@ SCALES: dict[str, DemoConfig] = {
         resnet_layout="tiny",
         precision="fp32",
     ),
-    "large": DemoConfig(
+    "large": DemoConfig(  # issue 18's grounded corpus: 5 tasks x 60 episodes x 2 views x 4 grounded moments
         tasks=("drawer-open-v3", "button-press-topdown-v3", "hammer-v3", "assembly-v3", "bin-picking-v3"),
-        episodes=30,
+        episodes=60,
+        narration_moments=4,
         size=224,
         caption_steps=1500,
         plan_steps=3000,
@@ -194,19 +200,26 @@ class Demo:
         from embodiedgpt.llm_client import SampleCache, Sampler
 
         c, world = self.config, self.out / "world"
-        splits: dict[str, list[tuple[str, str]]] = {"train": [], "heldout": []}
-        plans = {}
+        splits: dict[str, list[tuple[str, Narrations]]] = {"train": [], "heldout": []}
+        plans, scenes = {}, {}
         for task in c.tasks:
             dataset = EpisodeDataset(self.out / "demos" / task)
             text = dataset.episode(0, []).task
             train = list(range(c.episodes - c.held_out))
             plans[text] = [recorded_plans(dataset)[i] for i in train]
-            write_episode_videos(dataset, task, range(c.episodes), c.control_view, world / "videos")
-            splits["train"] += [(video_uid(task, i), text) for i in train]
-            splits["heldout"] += [(video_uid(task, i), text) for i in range(c.episodes - c.held_out, c.episodes)]
+            for view in c.views:  # every recorded view is a video of its own
+                named = None if view == c.control_view else view
+                write_episode_videos(dataset, task, range(c.episodes), view, world / "videos", named)
+                for i in range(c.episodes):
+                    timed = task_narrations(text)
+                    if c.narration_moments > 1:
+                        timed, asked = grounded_narrations(dataset, task, i, c.narration_moments)
+                        scenes.update(asked)
+                    splits["train" if i in train else "heldout"].append((video_uid(task, i, named), timed))
         for split, entries in splits.items():
             write_narrations(entries, world / f"narrations_{split}.json")
-        sampler = Sampler(ExpertPlanBackend(plans), SampleCache(world / "llm_cache"), concurrency=1)
+        backend = ExpertPlanBackend(plans, scenes)
+        sampler = Sampler(backend, SampleCache(world / "llm_cache"), concurrency=1)
         manifests = {}
         builds: tuple[tuple[Kind, str], ...] = (("egocot", "train"), ("egovqa", "train"), ("egocot", "heldout"))
         for kind, split in builds:

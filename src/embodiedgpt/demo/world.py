@@ -1,12 +1,17 @@
 """The demo's small world: robot demonstrations turned into the inputs of the EgoCOT / EgoVQA builders, so that the
 demo's training data comes out of the same builder code path as the real datasets.
 
-    videos/<task>-<episode>.mp4   one camera of one demonstration, written at len(frames) fps: the episode lasts
-                                  one second, and its narration at 0.5 s gets a clip spanning all of it
-    narrations_<split>.json        Ego4D layout, one narration "#C C <task>" per video
+    videos/<task>-<episode>[-<view>].mp4   one camera of one demonstration (the view named unless it is the
+                                  control view), written at len(frames) fps: the episode lasts one second
+    narrations_<split>.json        Ego4D layout: one narration "#C C <task>" per video at 0.5 s, whose clip spans
+                                  the whole episode; or, grounded, k narrations at (j + 0.5) / k s, each saying
+                                  what the simulator's state says at that moment ("#C C open the drawer; the drawer
+                                  handle is near the gripper: to the left; the drawer is closed"), whose clips
+                                  (the builder's pairing, b = 1 / k) are the k consecutive parts of the episode
     ExpertPlanBackend              the "LLM" of the build: it answers Listing 2 with the expert's own plan of that
                                   task (a different recorded paraphrase per sample) and Listing 3 with questions
-                                  about the task and its object, so every plan says what the robot really did
+                                  about the task and its object, and for a grounded narration the scene's own
+                                  questions (where, how far, what state), so every answer says what was so
     grounded/                      frames from every few steps of each episode, captioned and questioned from the
                                   simulator's state (envs/grounding.py): where the object is relative to the
                                   gripper, how far, and its state; the image-text and LLaVA formats of stage 1
@@ -33,8 +38,9 @@ from embodiedgpt.processing.video import VideoWriter
 ACTOR = "C"
 
 
-def video_uid(task: str, episode: int) -> str:
-    return f"{task}-{episode:03d}"
+def video_uid(task: str, episode: int, view: str | None = None) -> str:
+    """The video's name; `view`: the camera when it is not the control view."""
+    return f"{task}-{episode:03d}" + (f"-{view}" if view else "")
 
 
 def caption_of(task_text: str) -> str:
@@ -42,10 +48,13 @@ def caption_of(task_text: str) -> str:
     return f"{ACTOR} {task_text}"
 
 
-def write_episode_videos(dataset: EpisodeDataset, task: str, episodes: Sequence[int], camera: str, out: Path) -> None:
+def write_episode_videos(
+    dataset: EpisodeDataset, task: str, episodes: Sequence[int], camera: str, out: Path, named: str | None = None
+) -> None:
+    """The `camera` videos of `episodes`; `named`: the view in their names (None for the control view)."""
     out.mkdir(parents=True, exist_ok=True)
     for index in episodes:
-        path = out / f"{video_uid(task, index)}.mp4"
+        path = out / f"{video_uid(task, index, named)}.mp4"
         if path.is_file():
             continue
         frames = dataset.episode(index, [camera]).images[camera]
@@ -54,11 +63,41 @@ def write_episode_videos(dataset: EpisodeDataset, task: str, episodes: Sequence[
                 writer.write(np.ascontiguousarray(frame))
 
 
-def write_narrations(entries: Sequence[tuple[str, str]], path: Path) -> None:
-    """(video uid, task text) pairs -> an Ego4D narration.json with one narration per video."""
+Narrations = list[tuple[float, str]]  # (timestamp in seconds, caption) of one video
+
+
+def task_narrations(text: str) -> Narrations:
+    """The video's one narration: the task, at 0.5 s (its clip spans the whole one-second episode)."""
+    return [(0.5, caption_of(text))]
+
+
+def grounded_narrations(
+    dataset: EpisodeDataset, task: str, index: int, moments: int
+) -> tuple[Narrations, dict[str, list[tuple[str, str]]]]:
+    """`moments` narrations of one episode at (j + 0.5) / moments s, each the task and the scene at that frame, and
+    each caption's scene questions (for the backend's EgoVQA answers)."""
+    episode = dataset.episode(index, [])
+    states = episode.environment_state
+    narrations: Narrations = []
+    questions: dict[str, list[tuple[str, str]]] = {}
+    for j in range(moments):
+        when = (j + 0.5) / moments
+        scene = describe(task, states[min(len(states) - 1, int(when * len(states)))], states[0])
+        caption = caption_of(f"{episode.task}; {scene.caption()}")
+        narrations.append((when, caption))
+        questions[caption] = scene.questions()
+    return narrations, questions
+
+
+def write_narrations(entries: Sequence[tuple[str, Narrations]], path: Path) -> None:
+    """(video uid, its narrations) pairs -> an Ego4D narration.json."""
     data = {
-        uid: {"narration_pass_1": {"narrations": [{"timestamp_sec": 0.5, "narration_text": f"#C {caption_of(text)}"}]}}
-        for uid, text in entries
+        uid: {
+            "narration_pass_1": {
+                "narrations": [{"timestamp_sec": when, "narration_text": f"#C {caption}"} for when, caption in timed]
+            }
+        }
+        for uid, timed in entries
     }
     write_text_atomic(path, json.dumps(data, indent=1) + "\n")
 
@@ -69,32 +108,37 @@ def recorded_plans(dataset: EpisodeDataset) -> list[Plan]:
 
 
 class ExpertPlanBackend:
-    """A chat backend for the builders that knows the expert plans of each task instead of asking a model."""
+    """A chat backend for the builders that knows the expert plans of each task instead of asking a model, and the
+    scene questions of each grounded caption."""
 
     model = "expert-plans"
 
-    def __init__(self, plans: dict[str, list[Plan]]) -> None:
+    def __init__(self, plans: dict[str, list[Plan]], scenes: dict[str, list[tuple[str, str]]] | None = None) -> None:
         if not plans or not all(plans.values()):
             raise ValueError("the expert-plan backend needs at least one plan per task")
         self.plans = {caption_of(task): variants for task, variants in plans.items()}
+        self.scenes = scenes or {}
 
     def complete(self, messages: Messages, sampling: Sampling, sample_index: int) -> str:
         prompt = messages[-1]["content"]
         is_plan = prompt.startswith(EGOCOT_PROMPT)
         match = re.search(r"(?:Task|input): (?P<caption>.+?)\s*$", prompt)
         caption = match.group("caption") if match else ""
-        if caption not in self.plans:
+        task = caption.split("; ", 1)[0]  # a grounded caption: the task, then the scene
+        if task not in self.plans or (task != caption and caption not in self.scenes):
             raise KeyError(f"no expert plan for the caption {caption!r}")
-        variants = self.plans[caption]
+        variants = self.plans[task]
         plan = variants[sample_index % len(variants)]
         if is_plan:
             steps = "\n".join(f"{i}. {action}" for i, action in enumerate(plan.actions, start=1))
             return f"Task: {plan.task}\nplans: {plan.plan}\nActions:\n{steps}"
         thing = plan.actions[0].args[0] if plan.actions and plan.actions[0].args else "object"
-        return (
-            f"question: What is the robot doing?\nanswer: It is going to {plan.task}.\n"
-            f"question: Which object does the robot handle first?\nanswer: The {thing}."
-        )
+        pairs = [
+            ("What is the robot doing?", f"It is going to {plan.task}."),
+            ("Which object does the robot handle first?", f"The {thing}."),
+            *self.scenes.get(caption, []),
+        ]
+        return "\n".join(f"question: {q}\nanswer: {a}" for q, a in pairs)
 
 
 def grounded_frames(
