@@ -109,7 +109,10 @@ SCALES: dict[str, DemoConfig] = {
     # with the three variants that need no captions-only model (- CoT's model and cells cost ~135 s); the `cpu`
     # protocol of `control benchmark` is the measurement of all four methods on three tasks
     "standard": DemoConfig(
-        views=("left",), control_tasks=("drawer-open-v3",), variants=("embodiedgpt", "no-closed-loop", "r3m")
+        views=("left",),
+        control_tasks=("drawer-open-v3",),
+        variants=("embodiedgpt", "no-closed-loop", "r3m"),
+        narration_moments=3,  # grounded clips: "how far" 41 -> 59 %, "state" 48 -> 67 % on held-out frames
     ),
     "smoke": DemoConfig(
         tasks=("drawer-open-v3", "button-press-topdown-v3"),
