@@ -64,6 +64,12 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     plans = summary["plans"]
     assert f"task accuracy {100 * plans['task_accuracy']:.1f} %" in report
     assert f"action-sequence accuracy {100 * plans['action_accuracy']:.1f} %" in report
+    grounding = plans["grounding"]
+    assert {"Where is", "How far", "What state", "Caption, whole", "Caption, the scene part"} == set(grounding["count"])
+    assert grounding["count"]["Caption, whole"] == grounding["count"]["Caption, the scene part"] > 0
+    whole = grounding["accuracy"]["Caption, whole"]
+    assert whole <= grounding["accuracy"]["Caption, the scene part"] or whole == 0  # a whole match has its scene
+    assert f"| Caption, whole | {grounding['count']['Caption, whole']} | {100 * whole:.1f} % |" in report
     cells = summary["control"]["cells"]
     assert {(c["variant"], c["demos"]) for c in cells} == {
         (v, n) for v in ("embodiedgpt", "no-closed-loop", "no-cot", "r3m") for n in (1, 2)

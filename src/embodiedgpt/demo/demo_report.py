@@ -93,9 +93,10 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
     ]
     example = plans["plans"][0]
     grounding = plans.get("grounding", {"accuracy": {}, "count": {}})
-    grounded = ["| question | held-out frames | exact answers |", "|---|---:|---:|"]
+    grounded = ["| question or caption | held-out frames | exact answers |", "|---|---:|---:|"]
     grounded += [
-        f"| {kind} ... | {grounding['count'][kind]} | {100 * value:.1f} % |"
+        f"| {kind if kind.startswith('Caption') else kind + ' ...'} | {grounding['count'][kind]} | "
+        f"{100 * value:.1f} % |"
         for kind, value in grounding["accuracy"].items()
     ]
     probe_lines = []

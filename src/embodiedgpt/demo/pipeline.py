@@ -112,7 +112,7 @@ SCALES: dict[str, DemoConfig] = {
         views=("left",),
         control_tasks=("drawer-open-v3",),
         variants=("embodiedgpt", "no-closed-loop", "r3m"),
-        narration_moments=3,  # grounded clips: "how far" 41 -> 59 %, "state" 48 -> 67 % on held-out frames
+        narration_moments=3,  # grounded clips: probe 0.60 -> 0.68, held-out "how far" and "state" answers up
     ),
     "smoke": DemoConfig(
         tasks=("drawer-open-v3", "button-press-topdown-v3"),
@@ -351,9 +351,11 @@ class Demo:
         }
 
     def _grounding_accuracy(self) -> dict[str, Any]:
-        """The grounded questions on held-out resets' frames, answered greedily and scored by exact match, per
-        question kind (where the object is, how far, its state): does the model say what the state says?"""
-        from embodiedgpt.inference import GenerationOptions, Visual, respond
+        """The grounded questions and captions of held-out resets' frames (about `grounding_questions` questions,
+        from evenly spaced frames, each frame with all its questions and its caption), answered greedily and scored
+        by exact match, per kind (where the object is, how far, its state; the caption whole, and its scene part):
+        does the model say what the state says?"""
+        from embodiedgpt.inference import GenerationOptions, Visual, caption_prompt, respond
         from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
         from embodiedgpt.processing.processor import Message
         from embodiedgpt.processing.video import read_image
@@ -362,16 +364,27 @@ class Demo:
         assert model.processor is not None
         grounded = self.out / "world" / "grounded"
         questions = json.loads((grounded / "questions_heldout.json").read_text())
+        captions = [json.loads(line) for line in (grounded / "captions_heldout.jsonl").read_text().splitlines()]
+        frames = [row["image"] for row in captions]  # every few frames, each with all its questions and its caption
+        chosen = set(frames[:: max(1, len(frames) * 3 // self.config.grounding_questions)])
+        asked = [(row["image"], *(turn["value"].split("\n")[-1] for turn in row["conversations"]))
+                 for row in questions if row["image"] in chosen]  # fmt: skip
+        asked += [(row["image"], caption_prompt("image"), row["caption"]) for row in captions if row["image"] in chosen]
         kinds: dict[str, list[bool]] = {}
         examples: list[dict[str, str]] = []
-        for row in questions[:: max(1, len(questions) // self.config.grounding_questions)]:
-            asked, expected = (turn["value"] for turn in row["conversations"])
-            visual = Visual(model.processor.preprocess_images(read_image(grounded / "images" / row["image"])), "image")
-            answer = respond(model, [Message("human", asked)], visual, GenerationOptions(max_new_tokens=16))
-            kind = asked.split("\n", 1)[1].split(" ")[0:2]
-            kinds.setdefault(" ".join(kind), []).append(answer.strip().rstrip(".") == expected)
-            if len(examples) < 3:
-                examples.append({"question": asked.split("\n", 1)[1], "expected": expected, "answer": answer})
+        for image, question, expected in asked:
+            visual = Visual(model.processor.preprocess_images(read_image(grounded / "images" / image)), "image")
+            is_caption = question == caption_prompt("image")
+            options = GenerationOptions(max_new_tokens=48 if is_caption else 16)
+            answer = respond(model, [Message("human", question)], visual, options).strip().rstrip(".")
+            if is_caption:
+                kinds.setdefault("Caption, whole", []).append(answer == expected)
+                scene = answer.split("; ", 1)[1] if "; " in answer else ""
+                kinds.setdefault("Caption, the scene part", []).append(scene == expected.split("; ", 1)[1])
+            else:
+                kinds.setdefault(" ".join(question.split(" ")[0:2]), []).append(answer == expected)
+            if len(examples) < 3 or (is_caption and len(examples) == 3):  # three answers and a caption
+                examples.append({"question": question, "expected": expected, "answer": answer})
         accuracy = {kind: sum(hits) / len(hits) for kind, hits in kinds.items()}
         return {"accuracy": accuracy, "count": {k: len(v) for k, v in kinds.items()}, "examples": examples}
 
