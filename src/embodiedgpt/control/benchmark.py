@@ -138,8 +138,9 @@ class Cell:
 
 
 def cells(config: BenchmarkConfig) -> list[Cell]:
-    """Seed by seed: a benchmark stopped part-way holds whole tables of its first seeds, every variant side by
-    side on the same resets, rather than every seed of its first variants."""
+    """Every cell, in table order (seed by seed). The runners run them in `cell_runners.interleaved` order: the
+    first demonstration count and seed of every variant and task first, so a benchmark stopped part-way holds
+    whole tables, every variant side by side on the same resets."""
     return [
         Cell(v, t, view, n, s)
         for s in range(config.seeds)

@@ -288,10 +288,12 @@ class Demo:
             stage=3,
             out=str(train_dir / "plans"),
             init=str(first.final),
-            data=[  # the grounded questions stay in the mix, so that planning does not erase them
+            data=[  # the grounded questions and captions stay in the mix, so that planning does not erase them
                 f"egocot-shards:{world / 'egocot_train'}",
                 f"egocot-shards:{world / 'egovqa_train'},weight=0.5",
                 f"llava:{world / 'grounded' / 'questions_train.json'},root={world / 'grounded' / 'images'},weight=0.15",
+                f"image-text:{world / 'grounded' / 'captions_train.jsonl'},root={world / 'grounded' / 'images'},"
+                "weight=0.15",
             ],
             steps=c.plan_steps,
             extra_trainable=["vision", "language_model"],  # the former keeps its stage-1 reading, as in the paper
