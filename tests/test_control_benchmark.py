@@ -76,6 +76,10 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
     again = run_benchmark(config, out, progress=False)  # resumes: every cell is done already
     assert again["cells"] == cells
     assert stamps == {c["folder"]: (out / c["folder"] / "result.json").stat().st_mtime_ns for c in cells}
+    (out / cells[-1]["folder"] / "result.json").unlink()  # a cell still to run (in another process, say)
+    partial = run_benchmark(config, out, progress=False, report_only=True)
+    assert partial["cells"] == cells[:-1] and not (out / cells[-1]["folder"] / "result.json").exists()
+    assert "| embodiedgpt |" in (out / "table.md").read_text()
 
 
 def test_the_cli_names_bad_protocol_settings(capsys):

@@ -33,7 +33,14 @@ def cmd_control_benchmark(args: argparse.Namespace) -> int:
     from embodiedgpt.control.benchmark_report import benchmark_table
 
     config = benchmark_config(args)
-    report = run_benchmark(config, args.out, progress=not args.quiet, workers=args.workers, runner=args.runner)
+    report = run_benchmark(
+        config,
+        args.out,
+        progress=not args.quiet,
+        workers=args.workers,
+        runner=args.runner,
+        report_only=args.report_only,
+    )
     if report["cells"]:
         print(benchmark_table(report["cells"], config.suite)[0])
     for name, why in report["skipped"].items():
@@ -126,6 +133,7 @@ def register(sub: Any) -> None:
     p.add_argument("--workers", type=int, default=1, help="cells at once, in spawned local processes")
     p.add_argument("--runner", choices=["local", "ray"], default="local", help="ray: each cell a Ray task")
     p.add_argument("--out", default="runs/control")
+    p.add_argument("--report-only", action="store_true", help="tables from the finished cells; runs none")
     p.add_argument("--quiet", action="store_true")
     add_set(p, "benchmark")
     p.set_defaults(handler=cmd_control_benchmark)

@@ -185,10 +185,17 @@ def _check_models_read_text(config: BenchmarkConfig) -> None:
 
 
 def run_benchmark(
-    config: BenchmarkConfig, out: str | Path, *, progress: bool = True, workers: int = 1, runner: str = "local"
+    config: BenchmarkConfig,
+    out: str | Path,
+    *,
+    progress: bool = True,
+    workers: int = 1,
+    runner: str = "local",
+    report_only: bool = False,
 ) -> dict[str, Any]:
     """Runs every missing cell (in this process, in `workers` spawned processes, or as Ray tasks: see
-    cell_runners), then writes the tables, plots, videos and results.json; returns the results."""
+    cell_runners), then writes the tables, plots, videos and results.json; returns the results. `report_only`:
+    the tables of the cells finished so far (while another process runs the rest, say), running none."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = _jsonable(config)
@@ -198,14 +205,16 @@ def run_benchmark(
         if changed:
             raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
     write_text_atomic(out / "config.json", json.dumps(settings, indent=2) + "\n")
-    _check_models_read_text(config)  # before hours of recording, not after
-    for task in config.tasks:  # recorded (or checked) once, before any cell
-        _demonstrations(config, task, out, progress)
-    todo = [c for c in cells(config) if not (c.path(out) / "result.json").is_file()]
-    try:
-        skipped = run_cells(run_one_cell, config, todo, out, workers=workers, runner=runner, progress=progress)
-    finally:
-        close_kept_envs()  # the sequential runner's (a worker's close when it exits)
+    skipped: dict[str, str] = {}
+    if not report_only:
+        _check_models_read_text(config)  # before hours of recording, not after
+        for task in config.tasks:  # recorded (or checked) once, before any cell
+            _demonstrations(config, task, out, progress)
+        todo = [c for c in cells(config) if not (c.path(out) / "result.json").is_file()]
+        try:
+            skipped = run_cells(run_one_cell, config, todo, out, workers=workers, runner=runner, progress=progress)
+        finally:
+            close_kept_envs()  # the sequential runner's (a worker's close when it exits)
     results = [json.loads((c.path(out) / "result.json").read_text()) for c in cells(config)
                if (c.path(out) / "result.json").is_file()]  # fmt: skip
     encoder = (
