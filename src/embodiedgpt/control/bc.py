@@ -96,28 +96,35 @@ class SharedParts:
     each in the extractor's precision, so a variant reading them computes exactly what it would compute itself."""
 
     tokens: Path | None  # None: not shared (the variant has no former, or no other variant reads its model)
-    global_features: Path
+    global_features: Path | None  # None: not shared
 
     def load(
         self, extractor: FeatureExtractor, index: int, frames: np.ndarray
     ) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """The episode's visual tokens (None without a former) and z_global, read where stored, else computed (and
+        stored where a folder is set)."""
         name = f"episode_{index:06d}.safetensors"
         tokens = None
         if extractor.model is not None:
-            encode = partial(_chunked, extractor.visual_tokens, frames)
-            tokens = encode() if self.tokens is None else _stored(self.tokens / name, encode)
-        return tokens, _stored(self.global_features / name, partial(_chunked, extractor.global_features, frames))
+            tokens = _stored(self.tokens, name, partial(_chunked, extractor.visual_tokens, frames))
+        return tokens, _stored(self.global_features, name, partial(_chunked, extractor.global_features, frames))
+
+
+NOT_SHARED = SharedParts(None, None)
 
 
 def _chunked(encode: Callable[[np.ndarray], torch.Tensor | None], frames: np.ndarray) -> torch.Tensor:
     return torch.cat([encode(frames[i : i + CHUNK]) for i in range(0, len(frames), CHUNK)])  # type: ignore[misc]
 
 
-def _stored(path: Path, compute: Callable[[], torch.Tensor]) -> torch.Tensor:
+def _stored(folder: Path | None, name: str, compute: Callable[[], torch.Tensor]) -> torch.Tensor:
+    if folder is None:
+        return compute()
+    path = folder / name
     if path.is_file():
         return load_file(str(path))["value"]
     value = compute()
-    path.parent.mkdir(parents=True, exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as tmp:
         save_file({"value": value.contiguous()}, str(tmp))
     return value
@@ -128,11 +135,7 @@ def _episode_tensors(
     extractor: FeatureExtractor, frames: np.ndarray, text: str | None, parts: bool, shared: SharedParts | None, i: int
 ) -> dict:
     """Features (or, with `parts`, visual tokens and z_global) of every frame, CHUNK at a time."""
-    if shared is not None:
-        tokens, global_features = shared.load(extractor, i, frames)
-    else:
-        tokens = _chunked(extractor.visual_tokens, frames) if extractor.model is not None else None
-        global_features = _chunked(extractor.global_features, frames)
+    tokens, global_features = (shared or NOT_SHARED).load(extractor, i, frames)
     if parts:
         return {"features": global_features, "tokens": tokens.half()}  # type: ignore[union-attr]
     features = []

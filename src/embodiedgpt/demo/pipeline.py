@@ -210,15 +210,16 @@ class Demo:
             text = dataset.episode(0, []).task
             train = list(range(c.episodes - c.held_out))
             plans[text] = [recorded_plans(dataset)[i] for i in train]
+            narrated = [task_narrations(text)] * c.episodes  # per episode; the same for each of its views
+            if c.narration_moments > 1:
+                for i in range(c.episodes):
+                    narrated[i], asked = grounded_narrations(dataset, task, i, c.narration_moments)
+                    scenes.update(asked)
             for view in c.views:  # every recorded view is a video of its own
                 named = None if view == c.control_view else view
                 write_episode_videos(dataset, task, range(c.episodes), view, world / "videos", named)
                 for i in range(c.episodes):
-                    timed = task_narrations(text)
-                    if c.narration_moments > 1:
-                        timed, asked = grounded_narrations(dataset, task, i, c.narration_moments)
-                        scenes.update(asked)
-                    splits["train" if i in train else "heldout"].append((video_uid(task, i, named), timed))
+                    splits["train" if i in train else "heldout"].append((video_uid(task, i, named), narrated[i]))
         for split, entries in splits.items():
             write_narrations(entries, world / f"narrations_{split}.json")
         backend = ExpertPlanBackend(plans, scenes)
