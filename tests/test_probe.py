@@ -16,9 +16,11 @@ def test_targets_are_the_offset_to_the_object_and_its_travel():
     state = np.zeros((3, 39))
     state[:, 0:3] = [[0, 0, 0], [1, 0, 0], [1, 1, 0]]  # the hand
     state[:, 4:7] = [[2, 0, 0], [2, 0, 0], [2, 3, 4]]  # the object, moved at the last step
-    np.testing.assert_allclose(targets_of(state), [[2, 0, 0, 0], [1, 0, 0, 0], [1, 2, 4, 5]])
-    with pytest.raises(ValueError, match="needs Meta-World's"):
-        targets_of(np.zeros((2, 5)))
+    np.testing.assert_allclose(targets_of("drawer-open-v3", state), [[2, 0, 0, 0], [1, 0, 0, 0], [1, 2, 4, 5]])
+    with pytest.raises(ValueError, match="Meta-World's holds the hand"):
+        targets_of("drawer-open-v3", np.zeros((2, 5)))
+    with pytest.raises(ValueError, match="grounded descriptions exist for"):
+        targets_of("reach-v3", state)
 
 
 def test_cross_validation_keeps_episodes_apart():

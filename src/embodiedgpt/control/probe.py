@@ -33,11 +33,11 @@ from tqdm import tqdm
 from embodiedgpt.configuration import Config, at_least, rule
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.data.lerobot import EpisodeDataset
+from embodiedgpt.envs.grounding import positions
 from embodiedgpt.fileio import write_text_atomic
 
 TARGETS = ("offset x", "offset y", "offset z", "object moved")
 FEATURE_SETS = ("z_instance + plan", "z_instance, no text", "z_global", "pixels")
-HAND, OBJECT = slice(0, 3), slice(4, 7)  # Meta-World's environment state
 
 
 @dataclass(frozen=True)
@@ -66,16 +66,12 @@ class ProbeData:
     plans: list[str] = field(default_factory=list)
 
 
-def targets_of(environment_state: np.ndarray) -> np.ndarray:
-    """(T, D) Meta-World environment states -> (T, 4): object minus hand, and the object's travel so far."""
-    if environment_state.shape[1] < OBJECT.stop:
-        raise ValueError(
-            f"environment state has {environment_state.shape[1]} values; the probe needs Meta-World's (hand 0:3, "
-            "object 4:7)"
-        )
-    offset = environment_state[:, OBJECT] - environment_state[:, HAND]
-    moved = np.linalg.norm(environment_state[:, OBJECT] - environment_state[:1, OBJECT], axis=1, keepdims=True)
-    return np.concatenate([offset, moved], axis=1)
+def targets_of(task: str, environment_state: np.ndarray) -> np.ndarray:
+    """(T, D) environment states of `task` (Meta-World or kitchen) -> (T, 4): object minus gripper, and the
+    object's travel so far."""
+    hand, thing = positions(task, environment_state)
+    moved = np.linalg.norm(thing - thing[:1], axis=1, keepdims=True)
+    return np.concatenate([thing - hand, moved], axis=1)
 
 
 def small_pixels(frames: np.ndarray, side: int) -> np.ndarray:
@@ -86,9 +82,14 @@ def small_pixels(frames: np.ndarray, side: int) -> np.ndarray:
 
 @torch.no_grad()
 def collect(
-    extractor: FeatureExtractor, dataset: EpisodeDataset, view: str, config: ProbeConfig, progress: bool = True
+    extractor: FeatureExtractor,
+    task: str,
+    dataset: EpisodeDataset,
+    view: str,
+    config: ProbeConfig,
+    progress: bool = True,
 ) -> ProbeData:
-    """Every feature set's rows for one task's episodes (the extractor's former reads the plan)."""
+    """Every feature set's rows for the episodes of `task` (the extractor's former reads the plan)."""
     if extractor.instance is None or extractor.variant.text != "plan":
         raise ValueError("the probe needs a plan-reading extractor with a former (the embodiedgpt variant)")
     rows: dict[str, list[np.ndarray]] = {name: [] for name in FEATURE_SETS}
@@ -110,7 +111,7 @@ def collect(
             rows["z_instance, no text"].append(extractor.instance(observation.tokens, None, None).numpy())
             rows["z_global"].append(observation.global_features.float().numpy())
             rows["pixels"].append(small_pixels(frames[chosen], config.pixels))
-        targets.append(targets_of(episode.environment_state)[picked])
+        targets.append(targets_of(task, episode.environment_state)[picked])
         episodes.append(np.full(len(picked), index))
     return ProbeData(
         {name: np.concatenate(values).astype(np.float64) for name, values in rows.items()},
@@ -205,7 +206,7 @@ def run_probe(
     out.mkdir(parents=True, exist_ok=True)
     results = {}
     for task, dataset in datasets.items():
-        data = collect(extractor, dataset, view, config, progress)
+        data = collect(extractor, task, dataset, view, config, progress)
         results[task] = probe_task(data, config) | {"plans": data.plans[:3]}
     report = {"view": view, "config": config.to_dict(), "targets": list(TARGETS), "tasks": results}
     write_text_atomic(out / "probe.json", json.dumps(report, indent=2) + "\n")

@@ -1,6 +1,8 @@
 """What the simulator's state says in words, for grounded embodied pre-training (issue 18): the Ego4D narrations
 the paper builds on name objects and where they are ("C picks the cup on the left"); a simulated scene can say the
-same exactly, from its state. Meta-World's environment state holds the hand (0:3) and the object (4:7).
+same exactly, from its state. Meta-World's environment state holds the hand (0:3) and the object (4:7); the
+kitchen's holds the joints, from which forward kinematics gives the gripper and the task's handle
+(`KitchenKinematics`), and a kitchen object's state is the env's own goal check (the door open, the light on).
 
     where(hand, object)        "to the left, farther out and lower": the object relative to the gripper, per
                                world axis (x: left / right, y: nearer the robot / farther out, z: lower /
@@ -28,6 +30,14 @@ STATES = {
     "hammer-v3": ("hammer", "the hammer lies on the table", "the hammer is lifted", 0.03),
     "assembly-v3": ("wrench", "the wrench lies on the table", "the wrench is lifted", 0.03),
     "bin-picking-v3": ("cube", "the cube is in its bin", "the cube has been picked up", 0.03),
+}
+# the kitchen's: the handle's name (as the expert plans say it), the state before and once in the goal
+KITCHEN_STATES = {
+    "microwave": ("microwave handle", "the microwave door is closed", "the microwave door is open"),
+    "slide-cabinet": ("cabinet handle", "the sliding door is closed", "the sliding door is open"),
+    "hinge-cabinet": ("cabinet handle", "the right cabinet door is closed", "the right cabinet door is open"),
+    "light-switch": ("light switch", "the light is off", "the light is on"),
+    "bottom-burner": ("burner knob", "the burner is off", "the burner is on"),
 }
 
 
@@ -67,11 +77,32 @@ def how_far(hand: np.ndarray, thing: np.ndarray) -> str:
     return "at the gripper" if distance < 0.03 else "near" if distance < 0.12 else "far"
 
 
-def describe(task: str, environment_state: np.ndarray, start: np.ndarray) -> Scene:
-    """The scene of one Meta-World frame; `start`: the episode's first environment state."""
+def positions(task: str, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3) gripper and (T, 3) object positions of a task's (T, D) environment states."""
+    states = np.atleast_2d(states)
+    if task in KITCHEN_STATES:
+        from embodiedgpt.envs.kitchen import kitchen_kinematics, kitchen_task
+
+        return kitchen_kinematics().positions(states, kitchen_task(task).handle_site)
     if task not in STATES:
-        raise ValueError(f"task {task!r}: grounded descriptions exist for {', '.join(sorted(STATES))}")
-    thing, before, after, moved = STATES[task]
-    hand, position = environment_state[HAND], environment_state[OBJECT]
-    travel = float(np.linalg.norm(position - start[OBJECT]))
-    return Scene(thing, where(hand, position), how_far(hand, position), after if travel > moved else before)
+        raise ValueError(f"task {task!r}: grounded descriptions exist for {', '.join(sorted(STATES | KITCHEN_STATES))}")
+    if states.shape[1] < OBJECT.stop:
+        raise ValueError(
+            f"environment state has {states.shape[1]} values; Meta-World's holds the hand (0:3) and the object (4:7)"
+        )
+    return states[:, HAND], states[:, OBJECT]
+
+
+def describe(task: str, environment_state: np.ndarray, start: np.ndarray) -> Scene:
+    """The scene of one frame of `task` (Meta-World or kitchen); `start`: the episode's first environment state."""
+    (hand, position), (_, origin) = positions(task, environment_state), positions(task, start)
+    hand, position = hand[0], position[0]
+    if task in KITCHEN_STATES:
+        from embodiedgpt.envs.kitchen import kitchen_in_goal
+
+        thing, before, after = KITCHEN_STATES[task]
+        done = bool(kitchen_in_goal(task, environment_state)[0])
+    else:
+        thing, before, after, moved = STATES[task]
+        done = float(np.linalg.norm(position - origin[0])) > moved
+    return Scene(thing, where(hand, position), how_far(hand, position), after if done else before)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -55,6 +56,10 @@ KITCHEN_TASKS = {
         KitchenTask("bottom-burner", "bottom burner", "knob2_site", "turn the bottom left burner knob on"),
     )
 }
+
+
+DESK_SHIFT = slice(NUM_QPOS + NUM_QVEL, NUM_QPOS + NUM_QVEL + 3)  # in `observation.environment_state`
+GRIPPER_SITE = "end_effector"
 
 
 def kitchen_task(name: str) -> KitchenTask:
@@ -188,3 +193,49 @@ class KitchenEnv(SimEnv):
     def close(self) -> None:
         super().close()
         self._env.close()
+
+
+class KitchenKinematics:
+    """Where the gripper and a task's handle are in a recorded environment state (qpos, qvel, desk shift): forward
+    kinematics of the env's own model, so grounding and the probe read positions without a running simulation."""
+
+    def __init__(self) -> None:
+        from gymnasium_robotics.envs.franka_kitchen.kitchen_env import KitchenEnv as _Kitchen
+
+        self._env = _Kitchen(tasks_to_complete=["microwave"])
+        self.model, self.data = self._env.model, self._env.data
+        self._desk_id = self.model.body("desk").id
+        self._desk_home = self.model.body_pos[self._desk_id].copy()
+
+    def positions(self, states: np.ndarray, site: str) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 3) gripper and (T, 3) `site` positions of (T, D) environment states."""
+        import mujoco
+
+        states = np.atleast_2d(states)
+        if states.shape[1] != KitchenEnv.environment_state_dim:
+            raise ValueError(
+                f"kitchen environment states have {KitchenEnv.environment_state_dim} values (qpos, qvel, desk "
+                f"shift), got {states.shape[1]}"
+            )
+        gripper, thing = np.empty((len(states), 3)), np.empty((len(states), 3))
+        for t, state in enumerate(states):
+            self.model.body_pos[self._desk_id] = self._desk_home + state[DESK_SHIFT]
+            self.data.qpos[:] = state[:NUM_QPOS]
+            mujoco.mj_kinematics(self.model, self.data)
+            gripper[t], thing[t] = self.data.site(GRIPPER_SITE).xpos, self.data.site(site).xpos
+        return gripper, thing
+
+
+@cache
+def kitchen_kinematics() -> KitchenKinematics:
+    """One model for every caller in this process (building it costs about a second)."""
+    return KitchenKinematics()
+
+
+def kitchen_in_goal(task: str, states: np.ndarray) -> np.ndarray:
+    """(T,) whether the task's joints are within the env's tolerance of their goal (its own success check)."""
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+    env_task = kitchen_task(task).env_task
+    joints = np.atleast_2d(states)[:, OBS_ELEMENT_INDICES[env_task]]
+    return np.linalg.norm(joints - OBS_ELEMENT_GOALS[env_task], axis=1) < BONUS_THRESH

@@ -1,0 +1,50 @@
+"""Grounding from the simulator's state: the kitchen's gripper and handle positions from forward kinematics of a
+recorded state equal the live simulation's, and an expert's rollout is described as the env's own checks say."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from embodiedgpt.envs import make_env, make_expert
+from embodiedgpt.envs.grounding import KITCHEN_STATES, describe, positions
+from embodiedgpt.envs.kitchen import GRIPPER_SITE, kitchen_task
+from embodiedgpt.keys import OBS_ENV_STATE
+
+
+def expert_rollout(task: str, seed: int) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]], bool]:
+    """Environment states of an expert episode, the live sites (gripper, handle) at each, and its success."""
+    import mujoco
+
+    env = make_env("kitchen", task, camera="left", size=8, terminate_on_success=True)
+    expert = make_expert("kitchen", task)
+    obs, _ = env.reset(seed=seed)
+    expert.reset()
+    site, sim = kitchen_task(task).handle_site, env.unwrapped
+    states, live, done, info = [], [], False, {"success": False}
+    while not done:
+        states.append(np.asarray(obs[OBS_ENV_STATE], dtype=np.float64))
+        mujoco.mj_kinematics(sim.model, sim.data)  # a step leaves the sites of the state before its integration
+        live.append((sim.data.site(GRIPPER_SITE).xpos.copy(), sim.data.site(site).xpos.copy()))
+        obs, _, terminated, truncated, info = env.step(expert.select_action(obs))
+        done = terminated or truncated
+    env.close()
+    return states, live, bool(info["success"])
+
+
+@pytest.mark.parametrize("task", ["microwave", "light-switch"])
+def test_kitchen_positions_from_a_recorded_state_equal_the_simulations(task):
+    states, live, success = expert_rollout(task, seed=21)
+    hand, thing = positions(task, np.stack(states))
+    np.testing.assert_allclose(hand, np.stack([g for g, _ in live]), atol=1e-4)  # states are stored as float32
+    np.testing.assert_allclose(thing, np.stack([h for _, h in live]), atol=1e-4)
+    assert success
+    first, last = describe(task, states[0], states[0]), describe(task, states[-1], states[0])
+    thing_name, before, after = KITCHEN_STATES[task]
+    assert (first.thing, first.state, last.state) == (thing_name, before, after)
+    assert first.how_far == "far" and last.how_far in {"at the gripper", "near"}  # the expert ends at the handle
+
+
+def test_kitchen_states_of_the_wrong_width_are_refused():
+    with pytest.raises(ValueError, match="kitchen environment states have 62 values"):
+        positions("microwave", np.zeros((2, 39)))
