@@ -168,3 +168,59 @@ def test_the_cpu_protocol_is_the_one_issue_18_asks_for():
     assert config.demos == (10, 25) and config.seeds >= 3 and config.episodes >= 25
     assert len(evaluation_steps(config.bc)) > 1 and config.validation_episodes  # chosen on validation resets
     assert set(config.variants) == {"embodiedgpt", "no-closed-loop", "no-cot", "r3m"}
+
+
+@pytest.mark.slow
+def test_a_multitask_kitchen_policy_learns_every_task_and_reads_each_envs_task(tmp_path, model, monkeypatch):
+    from embodiedgpt.control.features import FeatureExtractor
+
+    planned: list[str] = []  # the task of every plan made (demonstrations and rollouts)
+    text_for = FeatureExtractor.text_for
+
+    def counted(self, observation, task):
+        planned.append(task)
+        return text_for(self, observation, task)
+
+    monkeypatch.setattr(FeatureExtractor, "text_for", counted)
+    model.save_pretrained(tmp_path / "model")
+    tasks = ("microwave", "light-switch")
+    config = protocol(
+        "quick", "kitchen", tasks=tasks, model=str(tmp_path / "model"), variants=("embodiedgpt",), demos=(2,),
+        episodes=2, horizon=10, num_envs=1, plan_tokens=4, size=32, multitask=True,
+        bc=BCConfig(steps=60, eval_every=60), networks=NetworkConfig(resnet_layout="tiny", resnet_image_size=32),
+    )  # fmt: skip
+    out = tmp_path / "out"
+    (cell,) = run_benchmark(config, out, progress=False)["cells"]
+    assert cell["task"] == "multitask" and list(cell["per_task"]) == list(tasks)
+    assert all(len(won) == 2 for won in cell["per_task"].values())
+    assert cell["test_episodes"] == cell["per_task"]["microwave"] + cell["per_task"]["light-switch"]
+    texts = ["open the microwave door", "turn on the light switch"]
+    assert planned.count(texts[0]) == planned.count(texts[1]) == 2 + 2  # 2 demonstrations, 2 test resets each
+    assert json.loads((out / cell["folder"] / "policy/config.json").read_text())["task"] == ""  # the env's own
+    assert len(cell["plans"]) == 2
+    for task in tasks:  # both tasks' demonstrations, cached per task as a single-task cell would
+        assert len(list((out / "cache" / task).glob("*/episode_*.safetensors"))) == 2
+        assert (out / cell["folder"] / "eval" / task / "eval_info.json").is_file()
+    table = (out / "table.md").read_text()
+    assert "Per task (one policy for all of them" in table and "| microwave | light-switch |" in table
+    assert (out / "videos/best.mp4").is_file()
+    with pytest.raises(ValueError, match="multitask needs at least two tasks"):
+        protocol("quick", "kitchen", tasks=("microwave",), multitask=True)
+
+
+def test_demonstrations_of_several_tasks_concatenate_keeping_each_episodes_text():
+    import torch
+
+    from embodiedgpt.control.bc import Demonstrations
+
+    def part(frames: list[int], texts: list[str]) -> Demonstrations:
+        n = sum(frames)
+        episode = torch.cat([torch.full((k,), i) for i, k in enumerate(frames)])
+        return Demonstrations(torch.rand(n, 3), torch.rand(n, 2), torch.rand(n, 1), list(texts), episode)
+
+    a, b = part([2, 1], ["open", "open again"]), part([3], ["light"])
+    joined = Demonstrations.concatenate([a, b])
+    assert joined.texts == ["open", "open again", "light"] and joined.episode.tolist() == [0, 0, 1, 2, 2, 2]
+    torch.testing.assert_close(joined.features, torch.cat([a.features, b.features]))
+    with pytest.raises(ValueError, match="at least one"):
+        Demonstrations.concatenate([])

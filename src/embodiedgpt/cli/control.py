@@ -20,6 +20,7 @@ def benchmark_config(args: argparse.Namespace) -> Any:
     flags |= {key: names(getattr(args, key)) for key in ("tasks", "variants", "views") if getattr(args, key)}
     flags |= {"demos": integers(args.demos)} if args.demos else {}
     flags |= {"projected": True} if args.projected else {}
+    flags |= {"multitask": True} if args.multitask else {}
     flags |= {f"bc.{key}": value for key, value in given(args, "steps", "eval_every").items()}
     flags |= {"networks.resnet_path": args.resnet} if args.resnet else {}
     flags |= {"networks.loss": args.loss} if args.loss else {}
@@ -86,7 +87,7 @@ def register(sub: Any) -> None:
         "probe", help="ridge probe of the gripper-to-object offset from each feature set, cross-validated by episode"
     )
     probe.add_argument("--model", required=True, help="the EmbodiedGPT model folder")
-    probe.add_argument("--demos", required=True, help="a folder of recorded task folders (DIR/<task>), Meta-World")
+    probe.add_argument("--demos", required=True, help="a folder of recorded task folders (DIR/<task>)")
     probe.add_argument("--tasks", help="comma-separated (default: every task folder in --demos)")
     probe.add_argument("--view", default="left")
     probe.add_argument("--stride", type=int, help="probe a frame every STRIDE steps (default 5)")
@@ -130,6 +131,9 @@ def register(sub: Any) -> None:
     p.add_argument("--pooling", choices=["flatten", "mean"])
     p.add_argument("--projected", action="store_true", help="z_instance after the language mapping layer (z')")
     p.add_argument("--finetune", choices=["none", "queries", "queries+projection"], help="default: frozen")
+    p.add_argument(
+        "--multitask", action="store_true", help="one policy for all --tasks (the kitchen's): only the plan says which"
+    )
     p.add_argument("--workers", type=int, default=1, help="cells at once, in spawned local processes")
     p.add_argument("--runner", choices=["local", "ray"], default="local", help="ray: each cell a Ray task")
     p.add_argument("--out", default="runs/control")

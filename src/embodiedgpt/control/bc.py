@@ -66,6 +66,22 @@ class Demonstrations:
     episode: torch.Tensor  # (N,) the position of each frame's episode in `texts`
     tokens: torch.Tensor | None = None  # (N, L, Dv) visual tokens, half precision
 
+    @classmethod
+    def concatenate(cls, parts: list[Demonstrations]) -> Demonstrations:
+        """The frames of several sets (say, one per task) as one, each episode keeping its text."""
+        if not parts:
+            raise ValueError("concatenate needs at least one set of demonstrations")
+        offsets = np.cumsum([0] + [len(p.texts) for p in parts[:-1]])
+        tokens = [p.tokens for p in parts]
+        return cls(
+            torch.cat([p.features for p in parts]),
+            torch.cat([p.state for p in parts]),
+            torch.cat([p.action for p in parts]),
+            [text for p in parts for text in p.texts],
+            torch.cat([p.episode + int(offset) for p, offset in zip(parts, offsets, strict=True)]),
+            None if any(t is None for t in tokens) else torch.cat(tokens),  # type: ignore[arg-type]
+        )
+
     def batch(
         self, rows: torch.Tensor, text_ids: torch.Tensor | None = None, text_mask: torch.Tensor | None = None
     ) -> dict[str, torch.Tensor]:

@@ -6,6 +6,8 @@ Cell by cell, resumable: a cell with its result.json is never run again.
     OUT/cache/<task>/<fingerprint>/   per-episode features of one variant and view
     OUT/cache/<task>/{tokens,global}/<digest>/   encoder outputs the variants share (bc.SharedParts)
     OUT/cells/<variant>/<task>/<view>/demos-<n>/seed-<s>/   result.json, policy/, eval/ (its final rollouts)
+    OUT/cells/<variant>/multitask/...  with `multitask`: one policy on `n` demonstrations of every task, evaluated
+                                       on each (eval/<task>/); only the former's text (the plan) says which task
     OUT/table.md, table.csv, results.json, success_<suite>.png, videos/{best,worst}.mp4
 """
 
@@ -23,6 +25,7 @@ import numpy as np
 from embodiedgpt.configuration import Config, at_least, one_of, rule
 from embodiedgpt.control.bc import (
     BCConfig,
+    Demonstrations,
     SharedParts,
     demonstration_features,
     evaluation_steps,
@@ -75,6 +78,7 @@ class BenchmarkConfig(Config):
     bc: BCConfig = field(default_factory=BCConfig)
     networks: NetworkConfig = field(default_factory=NetworkConfig)
     r3m_path: str | None = None  # R3M's released r3m_50/model.pt: the r3m variant's ResNet (the others keep theirs)
+    multitask: bool = False  # one policy for every task (of one scene: the kitchen), told apart only by the plan
 
     def problems(self) -> list[str]:
         problems = one_of(self, "suite", sorted(PAPER_TASKS))
@@ -88,10 +92,12 @@ class BenchmarkConfig(Config):
         if self.horizon is not None:
             problems += at_least(self, 1, "horizon")
         problems += one_of(self, "finetune", FINETUNE) + one_of(self, "pooling", ("flatten", "mean"))
+        problems += rule(not self.multitask or len(self.tasks) >= 2, "multitask needs at least two tasks")
         return problems + one_of(self, "precision", ("fp32", "bf16"))
 
 
 PROTOCOLS = ("paper", "cpu", "quick")
+MULTITASK = "multitask"  # the task of a multitask cell: all of the benchmark's tasks
 CPU_TASKS = ("drawer-open-v3", "button-press-topdown-v3", "hammer-v3")  # hammer needs vision; the others barely
 
 
@@ -145,7 +151,7 @@ def cells(config: BenchmarkConfig) -> list[Cell]:
         Cell(v, t, view, n, s)
         for s in range(config.seeds)
         for n in config.demos
-        for t in config.tasks
+        for t in ((MULTITASK,) if config.multitask else config.tasks)
         for view in config.views
         for v in config.variants
     ]
@@ -242,7 +248,7 @@ def run_one_cell(config: BenchmarkConfig, cell: Cell, out: Path) -> str:
         _EXTRACTORS[key] = _extractor(config, cell.variant)
     extractor, why = _EXTRACTORS[key]
     if extractor is not None:
-        _run_cell(config, cell, extractor, EpisodeDataset(_demos_folder(config, out) / cell.task), out, False)
+        _run_cell(config, cell, extractor, out, False)
     return why
 
 
@@ -268,22 +274,24 @@ def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: boo
     return EpisodeDataset(folder)
 
 
-def _run_cell(
-    config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, dataset: EpisodeDataset, out: Path, progress: bool
-) -> None:
+def _run_cell(config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, out: Path, progress: bool) -> None:
+    tasks = config.tasks if cell.task == MULTITASK else (cell.task,)
     settings = policy_config(config, cell.variant, cell.view)
     identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(settings.networks)}
-    cache = out / "cache" / cell.task / fingerprint(extractor, cell.view, identity)
     tune = config.finetune != "none" and extractor.instance is not None
-    episodes = list(range(cell.demos))
-    shared = _shared_parts(config, settings, extractor, out / "cache" / cell.task)
-    demos = demonstration_features(
-        dataset, episodes, cell.view, extractor, cache, parts=tune, shared=shared, progress=progress
-    )
+    datasets = {task: EpisodeDataset(_demos_folder(config, out) / task) for task in tasks}
+    demos = Demonstrations.concatenate([
+        demonstration_features(
+            dataset, list(range(cell.demos)), cell.view, extractor,
+            out / "cache" / task / fingerprint(extractor, cell.view, identity), parts=tune,
+            shared=_shared_parts(config, settings, extractor, out / "cache" / task), progress=progress,
+        )
+        for task, dataset in datasets.items()
+    ])  # fmt: skip
     policy_settings = replace(
         settings, finetune=config.finetune if tune else "none",
         state_dim=demos.state.shape[1] if config.proprioception else 0, action_dim=demos.action.shape[1],
-        task=dataset.episode(0, []).task,
+        task="" if len(tasks) > 1 else datasets[tasks[0]].episode(0, []).task,  # "": each env's own task text
     )  # fmt: skip
     policy = EmbodiedGPTPolicy(policy_settings, extractor=extractor)
     directory = cell.path(out)
@@ -291,19 +299,23 @@ def _run_cell(
     bc = replace(config.bc, seed=cell.seed)
     select = len(evaluation_steps(bc)) > 1  # a choice among checkpoints is made on validation resets only
 
-    def run(trained: EmbodiedGPTPolicy, seed: int, folder: Path, episodes: int) -> list[int]:
-        """The policy's successes (1 / 0) on `episodes` resets from `seed`."""
-        result = evaluate(
-            trained, config.suite, cell.task, cell.view, episodes, seed, size=config.size,
-            num_envs=config.num_envs, out=folder, max_videos=1, horizon=config.horizon, progress=False,
-            terminate_on_success=config.terminate_on_success, keep_envs=True,
-        )  # fmt: skip
-        return [int(e.success) for e in result.episodes]
+    def run(trained: EmbodiedGPTPolicy, seed: int, folder: Path, episodes: int) -> dict[str, list[int]]:
+        """The policy's successes (1 / 0) on `episodes` resets from `seed`, per task."""
+        outcomes = {}
+        for task in tasks:
+            result = evaluate(
+                trained, config.suite, task, cell.view, episodes, seed, size=config.size,
+                num_envs=config.num_envs, out=folder / task if len(tasks) > 1 else folder, max_videos=1,
+                horizon=config.horizon, progress=False, terminate_on_success=config.terminate_on_success,
+                keep_envs=True,
+            )  # fmt: skip
+            outcomes[task] = [int(e.success) for e in result.episodes]
+        return outcomes
 
     shutil.rmtree(directory / "evals", ignore_errors=True)
     shutil.rmtree(directory / "eval", ignore_errors=True)
     rollouts: list[Path] = []  # one folder of videos per evaluation, in order
-    outcomes: list[list[int]] = []  # and its successes
+    outcomes: list[dict[str, list[int]]] = []  # and its successes
 
     def evaluate_policy(trained: EmbodiedGPTPolicy) -> float:
         rollouts.append(directory / "evals" / f"{len(rollouts):03d}")
@@ -311,21 +323,28 @@ def _run_cell(
             outcomes.append(run(trained, validation_seed, rollouts[-1], config.validation_episodes or config.episodes))
         else:
             outcomes.append(run(trained, test_seed, rollouts[-1], config.episodes))
-        return float(np.mean(outcomes[-1]))
+        return float(np.mean(_flat(outcomes[-1])))
 
     result = train_policy(policy, demos, bc, evaluate_policy, progress=progress)
     if select:  # the chosen (best on validation) policy, once, on the test resets
-        test_episodes = run(policy, test_seed, directory / "eval", config.episodes)
+        per_task = run(policy, test_seed, directory / "eval", config.episodes)
     else:  # one evaluation: nothing was chosen, it ran on the test resets
         rollouts[-1].rename(directory / "eval")
-        test_episodes = outcomes[-1]
-    test_success = float(np.mean(test_episodes))
+        per_task = outcomes[-1]
+    test_episodes = _flat(per_task)
     shutil.rmtree(directory / "evals")
     policy.save_pretrained(directory / "policy")
-    row = asdict(cell) | result.to_dict() | {"test_success": test_success, "test_episodes": test_episodes}
-    row["plans"] = demos.texts[:3]
+    row = asdict(cell) | result.to_dict() | {"test_success": float(np.mean(test_episodes))}
+    row["test_episodes"] = test_episodes
+    if len(tasks) > 1:
+        row["per_task"] = per_task
+    row["plans"] = demos.texts[:3] if len(tasks) == 1 else [demos.texts[i * cell.demos] for i in range(len(tasks))]
     row["folder"] = str(directory.relative_to(out))
     write_text_atomic(directory / "result.json", json.dumps(row, indent=2) + "\n")  # last: marks the cell done
+
+
+def _flat(per_task: dict[str, list[int]]) -> list[int]:
+    return [outcome for outcomes in per_task.values() for outcome in outcomes]
 
 
 def _shared_parts(

@@ -52,7 +52,7 @@ def benchmark_table(rows: list[dict[str, Any]], suite: str) -> tuple[str, str]:
                 continue
             group = [r for r in rows if r["variant"] == name and r["demos"] == n]
             (tm, ts, count), (vm, vs, _) = test[(name, n)], chosen[(name, n)]
-            low, high = bootstrap_interval(group)
+            low, high = bootstrap_interval(per_task_rows(group))  # a multitask cell: a stratum per task
             resets = sum(len(r.get("test_episodes") or [0]) for r in group)
             cells.append(f"{100 * tm:.1f} [{100 * low:.1f}, {100 * high:.1f}] ({100 * vm:.1f})")
             csv.append(f"{name},{n},{tm:.4f},{low:.4f},{high:.4f},{ts:.4f},{vm:.4f},{vs:.4f},{count},{resets}")
@@ -83,6 +83,39 @@ def bootstrap_interval(
     return float(np.percentile(means, tail)), float(np.percentile(means, 100 - tail))
 
 
+PER_TASK_HEADING = "Per task (one policy for all of them; only the plan says which task):"
+
+
+def per_task_rows(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows with a multitask cell split into one row per task it was evaluated on (its outcomes there)."""
+    split: list[dict[str, Any]] = []
+    for row in rows:
+        outcomes = row.get("per_task")
+        if outcomes is None:
+            split.append(row)
+        else:
+            split += [row | {"task": task, "test_episodes": won, "test_success": float(np.mean(won))}
+                      for task, won in outcomes.items()]  # fmt: skip
+    return split
+
+
+def per_task_table(rows: Sequence[dict[str, Any]]) -> str:
+    """A row per variant and number of demonstrations, a column per task: mean test success with its 95 %
+    bootstrap interval (for a multitask policy: how it does on each of its tasks)."""
+    split = per_task_rows(rows)
+    tasks = list(dict.fromkeys(r["task"] for r in split))
+    lines = ["| method | demos | " + " | ".join(tasks) + " |", "|---|---|" + "---|" * len(tasks)]
+    for name, n in dict.fromkeys((r["variant"], r["demos"]) for r in split):
+        cells = []
+        for task in tasks:
+            group = [r for r in split if (r["variant"], r["demos"], r["task"]) == (name, n, task)]
+            low, high = bootstrap_interval(group) if group else (0.0, 0.0)
+            mean = 100 * float(np.mean([r["test_success"] for r in group])) if group else None
+            cells.append("-" if mean is None else f"{mean:.1f} [{100 * low:.1f}, {100 * high:.1f}]")
+        lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def summarise(rows: list[dict[str, Any]], key: str) -> dict[tuple[str, int], tuple[float, float, int]]:
     """(variant, demos) -> (mean, std, count) of `key` over tasks x views x seeds."""
     groups: dict[tuple[str, int], list[float]] = {}
@@ -99,12 +132,15 @@ def write_benchmark_report(report: dict[str, Any], out: Path) -> None:
     if not rows:
         return
     markdown, csv = benchmark_table(rows, suite)
+    if any("per_task" in r for r in rows):  # one policy for every task: how it does on each
+        markdown += f"\n{PER_TASK_HEADING}\n\n" + per_task_table(rows)
     notes = [f"- skipped {name}: {why}" for name, why in report.get("skipped", {}).items()]
     write_text_atomic(out / "table.md", markdown + ("\n" + "\n".join(notes) + "\n" if notes else ""))
     write_text_atomic(out / "table.csv", csv)
-    tasks = list(dict.fromkeys(r["task"] for r in rows))
-    for n in sorted({r["demos"] for r in rows}):
-        chosen = [r for r in rows if r["demos"] == n]
+    split = per_task_rows(rows)
+    tasks = list(dict.fromkeys(r["task"] for r in split))
+    for n in sorted({r["demos"] for r in split}):
+        chosen = [r for r in split if r["demos"] == n]
         means: dict[str, dict[str, float]] = {}
         spread: dict[str, dict[str, tuple[float, float]]] = {}
         for name in dict.fromkeys(r["variant"] for r in chosen):
@@ -128,5 +164,5 @@ def _first_video(out: Path, row: dict[str, Any]) -> Path | None:
     folder = (
         out / "cells" / row["variant"] / row["task"] / row["view"] / f"demos-{row['demos']}" / f"seed-{row['seed']}"
     )
-    videos = sorted((folder / "eval").glob("*.mp4"))
+    videos = sorted((folder / "eval").rglob("*.mp4"))  # a multitask cell's are in eval/<task>/
     return videos[0] if videos else None

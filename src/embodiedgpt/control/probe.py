@@ -14,7 +14,8 @@ feature set scaled as a whole to unit variance (standardising each feature would
 background pixels of a held-out episode); the ridge strength is chosen per feature set and target among `alphas`
 by the same folds' R^2. A probe on first frames alone
 says nothing here: with random resets every feature set, small pixels included, decodes the object's position.
-Meta-World only: its environment state holds the hand (0:3) and the object (4:7) positions.
+The positions come from `envs.grounding.positions`: Meta-World's environment state holds the hand (0:3) and the
+object (4:7); the kitchen's joints give the gripper and the task's handle by forward kinematics.
 """
 
 from __future__ import annotations

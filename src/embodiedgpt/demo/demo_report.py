@@ -11,7 +11,12 @@ from typing import Any
 
 from PIL import Image
 
-from embodiedgpt.control.benchmark_report import benchmark_table, summarise
+from embodiedgpt.control.benchmark_report import (
+    PER_TASK_HEADING,
+    benchmark_table,
+    per_task_table,
+    summarise,
+)
 from embodiedgpt.fileio import write_text_atomic
 from embodiedgpt.processing.video import decode_video
 
@@ -80,7 +85,9 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
         if video.is_file():
             _gif(video, out / f"rollout_{label}.gif")
             gifs.append(f"rollout_{label}.gif")
-    table, _ = benchmark_table(control["cells"], "metaworld") if control["cells"] else ("(no cells)\n", "")
+    table, _ = benchmark_table(control["cells"], config.suite) if control["cells"] else ("(no cells)\n", "")
+    if any("per_task" in row for row in control["cells"]):
+        table += f"\n{PER_TASK_HEADING}\n\n{per_task_table(control['cells'])}"
     phases = ["| phase | seconds |", "|---|---:|"]
     timed = ("record", "egocot", "train", "plans", "probe", "control")
     phases += [f"| {name} | {results[name]['elapsed_s']:.1f} |" for name in timed if name in results]

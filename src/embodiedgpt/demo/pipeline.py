@@ -2,7 +2,7 @@
 result in OUT/phases/<phase>.json (a rerun skips finished phases; every phase resumes its own partial work too).
 
     record    scripted-expert demonstrations in Meta-World (the standard scale records the control view alone, the
-              large one two views), with each episode's ground-truth plan
+              large one two views), or in the Franka Kitchen (the kitchen scale), with each episode's plan
     egocot    EgoCOT and EgoVQA built from them by the project's builders (the expert's plans stand in for the LLM)
     train     a tokenizer and the model from scratch with the project's trainer: captions (stage-1 style), then
               chain-of-thought planning and VQA on the 8-keyframe clips (stage-3 style), and beside it the same
@@ -10,7 +10,8 @@ result in OUT/phases/<phase>.json (a rerun skips finished phases; every phase re
               the LLM train too, since no pretrained weights exist here
     plans     plans for the held-out demonstration videos: task and action-sequence accuracy
     control   the plan-queried policy by behaviour cloning on 10 and 25 demonstrations, beside the - closed-loop
-              and - CoT ablations and the R3M-style baseline, evaluated on the same fresh resets
+              and - CoT ablations and the R3M-style baseline, evaluated on the same fresh resets; at the kitchen
+              scale one policy for all five tasks of the one scene, where only the plan says which task
     report    report.md, demo.json, loss and success plots, rollout GIFs
 """
 
@@ -50,6 +51,7 @@ CAPTION_VARIANTS = {"no-cot", "blip2"}  # the variants that read the captions-on
 
 @dataclass(frozen=True)
 class DemoConfig(Config):
+    suite: str = "metaworld"  # or "kitchen"
     section = "demo"
     tasks: tuple[str, ...] = ("drawer-open-v3", "button-press-topdown-v3", "hammer-v3")
     episodes: int = 25  # per task
@@ -74,7 +76,8 @@ class DemoConfig(Config):
     bc_eval_every: int | None = None  # None: only at the end (then the best is the final)
     eval_episodes: int = 8
     eval_envs: int = 4  # env processes at once: the policy's encoders run on batches this large
-    horizon: int = 120
+    horizon: int | None = 120  # None: the suite's (the kitchen's 50 / 80 steps per task)
+    multitask: bool = False  # control: one policy for every task (the kitchen's: one scene, five tasks)
     control_view: str = "left"
     variants: tuple[str, ...] = ("embodiedgpt", "no-closed-loop", "no-cot", "r3m")
     control_tasks: tuple[str, ...] | None = ("drawer-open-v3", "button-press-topdown-v3")  # None: all tasks
@@ -96,10 +99,13 @@ class DemoConfig(Config):
             self.control_view in self.views, f"control_view {self.control_view!r} is not among {self.views}"
         )
         counts = ("caption_steps", "plan_steps", "batch_size", "plan_tokens", "bc_steps", "eval_episodes", "eval_envs",
-                  "horizon", "grounding_stride", "grounding_questions", "probe_stride", "probe_episodes",
+                  "grounding_stride", "grounding_questions", "probe_stride", "probe_episodes",
                   "workers", "narration_moments")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
         problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
+        problems += one_of(self, "suite", ("metaworld", "kitchen"))
+        if self.horizon is not None:
+            problems += at_least(self, 1, "horizon")
         return problems + one_of(self, "model_preset", sorted(MODEL_PRESETS))
 
 
@@ -151,6 +157,19 @@ SCALES: dict[str, DemoConfig] = {
         control_tasks=None,
         resnet_size=224,
     ),
+    # beyond the paper (issue 18): the five kitchen tasks of one scene, seen from behind the arm; one policy for
+    # all of them, told apart only by the plan (the variants without text can only guess)
+    "kitchen": DemoConfig(
+        suite="kitchen",
+        tasks=("microwave", "slide-cabinet", "hinge-cabinet", "light-switch", "bottom-burner"),
+        views=("overview",),
+        control_view="overview",
+        narration_moments=3,
+        horizon=None,
+        multitask=True,
+        control_tasks=None,
+        variants=("embodiedgpt", "no-closed-loop", "r3m"),
+    ),
 }
 
 
@@ -190,7 +209,7 @@ class Demo:
     def _record(self, results: dict[str, Any]) -> dict[str, Any]:
         c = self.config
         jobs = [
-            (RecordConfig("metaworld", task, c.episodes, c.views, c.size, seed=c.seed), self.out / "demos" / task)
+            (RecordConfig(c.suite, task, c.episodes, c.views, c.size, seed=c.seed), self.out / "demos" / task)
             for task in c.tasks
         ]
         with ProcessPoolExecutor(min(2, len(jobs)), mp_context=get_context("spawn")) as pool:
@@ -413,7 +432,7 @@ class Demo:
 
         c = self.config
         config = BenchmarkConfig(
-            "metaworld",
+            c.suite,
             c.control_tasks or c.tasks,
             model=str(self.out / "model"),
             caption_model=str(self.out / "caption_model") if CAPTION_VARIANTS & set(c.variants) else None,
@@ -430,6 +449,7 @@ class Demo:
             demos_dir=str(self.out / "demos"),
             bc=BCConfig(steps=c.bc_steps, eval_every=c.bc_eval_every or c.bc_steps, seed=c.seed),
             networks=NetworkConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size),
+            multitask=c.multitask,
         )
         report = run_benchmark(config, self.out / "control", progress=self.progress, workers=c.workers)
         return {"cells": report["cells"], "skipped": report["skipped"], "global_encoder": report["global_encoder"]}

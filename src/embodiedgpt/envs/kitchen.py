@@ -73,12 +73,15 @@ def _site_position(data: Any, site: str) -> tuple[float, float, float]:
 
 
 def kitchen_views(data: Any) -> dict[str, CameraView]:
-    """R3M's left_cap2 (looking at the burner knobs) and right_cap2 (looking at the microwave), and the stock
-    `left_cap` / `right_cap`. Placed once from the unshifted kitchen, so the camera stays put when the desk moves.
-    left_cap2 is raised from z 1.8 to 2.6: in this kitchen the counter's edge hides the scene from 1.8."""
+    """R3M's left_cap2 (looking at the burner knobs) and right_cap2 (looking at the microwave), the stock
+    `left_cap` / `right_cap`, and `overview` from behind the arm, which sees all five tasks' objects and the
+    gripper (for one policy of every task). Placed once from the unshifted kitchen, so the camera stays put when
+    the desk moves. left_cap2 is raised from z 1.8 to 2.6: in this kitchen the counter's edge hides the scene from
+    1.8."""
     return {
         "left": CameraView("left", position=(-1.4, -1.0, 2.6), target=_site_position(data, "knob2_site")),
         "right": CameraView("right", position=(1.3, -0.7, 3.4), target=_site_position(data, "microhandle_site")),
+        "overview": CameraView("overview", position=(-0.3, -0.9, 2.9), target=(-0.35, 0.5, 2.3)),
         **{name: CameraView(name, stock=name) for name in ("left_cap", "right_cap")},
     }
 
