@@ -1,13 +1,17 @@
-"""Requests per second and p50 / p99 latency of `POST /v1/act`, with and without request batching, at 1, 4 and
-16 concurrent clients, on the `demo` preset (a random model and policy head: speed does not depend on training).
+"""Requests per second and p50 / p99 latency of `POST /v1/act` (or, with `--endpoint chat`, of greedy
+`POST /v1/chat/completions` about an image), with and without request batching, at 1, 4 and 16 concurrent clients
+(chat: 1, 8), on the `demo` preset (a random model and policy head: speed does not depend on training).
 
 The server runs in its own process on loopback (uvicorn); each client is a thread with its own HTTP connection
-and session, sending json-numpy images at the demo's 112 px for `--seconds`. Run: python benchmarks/bench_serve.py
+(and session), sending json-numpy images (chat: a PNG data URL) at the demo's 112 px for `--seconds`.
+Run: python benchmarks/bench_serve.py [--endpoint chat]
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
+import io
 import multiprocessing as mp
 import socket
 import tempfile
@@ -45,7 +49,7 @@ def serve(model: str, policy: str, port: int, max_batch: int) -> None:
     from embodiedgpt.serving.engine import Engine
 
     torch.set_num_threads(1)  # the clients need the other core
-    engine = Engine.from_folder(model)
+    engine = Engine.from_folder(model, max_batch=max_batch, max_waiting=64)
     app = create_app(engine, actions=ActionServer(engine, policy, max_batch=max_batch, queue_size=256))
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="error")
 
@@ -56,7 +60,15 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def measure(url: str, clients: int, seconds: float) -> tuple[float, float, float]:
+def _png_url(image: np.ndarray) -> str:
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="PNG")
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def measure(url: str, clients: int, seconds: float, endpoint: str = "act") -> tuple[float, float, float]:
     from embodiedgpt.serving.inputs import array_to_json
 
     rng = np.random.default_rng(0)
@@ -64,14 +76,22 @@ def measure(url: str, clients: int, seconds: float) -> tuple[float, float, float
     lock = threading.Lock()
 
     def run(index: int, until: float) -> None:
-        image = array_to_json(rng.integers(0, 255, (112, 112, 3), dtype=np.uint8))
-        body = {"session_id": f"c{index}", "observation": {"image": image, "state": [0.0] * STATE_DIM}}
-        with httpx.Client(base_url=url, timeout=60) as client:
-            first = client.post("/v1/act", json={**body, "task": "open the drawer", "plan": PLAN})
-            first.raise_for_status()
+        image = rng.integers(0, 255, (112, 112, 3), dtype=np.uint8)
+        with httpx.Client(base_url=url, timeout=120) as client:
+            if endpoint == "chat":
+                content = [{"type": "text", "text": "What should the robot do next?"},
+                           {"type": "image_url", "image_url": {"url": _png_url(image)}}]  # fmt: skip
+                path = "/v1/chat/completions"
+                body: dict = {"model": "model", "messages": [{"role": "user", "content": content}], "max_tokens": 24}
+            else:
+                path = "/v1/act"
+                body = {"session_id": f"c{index}", "observation": {"image": array_to_json(image),
+                        "state": [0.0] * STATE_DIM}}  # fmt: skip
+                first = client.post(path, json={**body, "task": "open the drawer", "plan": PLAN})
+                first.raise_for_status()
             while time.monotonic() < until:
                 start = time.perf_counter()
-                client.post("/v1/act", json=body).raise_for_status()
+                client.post(path, json=body).raise_for_status()
                 with lock:
                     latencies.append(time.perf_counter() - start)
 
@@ -88,13 +108,15 @@ def measure(url: str, clients: int, seconds: float) -> tuple[float, float, float
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seconds", type=float, default=6.0)
-    parser.add_argument("--clients", default="1,4,16")
+    parser.add_argument("--clients", help="concurrent clients, comma-separated (default 1,4,16; chat 1,8)")
+    parser.add_argument("--endpoint", choices=["act", "chat"], default="act")
     args = parser.parse_args()
-    counts = [int(c) for c in args.clients.split(",")]
+    counts = [int(c) for c in (args.clients or ("1,8" if args.endpoint == "chat" else "1,4,16")).split(",")]
+    batched = 8 if args.endpoint == "chat" else 16
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         model, policy = build(Path(tmp))
-        for label, max_batch in (("batched (16)", 16), ("unbatched", 1)):
+        for label, max_batch in ((f"batched ({batched})", batched), ("unbatched", 1)):
             port = free_port()
             process = mp.get_context("spawn").Process(target=serve, args=(str(model), str(policy), port, max_batch))
             process.start()
@@ -107,10 +129,11 @@ def main() -> None:
                     except httpx.TransportError:
                         time.sleep(0.1)
                 for clients in counts:
-                    rows.append((label, clients, *measure(url, clients, args.seconds)))
+                    rows.append((label, clients, *measure(url, clients, args.seconds, args.endpoint)))
             finally:
                 process.terminate()
                 process.join()
+    print(f"{args.endpoint}:")
     print("| server | clients | requests/s | p50 (ms) | p99 (ms) |\n|---|---:|---:|---:|---:|")
     for label, clients, rate, p50, p99 in rows:
         print(f"| {label} | {clients} | {rate:.1f} | {p50:.1f} | {p99:.1f} |")

@@ -143,11 +143,89 @@ def generate_from_inputs(
         stop_strings=("###", *options.stop),
         streamer=streamer,
     )
+    return _reply(model, inputs, ids, options)
+
+
+def _reply(
+    model: EmbodiedGPTForConditionalGeneration,
+    inputs: dict[str, torch.Tensor],
+    ids: torch.Tensor,
+    options: GenerationOptions,
+) -> Reply:
+    """The Reply of one request's prompt `inputs` and its new token ids (1, T)."""
+    processor = model.processor
+    assert processor is not None
     text = cut_at_stop(processor.decode(ids[0]), options.stop)
     eos = processor.tokenizer.eos_token_id
     ended = ids.shape[1] < options.max_new_tokens or (eos is not None and int(ids[0, -1]) == eos)
     logprobs = reply_logprobs(model, inputs, ids, text, options.top_logprobs) if options.logprobs else None
     return Reply(text, int(inputs["input_ids"].shape[1]), int(ids.shape[1]), not ended, logprobs)
+
+
+def batchable(options: GenerationOptions) -> tuple[str, ...] | None:
+    """What requests must share to be generated together (their stop strings), or None when this one must run
+    alone: sampling draws from one random stream per call, so only greedy replies are the same in a batch."""
+    return None if options.do_sample else tuple(options.stop)
+
+
+def generate_batch(
+    model: EmbodiedGPTForConditionalGeneration,
+    prepared: list[dict[str, torch.Tensor]],
+    options: list[GenerationOptions],
+) -> list[Reply]:
+    """Greedy replies to several prepared requests (`prepare_inputs`, one conversation each, the same visual
+    shape and stop strings) in shared forward passes: prompts left-padded into one batch, decoded to the longest
+    `max_new_tokens`, and each row cut where its own generation would have ended (its end token, a stop string, or
+    its own token limit), so every reply equals its `generate_from_inputs`."""
+    from transformers import StopStringCriteria
+
+    processor = model.processor
+    assert processor is not None
+    if len({batchable(o) for o in options}) != 1 or batchable(options[0]) is None:
+        raise ValueError("a batch needs greedy requests with the same stop strings")
+    device = next(model.parameters()).device
+    batch = {k: v.to(device) for k, v in _padded(processor, prepared).items()}
+    stops = ("###", *options[0].stop)
+    ids = model.generate(
+        batch["input_ids"], batch["attention_mask"], batch.get("pixel_values"), batch.get("former_input_ids"),
+        batch.get("former_attention_mask"), max_new_tokens=max(o.max_new_tokens for o in options),
+        stop_strings=stops,
+    )  # fmt: skip
+    ended = StopStringCriteria(processor.tokenizer, list(stops))
+    eos = processor.tokenizer.eos_token_id
+    replies = []
+    for row, inputs, option in zip(ids, prepared, options, strict=True):
+        length = len(row)
+        for t in range(len(row)):  # where this row's own generation stopped (the rest is padding)
+            if int(row[t]) == eos or bool(ended(row[None, : t + 1], None)[0]):
+                length = t + 1
+                break
+        replies.append(_reply(model, inputs, row[None, : min(length, option.max_new_tokens)], option))
+    return replies
+
+
+def _padded(processor: EmbodiedGPTProcessor, prepared: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """One-conversation inputs as one batch: prompts padded on the left (as for generation), the former's text on
+    the right (its mask says where), visual inputs stacked."""
+    keys = {frozenset(p) for p in prepared}
+    shapes = {tuple(p["pixel_values"].shape) for p in prepared if "pixel_values" in p}
+    if len(keys) != 1 or len(shapes) > 1:
+        raise ValueError("a batch needs requests with the same inputs: all with a visual of one shape, or none")
+
+    def pad(key: str, fill: int, left: bool) -> torch.Tensor:
+        width = max(p[key].shape[1] for p in prepared)
+        rows = [p[key] for p in prepared]
+        gaps = [(width - r.shape[1], 0) if left else (0, width - r.shape[1]) for r in rows]
+        return torch.cat([torch.nn.functional.pad(r, gap, value=fill) for r, gap in zip(rows, gaps, strict=True)])
+
+    batch = {"input_ids": pad("input_ids", processor.tokenizer.pad_token_id, True),
+             "attention_mask": pad("attention_mask", 0, True)}  # fmt: skip
+    if "pixel_values" in prepared[0]:
+        batch["pixel_values"] = torch.cat([p["pixel_values"] for p in prepared])
+    if "former_input_ids" in prepared[0]:
+        batch["former_input_ids"] = pad("former_input_ids", processor.former_tokenizer.pad_token_id, False)
+        batch["former_attention_mask"] = pad("former_attention_mask", 0, False)
+    return batch
 
 
 @torch.no_grad()

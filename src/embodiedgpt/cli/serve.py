@@ -21,7 +21,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from embodiedgpt.serving.inputs import Limits
 
     token = server_token(args.host, args.no_auth)
-    engine = Engine.from_folder(args.model, device=args.device, max_waiting=args.queue)
+    replies = 1 if args.no_batching else args.max_replies
+    engine = Engine.from_folder(args.model, device=args.device, max_waiting=args.queue, max_batch=replies)
     actions = None
     if args.policy:
         batch = 1 if args.no_batching else args.max_batch
@@ -56,7 +57,10 @@ def register(sub: Any) -> None:
     p.add_argument("--allow-local-images", metavar="DIR", help="let image_url name local files under DIR")
     p.add_argument("--max-new-tokens", type=int, default=512, help="the most tokens a request may ask for")
     p.add_argument("--max-batch", type=int, default=16, help="act calls per forward pass")
-    p.add_argument("--no-batching", action="store_true")
+    p.add_argument(
+        "--max-replies", type=int, default=8, help="greedy chat / plan replies generated together (padded batch)"
+    )
+    p.add_argument("--no-batching", action="store_true", help="one act call and one reply at a time")
     p.add_argument("--queue", type=int, default=8, help="generation requests waiting at most (then 503)")
     p.add_argument("--no-auth", action="store_true", help=f"serve beyond loopback without {TOKEN_VARIABLE}")
     p.set_defaults(handler=cmd_serve)

@@ -1,6 +1,7 @@
 """The model behind the server: one generation at a time (the lock), a bound on the requests inside (a full house
-answers 503 at once, before the request is decoded, instead of queueing forever), and streaming through a
-transformers streamer."""
+answers 503 at once, before the request is decoded, instead of queueing forever), greedy replies of concurrent
+requests generated together (`max_batch`: padded batches, each answer equal to its one-at-a-time answer), and
+streaming through a transformers streamer."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from embodiedgpt.inference import (
     GenerationOptions,
     Reply,
     Visual,
+    batchable,
+    generate_batch,
     generate_from_inputs,
     plan_prompt,
     prepare_inputs,
@@ -23,14 +26,10 @@ from embodiedgpt.inference import (
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing.plan_format import Plan, try_parse_plan
 from embodiedgpt.processing.processor import STOP_STRINGS, EmbodiedGPTProcessor, Message, first_stop
+from embodiedgpt.serving.batching import Busy, MicroBatcher, Pending
 
-
-class Busy(RuntimeError):
-    """Too many requests wait already; the client should retry after `retry_after` seconds."""
-
-    def __init__(self, what: str, retry_after: float = 1.0) -> None:
-        super().__init__(f"{what}: the server is busy, retry later")
-        self.retry_after = retry_after
+__all__ = ["Admission", "Busy", "Engine", "streamed_text"]
+Prepared = tuple[dict[str, Tensor], GenerationOptions]
 
 
 class Admission:
@@ -58,18 +57,26 @@ class Engine:
     sent, so a full house refuses a request before it costs memory; text is tokenised under a lock of its own,
     and only generation holds the model's lock."""
 
-    def __init__(self, model: EmbodiedGPTForConditionalGeneration, name: str, *, max_waiting: int = 8) -> None:
+    def __init__(
+        self, model: EmbodiedGPTForConditionalGeneration, name: str, *, max_waiting: int = 8, max_batch: int = 8
+    ) -> None:
+        """`max_batch`: greedy replies generated together at most (1: one at a time)."""
         if model.processor is None:
             raise ValueError("the model has no processor (tokenizers): it cannot be served")
         self.model, self.name = model.eval(), name
         self.lock = threading.Lock()  # one generation at a time: the model is not re-entrant
         self.text_lock = threading.Lock()  # one tokenisation at a time: the fast tokenizers keep state
         self.admission = Admission(max_waiting)
+        self.batcher: MicroBatcher[Prepared] | None = None
+        if max_batch > 1:
+            self.batcher = MicroBatcher(self._generate, "generation", max_batch=max_batch, queue_size=max_waiting)
 
     @classmethod
-    def from_folder(cls, directory: str | Path, *, device: str = "cpu", max_waiting: int = 8) -> Engine:
+    def from_folder(
+        cls, directory: str | Path, *, device: str = "cpu", max_waiting: int = 8, max_batch: int = 8
+    ) -> Engine:
         model = EmbodiedGPTForConditionalGeneration.from_pretrained(directory).to(device)
-        return cls(model, Path(directory).name, max_waiting=max_waiting)
+        return cls(model, Path(directory).name, max_waiting=max_waiting, max_batch=max_batch)
 
     @property
     def processor(self) -> EmbodiedGPTProcessor | None:
@@ -89,8 +96,36 @@ class Engine:
         self, conversation: list[Message], visual: Visual | None, options: GenerationOptions, system: str | None = None
     ) -> Reply:
         inputs = self._inputs(conversation, visual, system)
+        if self.batcher is not None and batchable(options) is not None:
+            reply: Reply = self.batcher.submit((inputs, options)).result()
+            return reply
         with self.lock:
             return generate_from_inputs(self.model, inputs, options)
+
+    def _generate(self, batch: list[Pending[Prepared]]) -> None:
+        """The batcher's work: one padded generation per group of requests that can share one (the same stop
+        strings and visual shape); each request gets its reply or its group's error."""
+        groups: dict[tuple, list[Pending[Prepared]]] = {}
+        for pending in batch:
+            inputs, wanted = pending.item
+            pixels = inputs.get("pixel_values")
+            key = (batchable(wanted), tuple(sorted(inputs)), None if pixels is None else tuple(pixels.shape))
+            groups.setdefault(key, []).append(pending)
+        for group in groups.values():
+            try:
+                prepared, options = [p.item[0] for p in group], [p.item[1] for p in group]
+                with self.lock, torch.no_grad():
+                    replies = generate_batch(self.model, prepared, options)
+                for pending, reply in zip(group, replies, strict=True):
+                    pending.future.set_result(reply)
+                self.batcher.batches.append(len(group))  # type: ignore[union-attr]
+            except Exception as error:  # the group's requests learn of it; the worker lives on
+                for pending in group:
+                    pending.future.set_exception(error)
+
+    def close(self) -> None:
+        if self.batcher is not None:
+            self.batcher.close()
 
     def stream(
         self,
