@@ -4,6 +4,7 @@ disk, build the chat for a task (caption, VQA, plan, chat) and generate an answe
 from __future__ import annotations
 
 import copy
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -177,12 +178,12 @@ def generate_batch(
     shape and stop strings) in shared forward passes: prompts left-padded into one batch, decoded to the longest
     `max_new_tokens`, and each row cut where its own generation would have ended (its end token, a stop string, or
     its own token limit), so every reply equals its `generate_from_inputs`."""
-    from transformers import StopStringCriteria
-
     processor = model.processor
     assert processor is not None
     if len({batchable(o) for o in options}) != 1 or batchable(options[0]) is None:
         raise ValueError("a batch needs greedy requests with the same stop strings")
+    if len(prepared) == 1:
+        return [generate_from_inputs(model, prepared[0], options[0])]
     device = next(model.parameters()).device
     batch = {k: v.to(device) for k, v in _padded(processor, prepared).items()}
     stops = ("###", *options[0].stop)
@@ -191,17 +192,30 @@ def generate_batch(
         batch.get("former_attention_mask"), max_new_tokens=max(o.max_new_tokens for o in options),
         stop_strings=stops,
     )  # fmt: skip
-    ended = StopStringCriteria(processor.tokenizer, list(stops))
-    eos = processor.tokenizer.eos_token_id
-    replies = []
-    for row, inputs, option in zip(ids, prepared, options, strict=True):
-        length = len(row)
-        for t in range(len(row)):  # where this row's own generation stopped (the rest is padding)
-            if int(row[t]) == eos or bool(ended(row[None, : t + 1], None)[0]):
-                length = t + 1
-                break
-        replies.append(_reply(model, inputs, row[None, : min(length, option.max_new_tokens)], option))
-    return replies
+    lengths = _own_lengths(ids, processor.tokenizer.eos_token_id, _stop_criteria(processor.tokenizer, stops))
+    return [
+        _reply(model, inputs, row[None, : min(length, option.max_new_tokens)], option)
+        for row, length, inputs, option in zip(ids, lengths, prepared, options, strict=True)
+    ]
+
+
+def _own_lengths(ids: torch.Tensor, eos: int | None, stop: Any) -> list[int]:
+    """Where each row's own generation ended: at its first end token or the token that completed a stop string
+    (what transformers checks at every step; the rest of a row is padding)."""
+    lengths = [ids.shape[1]] * len(ids)
+    for t in range(ids.shape[1]):
+        ended = stop(ids[:, : t + 1], None) | ((ids[:, t] == eos) if eos is not None else False)
+        for row in map(int, ended.nonzero().flatten()):
+            lengths[row] = min(lengths[row], t + 1)
+    return lengths
+
+
+@functools.lru_cache(maxsize=16)
+def _stop_criteria(tokenizer: Any, stops: tuple[str, ...]) -> Any:
+    """transformers' own stop-string check (building it walks the vocabulary: once per tokenizer and stops)."""
+    from transformers import StopStringCriteria
+
+    return StopStringCriteria(tokenizer, list(stops))
 
 
 def _padded(processor: EmbodiedGPTProcessor, prepared: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:

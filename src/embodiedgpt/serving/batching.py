@@ -1,8 +1,9 @@
 """Micro-batching for the server: requests wait in a bounded queue and one worker thread answers them in groups.
 
 The worker waits for the first request, then up to `wait_s` for more, up to `max_batch`, but only for as many as
-are in flight (submitted and not answered), so a lone client never waits; a full queue refuses a request at once
-(Busy: 503 with Retry-After), so nothing hangs. `run_batch` answers every request's future (result or error)."""
+are in flight (submitted and not answered) or came in the last batch (its clients are likely sending their next
+requests, a few milliseconds apart), so a lone client never waits; a full queue refuses a request at once (Busy:
+503 with Retry-After), so nothing hangs. `run_batch` answers every request's future (result or error)."""
 
 from __future__ import annotations
 
@@ -49,6 +50,7 @@ class MicroBatcher(Generic[T]):
         self.queue: queue.Queue[Pending[T]] = queue.Queue(maxsize=queue_size)
         self.batches: list[int] = []  # sizes of the batches run (for tests and the benchmarks)
         self.in_flight = 0
+        self._last = 1  # the last batch's size
         self._flight_lock = threading.Lock()
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, daemon=True)
@@ -78,7 +80,7 @@ class MicroBatcher(Generic[T]):
                 continue
             batch = [first]
             deadline = time.monotonic() + self.wait_s
-            while len(batch) < min(self.max_batch, self.in_flight):
+            while len(batch) < min(self.max_batch, max(self.in_flight, self._last)):
                 remaining = deadline - time.monotonic()
                 try:
                     batch.append(
@@ -86,6 +88,7 @@ class MicroBatcher(Generic[T]):
                     )
                 except queue.Empty:
                     break
+            self._last = len(batch)
             try:
                 self.run_batch(batch)
             except Exception as error:  # whatever run_batch left unanswered learns of it; the worker lives on

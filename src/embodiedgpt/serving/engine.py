@@ -69,7 +69,9 @@ class Engine:
         self.admission = Admission(max_waiting)
         self.batcher: MicroBatcher[Prepared] | None = None
         if max_batch > 1:
-            self.batcher = MicroBatcher(self._generate, "generation", max_batch=max_batch, queue_size=max_waiting)
+            self.batcher = MicroBatcher(  # a reply takes 100s of ms: 20 ms for its batch to fill is cheap
+                self._generate, "generation", max_batch=max_batch, wait_s=0.02, queue_size=max_waiting
+            )
 
     @classmethod
     def from_folder(
