@@ -186,7 +186,7 @@ def test_a_multitask_kitchen_policy_learns_every_task_and_reads_each_envs_task(t
     tasks = ("microwave", "light-switch")
     config = protocol(
         "quick", "kitchen", tasks=tasks, model=str(tmp_path / "model"), variants=("embodiedgpt",), demos=(2,),
-        episodes=2, horizon=10, num_envs=1, plan_tokens=4, size=32, multitask=True,
+        episodes=2, horizon=10, num_envs=2, plan_tokens=4, size=32, multitask=True,
         bc=BCConfig(steps=60, eval_every=60), networks=NetworkConfig(resnet_layout="tiny", resnet_image_size=32),
     )  # fmt: skip
     out = tmp_path / "out"
@@ -196,7 +196,7 @@ def test_a_multitask_kitchen_policy_learns_every_task_and_reads_each_envs_task(t
     assert cell["test_episodes"] == cell["per_task"]["microwave"] + cell["per_task"]["light-switch"]
     texts = ["open the microwave door", "turn on the light switch"]
     assert planned.count(texts[0]) == planned.count(texts[1]) == 2 + 2  # 2 demonstrations, 2 test resets each
-    assert json.loads((out / cell["folder"] / "policy/config.json").read_text())["task"] == ""  # the env's own
+    assert json.loads((out / cell["folder"] / "policy/config.json").read_text())["task"] == ""  # told per task
     assert len(cell["plans"]) == 2
     for task in tasks:  # both tasks' demonstrations, cached per task as a single-task cell would
         assert len(list((out / "cache" / task).glob("*/episode_*.safetensors"))) == 2
