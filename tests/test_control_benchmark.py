@@ -82,6 +82,23 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
     assert "| embodiedgpt |" in (out / "table.md").read_text()
 
 
+def test_a_benchmark_belongs_to_its_weights_not_to_their_path(tmp_path, model):
+    import torch
+
+    model.save_pretrained(tmp_path / "model")
+    config = protocol("quick", "metaworld", model=str(tmp_path / "model"))
+    out = tmp_path / "out"
+    first = run_benchmark(config, out, progress=False, report_only=True)
+    model.save_pretrained(tmp_path / "moved")  # the same weights elsewhere resume the same cells
+    moved = run_benchmark(replace(config, model=str(tmp_path / "moved")), out, progress=False, report_only=True)
+    assert moved["weights"] == first["weights"] and set(first["weights"]) == {"model"}
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    model.save_pretrained(tmp_path / "model")  # retrained in place: its cells and caches are stale
+    with pytest.raises(ValueError, match="holds cells computed from other weights of model"):
+        run_benchmark(config, out, progress=False, report_only=True)
+
+
 def test_the_cli_names_bad_protocol_settings(capsys):
     assert main(["control", "benchmark", "--suite", "metaworld", "--demos", "ten"]) == 2
     assert "expected comma-separated integers" in capsys.readouterr().err

@@ -1,5 +1,5 @@
 """Writing a file so that a reader (or a resumed run) sees the old version or the new one, never half of one;
-reading a JSON file with an error that names it."""
+reading a JSON file with an error that names it; naming a file or folder by its contents."""
 
 from __future__ import annotations
 
@@ -66,3 +66,18 @@ def read_jsonl(
             if not isinstance(row, dict):
                 raise error(f"{where}: expected an object with {what}")
             yield where, row
+
+
+def content_digest(path: str | Path) -> str:
+    """sha256 over a file, or a folder's files (relative names and contents, in name order): names what a path
+    holds, not where it lies, so results computed from it can be checked against it elsewhere or after retraining."""
+    import hashlib
+
+    root, digest = Path(path), hashlib.sha256()
+    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+    for file in files:
+        digest.update(str(file.relative_to(root)).encode() + b"\0")
+        with file.open("rb") as stream:
+            for block in iter(lambda: stream.read(1 << 22), b""):
+                digest.update(block)
+    return digest.hexdigest()[:16]

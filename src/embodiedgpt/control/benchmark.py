@@ -40,12 +40,12 @@ from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfi
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.envs import PAPER_TASKS
-from embodiedgpt.fileio import write_text_atomic
+from embodiedgpt.fileio import content_digest, write_text_atomic
 from embodiedgpt.models.policy_networks import NetworkConfig
 from embodiedgpt.runinfo import run_environment
 
 # settings that only add cells, so a finished benchmark can be extended in place
-GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model", "demos_dir")
+GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model", "demos_dir", "weights")
 EVAL_SEED = 10_000  # test resets never reuse a recording seed (those count up from 0) ...
 VALIDATION_SEED = 20_000  # ... nor the validation resets on which the checkpoint is chosen
 
@@ -204,12 +204,14 @@ def run_benchmark(
     the tables of the cells finished so far (while another process runs the rest, say), running none."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = _jsonable(config)
+    settings = _jsonable(config) | {"weights": _weights(config)}
     if (out / "config.json").is_file():
         before = json.loads((out / "config.json").read_text())
         changed = sorted(k for k in settings if before.get(k) != settings[k] and k not in GROWABLE)
         if changed:
             raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
+        _check_same_weights(before.get("weights", {}), settings["weights"], out)
+        settings["weights"] = before.get("weights", {}) | settings["weights"]
     write_text_atomic(out / "config.json", json.dumps(settings, indent=2) + "\n")
     skipped: dict[str, str] = {}
     if not report_only:
@@ -230,7 +232,8 @@ def run_benchmark(
     )
     if config.r3m_path is not None:
         encoder += f"; the r3m variant's is R3M's ResNet-50 from {config.r3m_path}"
-    report = {"config": _jsonable(config), "environment": run_environment(), "global_encoder": encoder}
+    report = {"config": _jsonable(config), "weights": settings["weights"], "environment": run_environment()}
+    report["global_encoder"] = encoder
     report |= {"skipped": skipped, "cells": results}
     write_text_atomic(out / "results.json", json.dumps(report, indent=2) + "\n")
     write_benchmark_report(report, out)
@@ -366,6 +369,23 @@ def _shared_parts(
 
 def _digest(key: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _weights(config: BenchmarkConfig) -> dict[str, str]:
+    """The digest of every model the benchmark reads: its cells, caches and tables belong to those weights,
+    wherever they lie, so a retrained model (or another machine's) cannot resume them."""
+    folders = {"model": config.model, "caption_model": config.caption_model, "r3m_path": config.r3m_path,
+               "resnet_path": config.networks.resnet_path}  # fmt: skip
+    return {name: content_digest(path) for name, path in folders.items() if path is not None and Path(path).exists()}
+
+
+def _check_same_weights(before: dict[str, str], now: dict[str, str], out: Path) -> None:
+    changed = sorted(name for name in now if name in before and before[name] != now[name])
+    if changed:
+        raise ValueError(
+            f"{out} holds cells computed from other weights of {', '.join(changed)} (the folder's files changed since:"
+            " retrained?); choose another --out, or delete it to start over"
+        )
 
 
 def _jsonable(config: BenchmarkConfig) -> dict[str, Any]:
