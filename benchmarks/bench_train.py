@@ -1,7 +1,10 @@
 """Training throughput of one stage of the `demo` preset on this CPU, fp32 against bf16 autocast, and the model
 FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak measured in the same run.
 
-    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32]
+    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32] [--width 768]
+
+`--width N` widens every tower of the preset to hidden size N (feed-forward 4N, heads of 64), the layer counts
+kept: matrices large enough for the matrix units to matter, unlike the demo's 192-256.
 
 FLOPs per step are counted by torch's FlopCounterMode on a real training step (forward and backward of the frozen
 and the trained parts, as they run), not estimated from the parameter count.
@@ -72,20 +75,34 @@ def flops_per_step(config: TrainConfig) -> int:
     return counter.get_total_flops()
 
 
+def widened(width: int | None) -> dict[str, int]:
+    """Dotted model overrides that widen the vision, former and language towers to `width`."""
+    if width is None:
+        return {}
+    if width % 64:
+        raise SystemExit(f"--width must be a multiple of 64 (heads of 64), got {width}")
+    sizes = {"hidden_size": width, "intermediate_size": 4 * width, "num_attention_heads": width // 64}
+    towers = ("vision", "former", "language")
+    overrides = {f"{tower}.{name}": value for tower in towers for name, value in sizes.items()}
+    return overrides | {"language.num_key_value_heads": width // 64}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--preset", default="demo")
     parser.add_argument("--stage", type=int, default=1)
     parser.add_argument("--steps", type=int, default=8)
     parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--width", type=int, default=None, help="widen every tower to this hidden size")
     args = parser.parse_args()
+    wide = widened(args.width)
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         spec = write_data(Path(tmp) / "data", 4 * args.batch)
         base = {"stage": args.stage, "preset": args.preset, "data": [spec], "steps": args.steps}
         base |= {"batch_size": args.batch, "micro_batch_size": args.batch, "val_fraction": 0.0, "log_every": 1}
-        base |= {"tensorboard": False, "save_every": 10_000}
+        base |= {"tensorboard": False, "save_every": 10_000, "model": wide}
         flops = flops_per_step(TrainConfig(**base, out=str(Path(tmp) / "count")))
         frozen_bf16 = {"vision.dtype": "bfloat16", "language.dtype": "bfloat16"}
         for precision, name, model in (
@@ -93,13 +110,14 @@ def main() -> None:
             ("bf16", "bf16", {}),
             ("bf16", "bf16 + frozen bf16", frozen_bf16),
         ):
-            config = TrainConfig(**base, precision=precision, model=model, out=str(Path(tmp) / name))
+            config = TrainConfig(**base | {"model": wide | model}, precision=precision, out=str(Path(tmp) / name))
             history = Trainer(config, progress=False).run().history["train"][2:]  # the first steps warm up
             samples = statistics.median(r["samples_per_s"] for r in history)
             tokens = statistics.median(r["tokens_per_s"] for r in history)
             achieved = flops * samples / args.batch
             rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
-    print(f"stage {args.stage} of the {args.preset!r} preset, batch {args.batch}, {args.steps} steps on this CPU")
+    width = f", every tower {args.width} wide" if args.width else ""
+    print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(
         f"{flops / 1e9:.1f} GFLOP per step (FlopCounterMode); matmul peak fp32 {peaks['fp32'] / 1e12:.2f} "
         f"TFLOP/s, bf16 {peaks['bf16'] / 1e12:.2f} TFLOP/s (measured now)\n"
