@@ -12,8 +12,9 @@ import pytest
 from safetensors.torch import load_file
 
 from embodiedgpt.cli import main
+from embodiedgpt.configuration import build
 from embodiedgpt.control.bc import BCConfig
-from embodiedgpt.control.benchmark import protocol, run_benchmark
+from embodiedgpt.control.benchmark import BenchmarkConfig, protocol, run_benchmark
 from embodiedgpt.models.policy_networks import NetworkConfig
 
 pytest.importorskip("metaworld")
@@ -90,8 +91,11 @@ def test_a_benchmark_belongs_to_its_weights_not_to_their_path(tmp_path, model):
     out = tmp_path / "out"
     first = run_benchmark(config, out, progress=False, report_only=True)
     model.save_pretrained(tmp_path / "moved")  # the same weights elsewhere resume the same cells
-    moved = run_benchmark(replace(config, model=str(tmp_path / "moved")), out, progress=False, report_only=True)
+    elsewhere = replace(config, model=str(tmp_path / "moved"))
+    moved = run_benchmark(elsewhere, out, progress=False, report_only=True)
     assert moved["weights"] == first["weights"] and set(first["weights"]) == {"model"}
+    assert json.loads((out / "weights.json").read_text()) == first["weights"]
+    assert build(BenchmarkConfig, json.loads((out / "config.json").read_text())) == elsewhere  # a --config again
     with torch.no_grad():
         next(model.parameters()).add_(1.0)
     model.save_pretrained(tmp_path / "model")  # retrained in place: its cells and caches are stale

@@ -1,11 +1,13 @@
 #!/bin/bash
-# Issue 18's `cpu` protocol as it runs here: resumable, so running this again continues where it stopped.
-# From the repository root; the model folders are a demo's (`make demo --set 'variants=["embodiedgpt",
-# "no-closed-loop","no-cot","r3m"]'` also trains the captions-only model of the no-cot variant).
+# Issue 18's `cpu` protocol as it runs here: resumable cell by cell, and this folder is its --out, so the cells
+# finished in one session (their result.json, committed) are not run again in the next. From the repository root;
+# the models are a standard demo's, with the captions-only model of the no-cot variant too:
+#   embodiedgpt demo --set 'variants=["embodiedgpt","no-closed-loop","no-cot","r3m"]'   (its train phase suffices)
+# config.json keeps the digest of both models: cells of other weights are refused with an error, never mixed.
 set -eu
 model=${MODEL:-runs/demo/model}
 captions=${CAPTION_MODEL:-runs/demo/caption_model}
 nohup nice -n 15 .venv/bin/embodiedgpt control benchmark --suite metaworld --protocol cpu \
-    --model "$model" --caption-model "$captions" --out runs/control-cpu >> runs/control-cpu.log 2>&1 &
+    --model "$model" --caption-model "$captions" --out results/control-cpu >> runs/control-cpu.log 2>&1 &
 echo 19 > "/proc/$!/autogroup" 2>/dev/null || true  # the kernel schedules sessions as units: nice alone is not enough
 echo "started $!; progress: tail -f runs/control-cpu.log; tables so far: add --report-only to the same command"

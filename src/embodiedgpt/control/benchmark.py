@@ -8,6 +8,7 @@ Cell by cell, resumable: a cell with its result.json is never run again.
     OUT/cells/<variant>/<task>/<view>/demos-<n>/seed-<s>/   result.json, policy/, eval/ (its final rollouts)
     OUT/cells/<variant>/multitask/...  with `multitask`: one policy on `n` demonstrations of every task, evaluated
                                        on each (eval/<task>/); only the former's text (the plan) says which task
+    OUT/config.json, weights.json     the settings (a --config to run it again) and the digest of every model read
     OUT/table.md, table.csv, results.json, success_<suite>.png, videos/{best,worst}.mp4
 """
 
@@ -45,7 +46,7 @@ from embodiedgpt.models.policy_networks import NetworkConfig
 from embodiedgpt.runinfo import run_environment
 
 # settings that only add cells, so a finished benchmark can be extended in place
-GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model", "demos_dir", "weights")
+GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model", "demos_dir")
 EVAL_SEED = 10_000  # test resets never reuse a recording seed (those count up from 0) ...
 VALIDATION_SEED = 20_000  # ... nor the validation resets on which the checkpoint is chosen
 
@@ -204,15 +205,14 @@ def run_benchmark(
     the tables of the cells finished so far (while another process runs the rest, say), running none."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = _jsonable(config) | {"weights": _weights(config)}
+    settings = _jsonable(config)
     if (out / "config.json").is_file():
         before = json.loads((out / "config.json").read_text())
         changed = sorted(k for k in settings if before.get(k) != settings[k] and k not in GROWABLE)
         if changed:
             raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
-        _check_same_weights(before.get("weights", {}), settings["weights"], out)
-        settings["weights"] = before.get("weights", {}) | settings["weights"]
-    write_text_atomic(out / "config.json", json.dumps(settings, indent=2) + "\n")
+    write_text_atomic(out / "config.json", json.dumps(settings, indent=2) + "\n")  # a --config to run it again
+    weights = _same_weights(out / "weights.json", _weights(config))
     skipped: dict[str, str] = {}
     if not report_only:
         _check_models_read_text(config)  # before hours of recording, not after
@@ -232,9 +232,8 @@ def run_benchmark(
     )
     if config.r3m_path is not None:
         encoder += f"; the r3m variant's is R3M's ResNet-50 from {config.r3m_path}"
-    report = {"config": _jsonable(config), "weights": settings["weights"], "environment": run_environment()}
-    report["global_encoder"] = encoder
-    report |= {"skipped": skipped, "cells": results}
+    report: dict[str, Any] = {"config": settings, "weights": weights, "environment": run_environment()}
+    report |= {"global_encoder": encoder, "skipped": skipped, "cells": results}
     write_text_atomic(out / "results.json", json.dumps(report, indent=2) + "\n")
     write_benchmark_report(report, out)
     return report
@@ -379,13 +378,17 @@ def _weights(config: BenchmarkConfig) -> dict[str, str]:
     return {name: content_digest(path) for name, path in folders.items() if path is not None and Path(path).exists()}
 
 
-def _check_same_weights(before: dict[str, str], now: dict[str, str], out: Path) -> None:
+def _same_weights(path: Path, now: dict[str, str]) -> dict[str, str]:
+    """Records the digests in `path` (weights.json), after checking that no model changed since the first run."""
+    before = json.loads(path.read_text()) if path.is_file() else {}
     changed = sorted(name for name in now if name in before and before[name] != now[name])
     if changed:
         raise ValueError(
-            f"{out} holds cells computed from other weights of {', '.join(changed)} (the folder's files changed since:"
-            " retrained?); choose another --out, or delete it to start over"
+            f"{path.parent} holds cells computed from other weights of {', '.join(changed)} (the files changed"
+            " since: retrained?); choose another --out, or delete it to start over"
         )
+    write_text_atomic(path, json.dumps(before | now, indent=2) + "\n")
+    return before | now
 
 
 def _jsonable(config: BenchmarkConfig) -> dict[str, Any]:
