@@ -3,7 +3,7 @@
 # finished in one session (their result.json, committed) are not run again in the next. From the repository root;
 # the models are a standard demo's, with the captions-only model of the no-cot variant too:
 #   embodiedgpt demo --set 'variants=["embodiedgpt","no-closed-loop","no-cot","r3m"]'   (its train phase suffices)
-# config.json keeps the digest of both models: cells of other weights are refused with an error, never mixed.
+# weights.json keeps the digest of both models: cells of other weights are refused with an error, never mixed.
 set -eu
 model=${MODEL:-runs/demo/model}
 captions=${CAPTION_MODEL:-runs/demo/caption_model}
