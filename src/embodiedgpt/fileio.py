@@ -3,6 +3,7 @@ reading a JSON file with an error that names it; naming a file or folder by its 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import threading
@@ -71,8 +72,6 @@ def read_jsonl(
 def content_digest(path: str | Path) -> str:
     """sha256 over a file, or a folder's files (relative names and contents, in name order): names what a path
     holds, not where it lies, so results computed from it can be checked against it elsewhere or after retraining."""
-    import hashlib
-
     root, digest = Path(path), hashlib.sha256()
     files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
     for file in files:

@@ -211,8 +211,8 @@ def run_benchmark(
         changed = sorted(k for k in settings if before.get(k) != settings[k] and k not in GROWABLE)
         if changed:
             raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
+    weights = _same_weights(out / "weights.json", _weights(config))  # checked before anything is written
     write_text_atomic(out / "config.json", json.dumps(settings, indent=2) + "\n")  # a --config to run it again
-    weights = _same_weights(out / "weights.json", _weights(config))
     skipped: dict[str, str] = {}
     if not report_only:
         _check_models_read_text(config)  # before hours of recording, not after
