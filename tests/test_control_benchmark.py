@@ -217,7 +217,7 @@ def test_a_multitask_kitchen_policy_learns_every_task_and_reads_each_envs_task(t
     assert cell["test_episodes"] == cell["per_task"]["microwave"] + cell["per_task"]["light-switch"]
     texts = ["open the microwave door", "turn on the light switch"]
     assert planned.count(texts[0]) == planned.count(texts[1]) == 2 + 2  # 2 demonstrations, 2 test resets each
-    assert json.loads((out / cell["folder"] / "policy/config.json").read_text())["task"] == ""  # told per task
+    assert json.loads((out / cell["folder"] / "policy/config.json").read_text())["task"] == ""  # the env's own
     assert len(cell["plans"]) == 2
     for task in tasks:  # both tasks' demonstrations, cached per task as a single-task cell would
         assert len(list((out / "cache" / task).glob("*/episode_*.safetensors"))) == 2

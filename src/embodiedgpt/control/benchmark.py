@@ -290,11 +290,10 @@ def _run_cell(config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, 
         )
         for task, dataset in datasets.items()
     ])  # fmt: skip
-    texts = {task: dataset.episode(0, []).task for task, dataset in datasets.items()}  # each task's instruction
     policy_settings = replace(
         settings, finetune=config.finetune if tune else "none",
         state_dim=demos.state.shape[1] if config.proprioception else 0, action_dim=demos.action.shape[1],
-        task=texts[tasks[0]] if len(tasks) == 1 else "",  # a multitask policy is told its task per evaluation
+        task="" if len(tasks) > 1 else datasets[tasks[0]].episode(0, []).task,  # "": each env's own task text
     )  # fmt: skip
     policy = EmbodiedGPTPolicy(policy_settings, extractor=extractor)
     directory = cell.path(out)
@@ -305,8 +304,7 @@ def _run_cell(config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, 
     def run(trained: EmbodiedGPTPolicy, seed: int, folder: Path, episodes: int) -> dict[str, list[int]]:
         """The policy's successes (1 / 0) on `episodes` resets from `seed`, per task."""
         outcomes = {}
-        for task in tasks:  # the instruction is given, not read from the observation: a vector env's text is blank
-            trained.config = replace(trained.config, task=texts[task])  # (gymnasium's shared memory drops it)
+        for task in tasks:
             result = evaluate(
                 trained, config.suite, task, cell.view, episodes, seed, size=config.size,
                 num_envs=config.num_envs, out=folder / task if len(tasks) > 1 else folder, max_videos=1,
@@ -314,7 +312,6 @@ def _run_cell(config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, 
                 keep_envs=True,
             )  # fmt: skip
             outcomes[task] = [int(e.success) for e in result.episodes]
-        trained.config = replace(trained.config, task=policy_settings.task)
         return outcomes
 
     shutil.rmtree(directory / "evals", ignore_errors=True)

@@ -187,7 +187,9 @@ def _run_round(
 ) -> list[EpisodeResult]:
     n = envs.num_envs
     seeds = [seed + start + i for i in range(n)]
+    tasks = np.array(envs.get_attr("task_text"))  # a shared-memory vector env hands back its text blank
     obs, _ = envs.reset(seed=seeds)
+    obs[TASK] = tasks
     policies = [policy] if batched else [copy.deepcopy(policy) for _ in range(count)]
     for p in policies:
         p.reset()
@@ -205,6 +207,7 @@ def _run_round(
                 actions[i] = policies[i].select_action(_unbatch(obs, i))
         actions[~active] = 0.0
         obs, _, terminated, truncated, info = envs.step(actions)
+        obs[TASK] = tasks
         step_success = np.asarray(info[SUCCESS], dtype=bool)
         for i in map(int, np.flatnonzero(active)):
             steps[i] += 1
