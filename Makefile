@@ -9,12 +9,19 @@ STAMP := $(VENV)/.installed
 DEMO_STAMP := $(VENV)/.installed-demo
 ALL_EXTRAS := dev,data,sim,egocot,train,eval,serve
 
+# pip byte-compiles every file of every package it installs (torch alone: 40 of its 57 s on a 2-core machine), while
+# Python compiles what a program imports by itself: the installs skip it, and the targets run with RUN, which lets
+# Python keep what it compiled (this workplace sets PYTHONDONTWRITEBYTECODE, under which every process would
+# compile its imports again: 23 s instead of 10 s to import the CLI)
+PIP := $(BIN)/python -m pip install -q --no-compile
+RUN := env -u PYTHONDONTWRITEBYTECODE
+
 # $(call install,EXTRAS) (comma-separated, from a variable): the venv when missing, torch first from the local CPU build (otherwise pip resolves a
 # multi-GB CUDA build), then the package with EXTRAS, then the target's stamp
 define install
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[$(1)]"
+	$(PIP) torch==2.13.0
+	$(PIP) -e ".[$(1)]"
 	touch $@
 endef
 
@@ -30,20 +37,20 @@ venv: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks interop
 	$(BIN)/ruff format --check src tests benchmarks interop
-	$(BIN)/mypy
+	$(RUN) $(BIN)/mypy
 
 test: lint
-	$(BIN)/pytest
+	$(RUN) $(BIN)/pytest
 
 demo: $(DEMO_STAMP)
-	$(BIN)/embodiedgpt demo
+	$(RUN) $(BIN)/embodiedgpt demo
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_generate.py
-	$(BIN)/python benchmarks/bench_sim.py
-	$(BIN)/python benchmarks/bench_train.py
-	$(BIN)/python benchmarks/bench_control.py
-	$(BIN)/python benchmarks/bench_serve.py
+	$(RUN) $(BIN)/python benchmarks/bench_generate.py
+	$(RUN) $(BIN)/python benchmarks/bench_sim.py
+	$(RUN) $(BIN)/python benchmarks/bench_train.py
+	$(RUN) $(BIN)/python benchmarks/bench_control.py
+	$(RUN) $(BIN)/python benchmarks/bench_serve.py
 
 # The round trip through the real lerobot 0.4.4, in an environment of its own (it pins an older torch than ours):
 # record here, load / normalise / delete / append there, check what lerobot wrote here again. Not part of CI.

@@ -1,4 +1,5 @@
-"""What every run writes beside its outputs: package versions, the git revision, the command's settings."""
+"""What every run writes beside its outputs: package versions, the git revision, the machine's bf16 matrix units;
+and the precision that is fastest on this machine."""
 
 from __future__ import annotations
 
@@ -22,6 +23,34 @@ def git_revision() -> str | None:
     return out.stdout.strip() or None if out.returncode == 0 else None
 
 
+def cpu_name() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo), else what `platform` knows."""
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text(errors="replace").splitlines():
+            if line.startswith("model name"):
+                return line.partition(":")[2].strip()
+    return platform.processor() or platform.machine()
+
+
+def bf16_in_hardware() -> bool:
+    """Whether bf16 matrix products run in hardware here (a GPU, or a CPU with AMX tiles or AVX512-BF16). Without
+    either, oneDNN converts bf16 to fp32 and back around every product: measured on such a 2-core Xeon, bf16 ran at
+    a quarter of fp32's speed, where AMX machines run it about 7x faster than fp32."""
+    import torch
+
+    if torch.cuda.is_available():
+        return True
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
+def fastest_precision(precision: str) -> str:
+    """`precision` as given, or for "auto" the faster of the two here: "bf16" with bf16 hardware, else "fp32"."""
+    if precision != "auto":
+        return precision
+    return "bf16" if bf16_in_hardware() else "fp32"
+
+
 def run_environment() -> dict[str, Any]:
     versions: dict[str, str | None] = {}
     for name in PACKAGES:
@@ -29,4 +58,6 @@ def run_environment() -> dict[str, Any]:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             versions[name] = None
-    return {"python": sys.version.split()[0], "platform": platform.platform(), "git": git_revision(), **versions}
+    machine = {"processor": cpu_name(), "bf16_in_hardware": bf16_in_hardware()}
+    return {"python": sys.version.split()[0], "platform": platform.platform(), "git": git_revision(), **machine,
+            **versions}  # fmt: skip
