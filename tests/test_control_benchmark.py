@@ -189,6 +189,7 @@ def test_the_cpu_protocol_is_the_one_issue_18_asks_for():
     assert config.demos == (10, 25) and config.seeds >= 3 and config.episodes >= 25
     assert len(evaluation_steps(config.bc)) > 1 and config.validation_episodes  # chosen on validation resets
     assert set(config.variants) == {"embodiedgpt", "no-closed-loop", "no-cot", "r3m"}
+    assert config.precision == "fp32"  # the former's features in bf16 lost probe R² (README, closed-loop control)
 
 
 @pytest.mark.slow

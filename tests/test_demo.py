@@ -83,8 +83,7 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     for name in ("loss.png", "success_metaworld_1demos.png", "rollout_best.gif", "rollout_worst.gif"):
         assert (out / name).stat().st_size > 0, name
     assert "## Closed-loop control" in printed and "elapsed" in printed
-    assert summary["control"]["precision"] == summary["probe"]["precision"] == "fp32"  # the smoke scale's own
-    assert "The frozen encoders of the control loop ran in fp32 (demo setting fp32;" in report
+    assert "The frozen encoders of the probe and the control loop ran in fp32." in report
 
     twin = Demo(SCALES["smoke"], tmp_path / "twin", progress=False, log=lambda _: None).run()  # same seed
     assert twin["train"]["train_loss"] == summary["train"]["train_loss"]

@@ -1,5 +1,4 @@
-"""What every run writes beside its outputs: package versions, the git revision, the machine's bf16 matrix units;
-and the precision that is fastest on this machine."""
+"""What every run writes beside its outputs: package versions, the git revision, the CPU and its bf16 units."""
 
 from __future__ import annotations
 
@@ -42,13 +41,6 @@ def bf16_in_hardware() -> bool:
     if torch.cuda.is_available():
         return True
     return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
-
-
-def fastest_precision(precision: str) -> str:
-    """`precision` as given, or for "auto" the faster of the two here: "bf16" with bf16 hardware, else "fp32"."""
-    if precision != "auto":
-        return precision
-    return "bf16" if bf16_in_hardware() else "fp32"
 
 
 def run_environment() -> dict[str, Any]:

@@ -96,7 +96,7 @@ def register(sub: Any) -> None:
     probe.add_argument("--max-episodes", type=int, help="per task (default: all)")
     probe.add_argument("--resnet", help="a local transformers ResNet-50 folder (default: random weights)")
     probe.add_argument("--resnet-size", type=int, default=64, help="z_global's input size")
-    probe.add_argument("--precision", choices=["fp32", "bf16"], default="bf16")
+    probe.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
     probe.add_argument("--plan-tokens", type=int, default=128)
     probe.add_argument("--out", default="runs/probe")
     probe.add_argument("--quiet", action="store_true")

@@ -119,7 +119,7 @@ def protocol(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
             suite, CPU_TASKS if suite == "metaworld" else tuple(tasks[:3]),
             variants=("embodiedgpt", "no-closed-loop", "no-cot", "r3m"), views=("left",), seeds=3, episodes=25,
             validation_episodes=10, num_envs=5, size=112, horizon=150 if suite == "metaworld" else None,
-            precision="bf16", plan_tokens=128, bc=BCConfig(steps=1500, eval_every=750),
+            plan_tokens=128, bc=BCConfig(steps=1500, eval_every=750),
             networks=NetworkConfig(resnet_image_size=64),
         )  # fmt: skip
     elif name == "quick":

@@ -119,8 +119,7 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
         "its tokenizer and the policies were trained from scratch here: no pretrained weights exist on this machine,",
         "so the vision encoder and the LLM were trained too (the paper freezes pretrained ones).",
         f"Global features for control: {control['global_encoder']}.",
-        f"The frozen encoders of the control loop ran in {control.get('precision', config.precision)} (demo setting "
-        f"{config.precision}; auto picks bf16 only where bf16 runs in hardware: AMX, AVX512-BF16 or a GPU).",
+        f"The frozen encoders of the probe and the control loop ran in {config.precision}.",
         "",
         "## Phases",
         "",

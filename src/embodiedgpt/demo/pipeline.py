@@ -44,7 +44,6 @@ from embodiedgpt.demo.world import (
     write_narrations,
 )
 from embodiedgpt.fileio import write_text_atomic
-from embodiedgpt.runinfo import fastest_precision
 
 PHASES = ("record", "egocot", "train", "plans", "probe", "control", "report")
 CAPTION_VARIANTS = {"no-cot", "blip2"}  # the variants that read the captions-only model
@@ -84,8 +83,8 @@ class DemoConfig(Config):
     control_tasks: tuple[str, ...] | None = ("drawer-open-v3", "button-press-topdown-v3")  # None: all tasks
     resnet_size: int = 64  # z_global's input size (ResNet-50's cost falls with the square of it)
     resnet_layout: str = "resnet50"
-    precision: str = "auto"  # of the frozen encoders in the probe and the control loop; auto: bf16 where the
-    # machine multiplies bf16 in hardware (AMX, AVX512-BF16, a GPU), else fp32 (bf16 is 4x slower there)
+    precision: str = "fp32"  # of the frozen encoders in the probe and the control loop (bf16 loses z_instance:
+    # the probe's mean R² fell from 0.71 to 0.59 with the same model, and bf16 is 4x slower without AMX)
     seed: int = 0
 
     def problems(self) -> list[str]:
@@ -104,7 +103,7 @@ class DemoConfig(Config):
                   "grounding_stride", "grounding_questions", "probe_stride", "probe_episodes",
                   "workers", "narration_moments")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
-        problems += one_of(self, "precision", ("auto", "fp32", "bf16")) + seed_range(self)
+        problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
         problems += one_of(self, "suite", ("metaworld", "kitchen"))
         if self.horizon is not None:
             problems += at_least(self, 1, "horizon")
@@ -420,13 +419,13 @@ class Demo:
         c = self.config
         networks = NetworkConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size)
         policy = EmbodiedGPTPolicyConfig(
-            variant="embodiedgpt", camera=c.control_view, networks=networks, precision=fastest_precision(c.precision),
+            variant="embodiedgpt", camera=c.control_view, networks=networks, precision=c.precision,
             plan_tokens=c.plan_tokens, model=str(self.out / "model"),
         )  # fmt: skip
         datasets = {task: EpisodeDataset(self.out / "demos" / task) for task in c.tasks}
         config = ProbeConfig(stride=c.probe_stride, max_episodes=min(c.probe_episodes, c.episodes))
         report = run_probe(build_extractor(policy), datasets, c.control_view, config, self.out / "probe", self.progress)
-        return {"tasks": report["tasks"], "summary": summary(report["tasks"]), "precision": policy.precision}
+        return {"tasks": report["tasks"], "summary": summary(report["tasks"])}
 
     def _control(self, results: dict[str, Any]) -> dict[str, Any]:
         from embodiedgpt.control.benchmark import BenchmarkConfig, run_benchmark
@@ -446,7 +445,7 @@ class Demo:
             num_envs=c.eval_envs,
             size=c.size,
             horizon=c.horizon,
-            precision=fastest_precision(c.precision),
+            precision=c.precision,
             plan_tokens=c.plan_tokens,
             demos_dir=str(self.out / "demos"),
             bc=BCConfig(steps=c.bc_steps, eval_every=c.bc_eval_every or c.bc_steps, seed=c.seed),
@@ -454,8 +453,7 @@ class Demo:
             multitask=c.multitask,
         )
         report = run_benchmark(config, self.out / "control", progress=self.progress, workers=c.workers)
-        cells, skipped, encoder = report["cells"], report["skipped"], report["global_encoder"]
-        return {"cells": cells, "skipped": skipped, "global_encoder": encoder, "precision": config.precision}
+        return {"cells": report["cells"], "skipped": report["skipped"], "global_encoder": report["global_encoder"]}
 
     def _report(self, results: dict[str, Any]) -> dict[str, Any]:
         from embodiedgpt.demo.demo_report import write_report
