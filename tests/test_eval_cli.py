@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from embodiedgpt.cli import main
@@ -191,3 +192,27 @@ def test_bad_evaluation_input_is_one_clear_error(world, tmp_path, capsys):
         == 2
     )
     assert "nothing to evaluate" in capsys.readouterr().err
+
+
+def test_answers_generated_in_batches_equal_those_generated_one_at_a_time(world, tmp_path):
+    from embodiedgpt import EmbodiedGPTConfig
+    from embodiedgpt.from_scratch import new_model
+    from embodiedgpt.inference import GenerationOptions
+
+    model = new_model(EmbodiedGPTConfig.from_preset("tiny"), seed=0, corpus=["open the drawer", "a red cup"])
+    assert model.adapter is not None
+    with torch.no_grad():  # open gates: a model whose answers differ between some of the inputs below
+        model.adapter.gates.copy_(torch.randn(model.adapter.gates.shape, generator=torch.Generator().manual_seed(0)))
+    model.save_pretrained(tmp_path / "model")
+    prompts = ["What is it?", "Plan the task.", "Hi", "Describe the scene in words."]
+    images = sorted((world / "images").iterdir())
+    jobs = [runner.Job(f"image-{i}", prompts[i], image=path) for i, path in enumerate(images)]
+    jobs += [runner.Job(f"clip-{i}", prompts[3], video=world / "build/clips" / f"EGO_{i}.npy") for i in range(2)]
+    jobs.insert(1, jobs.pop())  # a video amid the images: a batch of mixed shapes is split by shape
+    options = GenerationOptions(max_new_tokens=12)
+    alone = runner.generate_answers(tmp_path / "model", jobs, tmp_path / "alone.jsonl", options, batch_size=1)
+    together = runner.generate_answers(tmp_path / "model", jobs, tmp_path / "together.jsonl", options, batch_size=4)
+    assert together == alone and len(set(alone.values())) > 1
+    assert set(runner.AnswerStore(tmp_path / "together.jsonl").answers) == {job.key for job in jobs}
+    with pytest.raises(ValueError, match="batch_size 0: expected at least 1"):
+        runner.generate_answers(tmp_path / "model", jobs, tmp_path / "none.jsonl", options, batch_size=0)

@@ -12,7 +12,14 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from embodiedgpt.inference import GenerationOptions, Visual, load_visual, respond
+from embodiedgpt.inference import (
+    GenerationOptions,
+    batchable,
+    generate_batch,
+    generate_from_inputs,
+    load_visual,
+    prepare_inputs,
+)
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing.processor import Message
 
@@ -64,6 +71,9 @@ class AnswerStore:
         self.answers[key] = answer
 
 
+ANSWER_BATCH = 8  # greedy answers generated together: each equals its one-at-a-time answer (generate_batch)
+
+
 @torch.no_grad()
 def generate_answers(
     model_dir: Path,
@@ -73,8 +83,13 @@ def generate_answers(
     *,
     progress: bool = True,
     transform: Callable[[str], str] = str.strip,
+    batch_size: int = ANSWER_BATCH,
 ) -> dict[str, str]:
-    """The model's answer to every job (cached ones reused); answers are cleaned by `transform`."""
+    """The model's answer to every job (cached ones reused); answers are cleaned by `transform`. Greedy answers
+    are generated `batch_size` at a time, jobs whose visual inputs have the same shape together; sampled ones
+    one at a time (one random stream per call)."""
+    if batch_size < 1:
+        raise ValueError(f"batch_size {batch_size}: expected at least 1")
     store = AnswerStore(store_path)
     todo = [job for job in jobs if job.key not in store.answers]
     if todo:
@@ -82,10 +97,24 @@ def generate_answers(
         processor = model.processor
         if processor is None:
             raise ValueError(f"{model_dir} has no processor (tokenizers): it cannot answer")
-        for job in tqdm(todo, desc=f"answers ({model_dir.name})", disable=not progress):
-            visual: Visual = load_visual(processor, image=job.image, video=job.video)
-            reply = respond(model, [Message("human", job.prompt)], visual, options)
-            store.add(job.key, transform(reply))
+        size = batch_size if batchable(options) is not None else 1
+        bar = tqdm(total=len(todo), desc=f"answers ({model_dir.name})", disable=not progress)
+        for start in range(0, len(todo), size):
+            chunk = todo[start : start + size]
+            visuals = [load_visual(processor, image=job.image, video=job.video) for job in chunk]
+            groups: dict[tuple[Any, ...], list[int]] = {}
+            for i, visual in enumerate(visuals):
+                groups.setdefault((visual.modality, tuple(visual.pixels.shape)), []).append(i)
+            for members in groups.values():
+                prepared = [prepare_inputs(processor, [Message("human", chunk[i].prompt)], visuals[i]) for i in members]
+                if len(prepared) == 1:
+                    replies = [generate_from_inputs(model, prepared[0], options)]
+                else:
+                    replies = generate_batch(model, prepared, [options] * len(prepared))
+                for i, reply in zip(members, replies, strict=True):
+                    store.add(chunk[i].key, transform(reply.text))
+            bar.update(len(chunk))
+        bar.close()
     return {job.key: store.answers[job.key] for job in jobs}
 
 
