@@ -70,6 +70,10 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     whole = grounding["accuracy"]["Caption, whole"]
     assert whole <= grounding["accuracy"]["Caption, the scene part"] or whole == 0  # a whole match has its scene
     assert f"| Caption, whole | {grounding['count']['Caption, whole']} | {100 * whole:.1f} % |" in report
+    kept = [json.loads(line) for kind in ("vqa", "captions") for line in (out / f"plans/grounding_{kind}.jsonl").open()]
+    assert len(kept) == sum(
+        grounding["count"][kind] for kind in ("Where is", "How far", "What state", "Caption, whole")
+    )
     cells = summary["control"]["cells"]
     assert {(c["variant"], c["demos"]) for c in cells} == {
         (v, n) for v in ("embodiedgpt", "no-closed-loop", "no-cot", "r3m") for n in (1, 2)

@@ -375,16 +375,13 @@ class Demo:
 
     def _grounding_accuracy(self) -> dict[str, Any]:
         """The grounded questions and captions of held-out resets' frames (about `grounding_questions` questions,
-        from evenly spaced frames, each frame with all its questions and its caption), answered greedily and scored
-        by exact match, per kind (where the object is, how far, its state; the caption whole, and its scene part):
-        does the model say what the state says?"""
-        from embodiedgpt.inference import GenerationOptions, Visual, caption_prompt, respond
-        from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
-        from embodiedgpt.processing.processor import Message
-        from embodiedgpt.processing.video import read_image
+        from evenly spaced frames, each frame with all its questions and its caption), answered greedily (in
+        batches, kept as they are made: a killed phase resumes) and scored by exact match, per kind (where the
+        object is, how far, its state; the caption whole, and its scene part): does the model say what the state
+        says?"""
+        from embodiedgpt.evaluation.runner import Job, generate_answers
+        from embodiedgpt.inference import GenerationOptions, caption_prompt
 
-        model = EmbodiedGPTForConditionalGeneration.from_pretrained(self.out / "model")
-        assert model.processor is not None
         grounded = self.out / "world" / "grounded"
         questions = json.loads((grounded / "questions_heldout.json").read_text())
         captions = [json.loads(line) for line in (grounded / "captions_heldout.jsonl").read_text().splitlines()]
@@ -393,13 +390,20 @@ class Demo:
         asked = [(row["image"], *(turn["value"].split("\n")[-1] for turn in row["conversations"]))
                  for row in questions if row["image"] in chosen]  # fmt: skip
         asked += [(row["image"], caption_prompt("image"), row["caption"]) for row in captions if row["image"] in chosen]
+        answers: dict[str, str] = {}
+        for is_caption, tokens in ((False, 16), (True, 48)):
+            jobs = [Job(f"{image}|{question}", question, image=grounded / "images" / image)
+                    for image, question, _ in asked if (question == caption_prompt("image")) == is_caption]  # fmt: skip
+            answers |= generate_answers(
+                self.out / "model", jobs, self.out / "plans" / f"grounding_{'captions' if is_caption else 'vqa'}.jsonl",
+                GenerationOptions(max_new_tokens=tokens), progress=self.progress,
+                transform=lambda text: text.strip().rstrip("."),
+            )  # fmt: skip
         kinds: dict[str, list[bool]] = {}
         examples: list[dict[str, str]] = []
         for image, question, expected in asked:
-            visual = Visual(model.processor.preprocess_images(read_image(grounded / "images" / image)), "image")
+            answer = answers[f"{image}|{question}"]
             is_caption = question == caption_prompt("image")
-            options = GenerationOptions(max_new_tokens=48 if is_caption else 16)
-            answer = respond(model, [Message("human", question)], visual, options).strip().rstrip(".")
             if is_caption:
                 kinds.setdefault("Caption, whole", []).append(answer == expected)
                 scene = answer.split("; ", 1)[1] if "; " in answer else ""
