@@ -3,8 +3,10 @@ the same sizes, in the same process, fp32 and bf16, on this CPU. Prints a Markdo
 
     python benchmarks/bench_generate.py [--preset demo] [--new-tokens 32] [--repeats 5]
 
-The rows "prompts recomputed" are ours with the prefix adapter recomputing its prompts' keys and values at every
-step (`adapter.cache_prompts = False`, the path before issue 21), measured in the same run.
+Our model runs three ways in the same run: "lean steps" is the default (one-token decoding steps through
+models/decoding.py); "transformers' steps" decodes through transformers' LlamaForCausalLM.forward with the adapter's
+hooks (`model.lean_decoding = False`); "prompts recomputed" is that path with the adapter also recomputing its
+prompts' keys and values at every step (`adapter.cache_prompts = False`), the path before issue 21.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from transformers import InstructBlipConfig, InstructBlipForConditionalGeneratio
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
+from embodiedgpt.models.decoding import lean_decoding
 from embodiedgpt.models.embodied_former import hf_former_config
 from embodiedgpt.models.language import hf_language_config
 from embodiedgpt.models.vision import hf_vision_config
@@ -69,28 +72,30 @@ def main() -> None:
     gen = {"max_new_tokens": args.new_tokens, "min_new_tokens": args.new_tokens, "do_sample": False}
     rows = []
     assert ours.adapter is not None
-    for dtype, cached in [(dtype, cached) for dtype in (torch.float32, torch.bfloat16) for cached in (False, True)]:
-        ours.adapter.cache_prompts = cached
+    paths = {"prompts recomputed": (False, False), "transformers' steps": (True, False), "lean steps": (True, True)}
+    for dtype, path in [(dtype, path) for dtype in (torch.float32, torch.bfloat16) for path in paths]:
+        ours.adapter.cache_prompts, lean = paths[path]
         ours.to(dtype)
         theirs.to(dtype)
         pixels = inputs["pixel_values"].to(dtype)
         with torch.inference_mode():
             forward_ours = median_seconds(lambda p=pixels: ours(**{**inputs, "pixel_values": p}), args.repeats)
             forward_theirs = median_seconds(lambda p=pixels: theirs(**{**hf_inputs, "pixel_values": p}), args.repeats)
-            gen_ours = median_seconds(
-                lambda p=pixels: ours.language_model.generate(
-                    inputs_embeds=ours._prepare(inputs["input_ids"], p, inputs["former_input_ids"], None),
-                    attention_mask=inputs["attention_mask"],
-                    pad_token_id=0,
-                    **gen,
-                ),
-                args.repeats,
-            )
+            with lean_decoding(ours.language_model, ours.adapter, enabled=lean):  # as ours.generate() runs it
+                gen_ours = median_seconds(
+                    lambda p=pixels: ours.language_model.generate(
+                        inputs_embeds=ours._prepare(inputs["input_ids"], p, inputs["former_input_ids"], None),
+                        attention_mask=inputs["attention_mask"],
+                        pad_token_id=0,
+                        **gen,
+                    ),
+                    args.repeats,
+                )
             gen_theirs = median_seconds(
                 lambda p=pixels: theirs.generate(**{**hf_inputs, "pixel_values": p}, pad_token_id=0, **gen),
                 args.repeats,
             )
-        name = str(dtype).removeprefix("torch.") + ("" if cached else ", prompts recomputed")
+        name = f"{str(dtype).removeprefix('torch.')}, {path}"
         rows.append((name, forward_ours, forward_theirs, args.new_tokens / gen_ours, args.new_tokens / gen_theirs))
     counts = ours.parameter_counts()
     total = sum(c["total"] for c in counts.values())

@@ -154,11 +154,14 @@ class PrefixAdapter(nn.Module):
         head_dim: int = attention.head_dim  # a LlamaAttention
         q = attention.q_proj(hidden).view(batch, length, -1, head_dim).transpose(1, 2)  # (B, H, S, d)
         cos, sin = position_embeddings
-        q = _rotate(q, cos, sin)
-        k, v = self._prompt_keys_values(attention, index, hidden.dtype, q.shape[1])  # (H, n, d) each
+        out = self.prompt_attention(attention, index, _rotate(q, cos, sin)).transpose(1, 2).reshape(batch, length, -1)
+        return F.linear(out, attention.o_proj.weight)  # o_proj's bias, if any, is already in the base output
+
+    def prompt_attention(self, attention: Any, index: int, q: torch.Tensor) -> torch.Tensor:
+        """tanh(gate) * softmax(Q K_p^T / sqrt(d)) V_p for the rotated queries (B, H, S, d) -> (B, H, S, d), before
+        `o_proj` (models/decoding.py adds it to the attention's output there)."""
+        k, v = self._prompt_keys_values(attention, index, q.dtype, q.shape[1])  # (H, n, d) each
         scores = torch.matmul(q, k.transpose(-1, -2)) * attention.scaling  # (B, H, S, n)
         probs = torch.softmax(scores.float(), dim=-1).to(q.dtype)
         gate = torch.tanh(self.gates[index]).to(q.dtype).view(1, -1, 1, 1)
-        out = gate * torch.matmul(probs, v)  # (B, H, S, d)
-        out = out.transpose(1, 2).reshape(batch, length, -1)
-        return F.linear(out, attention.o_proj.weight)  # o_proj's bias, if any, is already in the base output
+        return gate * torch.matmul(probs, v)

@@ -1,0 +1,126 @@
+"""The lean decoding step (models/decoding.py): transformers' logits and cache at every step, the same tokens from
+`generate` (greedy, seeded sampling, left-padded batches), and transformers' own forward everywhere else."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+from transformers import DynamicCache
+
+from embodiedgpt import EmbodiedGPTConfig
+from embodiedgpt.from_scratch import new_model
+from embodiedgpt.models import decoding
+
+
+def _model(kv_heads: int = 1, seed: int = 0):
+    config = EmbodiedGPTConfig.from_preset("tiny", language={"num_key_value_heads": kv_heads})
+    model = new_model(config, seed=seed).eval()
+    assert model.adapter is not None
+    with torch.no_grad():  # open gates: the adapter's prompts change the logits
+        model.adapter.gates.copy_(torch.randn(model.adapter.gates.shape, generator=torch.Generator().manual_seed(1)))
+    return model
+
+
+def _prompt(model, batch: int, length: int, padded: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    embeds = torch.randn(
+        batch, length, model.language_model.config.hidden_size, generator=torch.Generator().manual_seed(2)
+    )
+    mask = torch.ones(batch, length, dtype=torch.long)
+    if padded:
+        mask[0, :3] = 0  # the first row is left-padded by three
+    return embeds, mask
+
+
+@pytest.mark.parametrize("kv_heads", [1, 2])  # grouped-query attention (tiny: 2 heads) and plain multi-head
+@pytest.mark.parametrize("padded", [False, True])
+@pytest.mark.parametrize("adapter_on", [True, False])
+def test_a_lean_step_gives_transformers_logits_and_cache(kv_heads, padded, adapter_on):
+    model = _model(kv_heads)
+    lm = model.language_model
+    embeds, mask = _prompt(model, 2, 7, padded)
+    position = (mask.cumsum(-1) - 1).clamp(min=0)
+    with torch.inference_mode(), model.adapter_disabled() if not adapter_on else torch.inference_mode():
+        ours, theirs = DynamicCache(config=lm.config), DynamicCache(config=lm.config)
+        for cache in (ours, theirs):
+            lm(inputs_embeds=embeds, attention_mask=mask, position_ids=position, cache=cache, use_cache=True)
+        for step in range(3):
+            ids = torch.tensor([[5 + step], [9 + step]])
+            mask = torch.cat([mask, torch.ones(2, 1, dtype=torch.long)], dim=1)
+            position = position[:, -1:] + 1
+            step_args = {"input_ids": ids, "attention_mask": mask, "position_ids": position, "use_cache": True}
+            expected = lm(**step_args, cache=theirs).logits
+            got = decoding.decode_step(lm, model.adapter, **step_args, cache=ours).logits
+            assert got.shape == expected.shape == (2, 1, lm.config.vocab_size)
+            torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+        for mine, reference in zip(ours.layers, theirs.layers, strict=True):
+            torch.testing.assert_close(mine.keys, reference.keys)
+            torch.testing.assert_close(mine.values, reference.values)
+
+
+@pytest.fixture
+def counted_steps(monkeypatch):
+    calls = []
+    step = decoding.decode_step
+
+    def counting(*args, **kwargs):
+        calls.append(kwargs["input_ids"].shape)
+        return step(*args, **kwargs)
+
+    monkeypatch.setattr(decoding, "decode_step", counting)
+    return calls
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"do_sample": True, "temperature": 0.9, "top_p": 0.9, "seed": 3},
+        {"do_sample": True, "temperature": 1.3, "top_k": 20, "seed": 4},
+    ],
+)
+def test_generate_gives_the_same_tokens_with_and_without_the_lean_step(options, counted_steps):
+    model = _model()
+    ids = torch.tensor([[0, 0, 7, 8, 9, 10], [3, 6, 7, 8, 9, 11]])  # the first row left-padded
+    mask = (ids != 0).long()
+    with torch.inference_mode():
+        lean = model.generate(ids, mask, max_new_tokens=12, **options)
+        assert len(counted_steps) == lean.shape[1] - 1 > 0  # every step after the prompt's took the lean path
+        model.lean_decoding = False
+        reference = model.generate(ids, mask, max_new_tokens=12, **options)
+    assert len(counted_steps) == lean.shape[1] - 1
+    assert torch.equal(lean, reference)
+    assert "forward" not in vars(model.language_model)  # transformers' own forward again
+
+
+def test_everything_but_a_decoding_step_is_transformers_own(counted_steps):
+    model = _model()
+    lm = model.language_model
+    embeds, _ = _prompt(model, 1, 5, False)
+    with decoding.lean_decoding(lm, model.adapter):
+        assert "forward" in vars(lm)
+        with decoding.lean_decoding(lm, model.adapter):  # nested (another generation on the same model)
+            pass
+        assert "forward" in vars(lm)
+        cache = DynamicCache(config=lm.config)
+        lm(inputs_embeds=embeds, cache=cache, use_cache=True)  # the prompt: transformers'
+        loss = lm(input_ids=torch.tensor([[5]]), cache=cache, labels=torch.tensor([[5]])).loss
+        assert loss is not None and loss.requires_grad  # with gradients: transformers'
+        with torch.no_grad():
+            lm(input_ids=torch.tensor([[5]]), past_key_values=cache)  # the old name of the argument
+    assert len(counted_steps) == 1 and "forward" not in vars(lm)
+
+
+def test_a_llama_with_other_layers_is_left_to_transformers():
+    model = _model()
+    lm = model.language_model
+    assert decoding.supports_lean_decoding(lm)
+
+    class LoraLike(nn.Linear):
+        pass
+
+    projection = lm.model.layers[0].self_attn.q_proj
+    lm.model.layers[0].self_attn.q_proj = LoraLike(projection.in_features, projection.out_features, bias=False)
+    assert not decoding.supports_lean_decoding(lm)
+    with decoding.lean_decoding(lm, model.adapter):
+        assert "forward" not in vars(lm)
