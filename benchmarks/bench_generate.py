@@ -39,21 +39,25 @@ def reference_model(config: EmbodiedGPTConfig) -> InstructBlipForConditionalGene
     return InstructBlipForConditionalGeneration(hf).eval()
 
 
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm-up
-    times = []
+def interleaved_medians(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median seconds of each function, timed in turns (one call of each per round) so that this machine's drift
+    from minute to minute falls on all of them alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--preset", default="demo")
     parser.add_argument("--new-tokens", type=int, default=32)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
     torch.manual_seed(0)
     config = EmbodiedGPTConfig.from_preset(args.preset)
@@ -73,36 +77,52 @@ def main() -> None:
     rows = []
     assert ours.adapter is not None
     paths = {"prompts recomputed": (False, False), "transformers' steps": (True, False), "lean steps": (True, True)}
-    for dtype, path in [(dtype, path) for dtype in (torch.float32, torch.bfloat16) for path in paths]:
-        ours.adapter.cache_prompts, lean = paths[path]
+
+    def in_path(path: str, fn: Callable[[], object]) -> Callable[[], object]:
+        def run() -> object:
+            ours.adapter.cache_prompts, lean = paths[path]  # type: ignore[union-attr]
+            with lean_decoding(ours.language_model, ours.adapter, enabled=lean):  # as ours.generate() runs it
+                return fn()
+
+        return run
+
+    for dtype in (torch.float32, torch.bfloat16):
         ours.to(dtype)
         theirs.to(dtype)
         pixels = inputs["pixel_values"].to(dtype)
-        with torch.inference_mode():
-            forward_ours = median_seconds(lambda p=pixels: ours(**{**inputs, "pixel_values": p}), args.repeats)
-            forward_theirs = median_seconds(lambda p=pixels: theirs(**{**hf_inputs, "pixel_values": p}), args.repeats)
-            with lean_decoding(ours.language_model, ours.adapter, enabled=lean):  # as ours.generate() runs it
-                gen_ours = median_seconds(
-                    lambda p=pixels: ours.language_model.generate(
-                        inputs_embeds=ours._prepare(inputs["input_ids"], p, inputs["former_input_ids"], None),
-                        attention_mask=inputs["attention_mask"],
-                        pad_token_id=0,
-                        **gen,
-                    ),
-                    args.repeats,
-                )
-            gen_theirs = median_seconds(
-                lambda p=pixels: theirs.generate(**{**hf_inputs, "pixel_values": p}, pad_token_id=0, **gen),
-                args.repeats,
+
+        def forward_ours(pixels: torch.Tensor = pixels) -> object:
+            return ours(**{**inputs, "pixel_values": pixels})
+
+        def forward_theirs(pixels: torch.Tensor = pixels) -> object:
+            return theirs(**{**hf_inputs, "pixel_values": pixels})
+
+        def generate_ours(pixels: torch.Tensor = pixels) -> object:
+            embeds = ours._prepare(inputs["input_ids"], pixels, inputs["former_input_ids"], None)
+            return ours.language_model.generate(
+                inputs_embeds=embeds, attention_mask=inputs["attention_mask"], pad_token_id=0, **gen
             )
-        name = f"{str(dtype).removeprefix('torch.')}, {path}"
-        rows.append((name, forward_ours, forward_theirs, args.new_tokens / gen_ours, args.new_tokens / gen_theirs))
+
+        def generate_theirs(pixels: torch.Tensor = pixels) -> object:
+            return theirs.generate(**{**hf_inputs, "pixel_values": pixels}, pad_token_id=0, **gen)
+
+        with torch.inference_mode():
+            forward = interleaved_medians(
+                {"theirs": forward_theirs} | {path: in_path(path, forward_ours) for path in paths}, args.repeats
+            )
+            generate = interleaved_medians(
+                {"theirs": generate_theirs} | {path: in_path(path, generate_ours) for path in paths}, args.repeats
+            )
+        for path in paths:
+            name = f"{str(dtype).removeprefix('torch.')}, {path}"
+            tokens_per_s = (args.new_tokens / generate[path], args.new_tokens / generate["theirs"])
+            rows.append((name, forward[path], forward["theirs"], *tokens_per_s))
     counts = ours.parameter_counts()
     total = sum(c["total"] for c in counts.values())
     print(
         f"preset {args.preset!r}: {total / 1e6:.1f} M parameters; {torch.get_num_threads()} threads; "
         f"prompt {inputs['input_ids'].shape[1]} tokens, {args.new_tokens} new tokens, batch 1, median of "
-        f"{args.repeats}\n"
+        f"{args.repeats} rounds, the candidates timed in turns\n"
     )
     print(
         "| dtype | forward ms (ours) | forward ms (InstructBLIP) | ratio | gen tok/s (ours) | "
