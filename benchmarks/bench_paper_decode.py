@@ -1,6 +1,8 @@
 """Paper-size decoding at batch 1 against this machine's memory-bandwidth bound (issue 21): the `paper` preset's
 language model (LLaMA-7B layout with the prefix adapter, bf16) decodes greedily from a KV cache; every token reads
-every weight once, so bytes of weights / measured bandwidth is the fastest a token can be.
+every weight once, so bytes of weights / measured bandwidth is the fastest a token can be. Three paths in one run:
+the adapter recomputing its prompts' keys and values at every step (before issue 21), cached, and cached with the
+lean decoding steps of models/decoding.py (what `generate` runs).
 
     python benchmarks/bench_paper_decode.py [--folder runs/paper-zeros] [--tokens 8] [--copy-gib 2]
 
@@ -40,6 +42,7 @@ def main() -> None:
     parser.add_argument("--tokens", type=int, default=8)
     parser.add_argument("--copy-gib", type=float, default=2.0)
     args = parser.parse_args()
+    from embodiedgpt.models.decoding import lean_decoding
     from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 
     write_zero_folder(args.folder, dtype=torch.bfloat16)
@@ -53,10 +56,16 @@ def main() -> None:
         for p in model.parameters():  # page every weight in before timing
             p.sum()
     rows = []
-    for cached in (False, True):  # the adapter recomputing its prompts' keys and values (the old path), then not
+    paths = {
+        "prompts recomputed": (False, False),
+        "prompts cached": (True, False),
+        "prompts cached, lean steps": (True, True),
+    }
+    for name, (cached, lean) in paths.items():  # the path before issue 21 first, generate()'s default last
         if model.adapter is not None:
             model.adapter.cache_prompts = cached
-        rows.append(("prompts cached" if cached else "prompts recomputed", decode_seconds(llm, args.tokens)))
+        with lean_decoding(llm, model.adapter, enabled=lean):
+            rows.append((name, decode_seconds(llm, args.tokens)))
     bound = weights / rate
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(f"paper preset LLM + adapter, bf16, batch 1, {args.tokens} tokens after a 16-token prompt ({args.folder})")

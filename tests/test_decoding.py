@@ -124,3 +124,23 @@ def test_a_llama_with_other_layers_is_left_to_transformers():
     assert not decoding.supports_lean_decoding(lm)
     with decoding.lean_decoding(lm, model.adapter):
         assert "forward" not in vars(lm)
+
+
+def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
+    """On a CPU without bf16 units a single bf16 row meets large matrices through torch.mv (faster there); forced
+    here on every matrix of a tiny model, the logits are F.linear's up to bf16 rounding."""
+    monkeypatch.setattr(decoding, "MV_MIN_WEIGHTS", 0)
+    monkeypatch.setattr(decoding, "_cpu_without_bf16_units", lambda: True)
+    model = _model().to(torch.bfloat16)
+    lm = model.language_model
+    embeds, _ = _prompt(model, 1, 6, False)
+    assert decoding._single_row_mv(embeds[:, :1].bfloat16()) and not decoding._single_row_mv(embeds[:, :1])
+    logits = {}
+    with torch.inference_mode():
+        for path in ("mv", "linear"):
+            cache = DynamicCache(config=lm.config)
+            lm(inputs_embeds=embeds.bfloat16(), cache=cache, use_cache=True)
+            if path == "linear":
+                monkeypatch.setattr(decoding, "_cpu_without_bf16_units", lambda: False)
+            logits[path] = decoding.decode_step(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache).logits
+    torch.testing.assert_close(logits["mv"].float(), logits["linear"].float(), rtol=2e-2, atol=2e-2)

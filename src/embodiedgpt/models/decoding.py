@@ -113,7 +113,27 @@ def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
     return norm.weight * x.to(hidden.dtype)
 
 
-def _linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
+# A CPU without bf16 units (no AMX, no AVX512-BF16) multiplies one bf16 row by a large matrix 1.4-1.9x faster
+# through torch.mv than through F.linear, and small ones 0.4-0.8x as fast (benchmarks/bench_paper_decode.py,
+# README): from about a million weights on, a single row goes through mv there.
+MV_MIN_WEIGHTS = 1 << 20
+
+
+@functools.cache
+def _cpu_without_bf16_units() -> bool:
+    return not (torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
+def _single_row_mv(hidden: torch.Tensor) -> bool:
+    """Whether this step's one row of bf16 activations goes through torch.mv for large matrices."""
+    single = hidden.shape[0] * hidden.shape[1] == 1
+    return single and hidden.dtype == torch.bfloat16 and hidden.device.type == "cpu" and _cpu_without_bf16_units()
+
+
+def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:
+    if mv and layer.weight.numel() >= MV_MIN_WEIGHTS:
+        out = torch.mv(layer.weight, x.reshape(-1)).view(*x.shape[:-1], -1)
+        return out if layer.bias is None else out + layer.bias
     return F.linear(x, layer.weight, layer.bias)
 
 
@@ -140,13 +160,14 @@ def decode_step(
     if attention_mask is not None and not bool(attention_mask.all()):
         mask = attention_mask[:, None, None, :].bool()  # (B, 1, 1, T): left padding
     adapted = adapter is not None and adapter.enabled
+    mv = _single_row_mv(hidden)
     for index, layer in enumerate(model.model.layers):
         attention = layer.self_attn
         d = attention.head_dim
         normed = _rms(hidden, layer.input_layernorm)
-        q = _linear(normed, attention.q_proj).view(batch, 1, -1, d).transpose(1, 2)  # (B, H, 1, d)
-        k = _linear(normed, attention.k_proj).view(batch, 1, -1, d).transpose(1, 2)  # (B, Hkv, 1, d)
-        v = _linear(normed, attention.v_proj).view(batch, 1, -1, d).transpose(1, 2)
+        q = _linear(normed, attention.q_proj, mv).view(batch, 1, -1, d).transpose(1, 2)  # (B, H, 1, d)
+        k = _linear(normed, attention.k_proj, mv).view(batch, 1, -1, d).transpose(1, 2)  # (B, Hkv, 1, d)
+        v = _linear(normed, attention.v_proj, mv).view(batch, 1, -1, d).transpose(1, 2)
         q, k = q * cos + rotate_half(q) * sin, k * cos + rotate_half(k) * sin
         k, v = cache.update(k, v, index)
         out = F.scaled_dot_product_attention(
@@ -154,11 +175,11 @@ def decode_step(
         )
         if adapted and index >= adapter.first_layer:  # type: ignore[union-attr]
             out = out + adapter.prompt_attention(attention, index - adapter.first_layer, q)  # type: ignore[union-attr]
-        hidden = hidden + _linear(out.transpose(1, 2).reshape(batch, 1, -1), attention.o_proj)
+        hidden = hidden + _linear(out.transpose(1, 2).reshape(batch, 1, -1), attention.o_proj, mv)
         normed = _rms(hidden, layer.post_attention_layernorm)
         mlp = layer.mlp
         hidden = hidden + _linear(
-            mlp.act_fn(_linear(normed, mlp.gate_proj)) * _linear(normed, mlp.up_proj), mlp.down_proj
+            mlp.act_fn(_linear(normed, mlp.gate_proj, mv)) * _linear(normed, mlp.up_proj, mv), mlp.down_proj, mv
         )
-    logits = _linear(_rms(hidden, model.model.norm), model.lm_head)
+    logits = _linear(_rms(hidden, model.model.norm), model.lm_head, mv)
     return CausalLMOutputWithPast(logits=logits, cache=cache)
