@@ -3,10 +3,11 @@ the same sizes, in the same process, fp32 and bf16, on this CPU. Prints a Markdo
 
     python benchmarks/bench_generate.py [--preset demo] [--new-tokens 32] [--repeats 5]
 
-Our model runs three ways in the same run: "lean steps" is the default (one-token decoding steps through
-models/decoding.py); "transformers' steps" decodes through transformers' LlamaForCausalLM.forward with the adapter's
-hooks (`model.lean_decoding = False`); "prompts recomputed" is that path with the adapter also recomputing its
-prompts' keys and values at every step (`adapter.cache_prompts = False`), the path before issue 21.
+Our model runs three ways in the same run: "lean passes" is the default (the LLM's prompt passes and decoding
+steps without gradients through models/lean_llama.py); "transformers' passes" runs transformers'
+LlamaForCausalLM.forward with the adapter's hooks (`model.lean_inference = False`); "prompts recomputed" is that
+path with the adapter also recomputing its prompts' keys and values at every step (`adapter.cache_prompts =
+False`), the path before issue 21.
 """
 
 from __future__ import annotations
@@ -21,9 +22,9 @@ from transformers import InstructBlipConfig, InstructBlipForConditionalGeneratio
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
-from embodiedgpt.models.decoding import lean_decoding
 from embodiedgpt.models.embodied_former import hf_former_config
 from embodiedgpt.models.language import hf_language_config
+from embodiedgpt.models.lean_llama import lean_inference
 from embodiedgpt.models.vision import hf_vision_config
 
 
@@ -76,12 +77,13 @@ def main() -> None:
     gen = {"max_new_tokens": args.new_tokens, "min_new_tokens": args.new_tokens, "do_sample": False}
     rows = []
     assert ours.adapter is not None
-    paths = {"prompts recomputed": (False, False), "transformers' steps": (True, False), "lean steps": (True, True)}
+    paths = {"prompts recomputed": (False, False), "transformers' passes": (True, False), "lean passes": (True, True)}
 
     def in_path(path: str, fn: Callable[[], object]) -> Callable[[], object]:
         def run() -> object:
-            ours.adapter.cache_prompts, lean = paths[path]  # type: ignore[union-attr]
-            with lean_decoding(ours.language_model, ours.adapter, enabled=lean):  # as ours.generate() runs it
+            ours.adapter.cache_prompts, ours.lean_inference = paths[path]  # type: ignore[union-attr]
+            lean = ours.lean_inference
+            with lean_inference(ours.language_model, ours.adapter, enabled=lean):  # as ours.generate() runs it
                 return fn()
 
         return run

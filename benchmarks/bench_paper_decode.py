@@ -2,7 +2,7 @@
 language model (LLaMA-7B layout with the prefix adapter, bf16) decodes greedily from a KV cache; every token reads
 every weight once, so bytes of weights / measured bandwidth is the fastest a token can be. Three paths in one run:
 the adapter recomputing its prompts' keys and values at every step (before issue 21), cached, and cached with the
-lean decoding steps of models/decoding.py (what `generate` runs).
+lean inference passes of models/lean_llama.py (what `generate` runs).
 
     python benchmarks/bench_paper_decode.py [--folder runs/paper-zeros] [--tokens 8] [--copy-gib 2]
 
@@ -42,8 +42,8 @@ def main() -> None:
     parser.add_argument("--tokens", type=int, default=8)
     parser.add_argument("--copy-gib", type=float, default=2.0)
     args = parser.parse_args()
-    from embodiedgpt.models.decoding import lean_decoding
     from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+    from embodiedgpt.models.lean_llama import lean_inference
 
     write_zero_folder(args.folder, dtype=torch.bfloat16)
     rate = bandwidth(args.copy_gib)
@@ -59,12 +59,12 @@ def main() -> None:
     paths = {
         "prompts recomputed": (False, False),
         "prompts cached": (True, False),
-        "prompts cached, lean steps": (True, True),
+        "prompts cached, lean passes": (True, True),
     }
     for name, (cached, lean) in paths.items():  # the path before issue 21 first, generate()'s default last
         if model.adapter is not None:
             model.adapter.cache_prompts = cached
-        with lean_decoding(llm, model.adapter, enabled=lean):
+        with lean_inference(llm, model.adapter, enabled=lean):
             rows.append((name, decode_seconds(llm, args.tokens)))
     bound = weights / rate
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024

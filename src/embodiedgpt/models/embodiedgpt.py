@@ -25,9 +25,9 @@ from transformers.modeling_outputs import CausalLMOutputWithPast
 
 from embodiedgpt.configs import HUB_OPTIONS, EmbodiedGPTConfig
 from embodiedgpt.models.cls_prompts import LevelTokens
-from embodiedgpt.models.decoding import lean_decoding
 from embodiedgpt.models.embodied_former import EmbodiedFormer
 from embodiedgpt.models.language import PrefixAdapter, build_language_model
+from embodiedgpt.models.lean_llama import lean_inference
 from embodiedgpt.models.meta_init import meta_parameters, parameters_on_meta, resolve_dtype
 from embodiedgpt.models.vision import VisionEncoder
 
@@ -83,7 +83,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         self.adapter = PrefixAdapter(config.adapter, config.language) if config.adapter.enabled else None
         if self.adapter is not None:
             self.adapter.attach(self.language_model)
-        self.lean_decoding = True  # one-token steps of generate() through models/decoding.py (False: transformers')
+        self.lean_inference = True  # no-grad LLaMA passes through models/lean_llama.py (False: transformers')
         self.vision.to(dtype=_dtype(config.vision.dtype))
         nn.Module.to(self.language_model, dtype=_dtype(config.language.dtype))  # PreTrainedModel.to is typed oddly
         self.vision.requires_grad_(not config.vision.frozen)
@@ -222,7 +222,8 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             embeds = self._prepare(input_ids, pixel_values, former_input_ids, former_attention_mask)
         if labels is not None:
             labels = labels.masked_fill(self._placeholder_mask(input_ids), -100)
-        return self.language_model(inputs_embeds=embeds, attention_mask=attention_mask, labels=labels)
+        with lean_inference(self.language_model, self.adapter, self.lean_inference):  # without gradients only
+            return self.language_model(inputs_embeds=embeds, attention_mask=attention_mask, labels=labels)
 
     @torch.no_grad()
     def generate(
@@ -269,7 +270,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             kwargs.update(stop_strings=list(stop_strings), tokenizer=self._require_processor("stop_strings").tokenizer)
         if streamer is not None:
             kwargs["streamer"] = streamer
-        with torch.random.fork_rng(devices=[]), lean_decoding(self.language_model, self.adapter, self.lean_decoding):
+        with torch.random.fork_rng(devices=[]), lean_inference(self.language_model, self.adapter, self.lean_inference):
             if seed is not None:
                 torch.manual_seed(seed)
             return self.language_model.generate(inputs_embeds=embeds, attention_mask=attention_mask, **kwargs)

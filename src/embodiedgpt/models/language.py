@@ -159,7 +159,7 @@ class PrefixAdapter(nn.Module):
 
     def prompt_attention(self, attention: Any, index: int, q: torch.Tensor) -> torch.Tensor:
         """tanh(gate) * softmax(Q K_p^T / sqrt(d)) V_p for the rotated queries (B, H, S, d) -> (B, H, S, d), before
-        `o_proj` (models/decoding.py adds it to the attention's output there)."""
+        `o_proj` (models/lean_llama.py adds it to the attention's output there)."""
         k, v = self._prompt_keys_values(attention, index, q.dtype, q.shape[1])  # (H, n, d) each
         scores = torch.matmul(q, k.transpose(-1, -2)) * attention.scaling  # (B, H, S, n)
         probs = torch.softmax(scores.float(), dim=-1).to(q.dtype)

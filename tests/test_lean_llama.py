@@ -1,5 +1,6 @@
-"""The lean decoding step (models/decoding.py): transformers' logits and cache at every step, the same tokens from
-`generate` (greedy, seeded sampling, left-padded batches), and transformers' own forward everywhere else."""
+"""The lean inference passes (models/lean_llama.py): transformers' logits and cache for prompts and at every decoding
+step, the same tokens from `generate` (greedy, seeded sampling, left-padded batches), and transformers' own forward
+everywhere else."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from transformers import DynamicCache
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
-from embodiedgpt.models import decoding
+from embodiedgpt.models import lean_llama
 
 
 def _model(kv_heads: int = 1, seed: int = 0):
@@ -50,7 +51,7 @@ def test_a_lean_step_gives_transformers_logits_and_cache(kv_heads, padded, adapt
             position = position[:, -1:] + 1
             step_args = {"input_ids": ids, "attention_mask": mask, "position_ids": position, "use_cache": True}
             expected = lm(**step_args, cache=theirs).logits
-            got = decoding.decode_step(lm, model.adapter, **step_args, cache=ours).logits
+            got = lean_llama.lean_forward(lm, model.adapter, **step_args, cache=ours).logits
             assert got.shape == expected.shape == (2, 1, lm.config.vocab_size)
             torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
         for mine, reference in zip(ours.layers, theirs.layers, strict=True):
@@ -58,17 +59,38 @@ def test_a_lean_step_gives_transformers_logits_and_cache(kv_heads, padded, adapt
             torch.testing.assert_close(mine.values, reference.values)
 
 
+@pytest.mark.parametrize("kv_heads", [1, 2])
+@pytest.mark.parametrize("adapter_on", [True, False])
+@pytest.mark.parametrize("as_ids", [True, False])
+@pytest.mark.parametrize("keep", [0, 1])
+def test_an_unpadded_prompt_gives_transformers_logits_and_cache(kv_heads, adapter_on, as_ids, keep):
+    model = _model(kv_heads)
+    lm = model.language_model
+    embeds, _ = _prompt(model, 2, 7, False)
+    prompt = {"input_ids": torch.arange(3, 17).view(2, 7)} if as_ids else {"inputs_embeds": embeds}
+    with torch.inference_mode(), model.adapter_disabled() if not adapter_on else torch.inference_mode():
+        expected = lm(**prompt, logits_to_keep=keep, use_cache=True)
+        got = lean_llama.lean_forward(lm, model.adapter, **prompt, logits_to_keep=keep)
+        assert got.logits.shape == expected.logits.shape == (2, keep or 7, lm.config.vocab_size)
+        torch.testing.assert_close(got.logits, expected.logits, rtol=1e-5, atol=1e-5)
+        for mine, reference in zip(got.cache.layers, expected.cache.layers, strict=True):  # made, as transformers does
+            torch.testing.assert_close(mine.keys, reference.keys)
+        assert lean_llama.lean_forward(lm, model.adapter, **prompt, use_cache=False).cache is None
+
+
 @pytest.fixture
-def counted_steps(monkeypatch):
-    calls = []
-    step = decoding.decode_step
+def lean_lengths(monkeypatch):
+    """The sequence length of every call that took the lean path."""
+    lengths = []
+    lean = lean_llama.lean_forward
 
     def counting(*args, **kwargs):
-        calls.append(kwargs["input_ids"].shape)
-        return step(*args, **kwargs)
+        tokens = kwargs.get("input_ids")
+        lengths.append((tokens if tokens is not None else kwargs["inputs_embeds"]).shape[1])
+        return lean(*args, **kwargs)
 
-    monkeypatch.setattr(decoding, "decode_step", counting)
-    return calls
+    monkeypatch.setattr(lean_llama, "lean_forward", counting)
+    return lengths
 
 
 @pytest.mark.parametrize(
@@ -79,68 +101,88 @@ def counted_steps(monkeypatch):
         {"do_sample": True, "temperature": 1.3, "top_k": 20, "seed": 4},
     ],
 )
-def test_generate_gives_the_same_tokens_with_and_without_the_lean_step(options, counted_steps):
+@pytest.mark.parametrize("padded", [True, False])
+def test_generate_gives_the_same_tokens_with_and_without_the_lean_passes(options, padded, lean_lengths):
     model = _model()
-    ids = torch.tensor([[0, 0, 7, 8, 9, 10], [3, 6, 7, 8, 9, 11]])  # the first row left-padded
+    ids = torch.tensor([[0, 0, 7, 8, 9, 10], [3, 6, 7, 8, 9, 11]] if padded else [[3, 6, 7, 8, 9, 11]])
     mask = (ids != 0).long()
     with torch.inference_mode():
         lean = model.generate(ids, mask, max_new_tokens=12, **options)
-        assert len(counted_steps) == lean.shape[1] - 1 > 0  # every step after the prompt's took the lean path
-        model.lean_decoding = False
+        steps = [1] * (lean.shape[1] - 1)
+        assert lean_lengths == (steps if padded else [6, *steps])  # a padded prompt is left to transformers
+        model.lean_inference = False
         reference = model.generate(ids, mask, max_new_tokens=12, **options)
-    assert len(counted_steps) == lean.shape[1] - 1
+    assert len(lean_lengths) == len(steps) + (not padded) and len(steps) > 0
     assert torch.equal(lean, reference)
     assert "forward" not in vars(model.language_model)  # transformers' own forward again
 
 
-def test_everything_but_a_decoding_step_is_transformers_own(counted_steps):
+def test_the_model_forward_without_gradients_is_lean_and_equal(lean_lengths):
+    model = _model()
+    ids = torch.tensor([[3, 6, 7, 8, 9, 11]])
+    with torch.inference_mode():
+        lean = model(ids).logits
+        model.lean_inference = False
+        reference = model(ids).logits
+    assert lean_lengths == [6]
+    torch.testing.assert_close(lean, reference, rtol=1e-5, atol=1e-5)
+    model.lean_inference = True
+    assert model(ids, labels=ids).loss.requires_grad and lean_lengths == [6]  # training: transformers'
+
+
+def test_everything_else_is_transformers_own(lean_lengths):
     model = _model()
     lm = model.language_model
-    embeds, _ = _prompt(model, 1, 5, False)
-    with decoding.lean_decoding(lm, model.adapter):
+    embeds, mask = _prompt(model, 2, 5, True)
+    with lean_llama.lean_inference(lm, model.adapter):
         assert "forward" in vars(lm)
-        with decoding.lean_decoding(lm, model.adapter):  # nested (another generation on the same model)
+        with lean_llama.lean_inference(lm, model.adapter):  # nested (another generation on the same model)
             pass
         assert "forward" in vars(lm)
         cache = DynamicCache(config=lm.config)
-        lm(inputs_embeds=embeds, cache=cache, use_cache=True)  # the prompt: transformers'
+        lm(inputs_embeds=embeds[:1], cache=cache, use_cache=True)  # with gradients
         loss = lm(input_ids=torch.tensor([[5]]), cache=cache, labels=torch.tensor([[5]])).loss
-        assert loss is not None and loss.requires_grad  # with gradients: transformers'
+        assert loss is not None and loss.requires_grad
         with torch.no_grad():
-            lm(input_ids=torch.tensor([[5]]), past_key_values=cache)  # the old name of the argument
-    assert len(counted_steps) == 1 and "forward" not in vars(lm)
+            lm(inputs_embeds=embeds, attention_mask=mask)  # a padded prompt
+            lm(inputs_embeds=embeds[:1], output_hidden_states=True)
+            lm(input_ids=torch.tensor([[5, 6]]), cache=cache)  # two tokens on a filled cache
+            assert lean_lengths == []
+            lm(input_ids=torch.tensor([[5]]), past_key_values=cache)  # a step, by the argument's old name
+            lm(inputs_embeds=embeds[1:])  # an unpadded prompt
+    assert lean_lengths == [1, 5] and "forward" not in vars(lm)
 
 
 def test_a_llama_with_other_layers_is_left_to_transformers():
     model = _model()
     lm = model.language_model
-    assert decoding.supports_lean_decoding(lm)
+    assert lean_llama.supports_lean_inference(lm)
 
     class LoraLike(nn.Linear):
         pass
 
     projection = lm.model.layers[0].self_attn.q_proj
     lm.model.layers[0].self_attn.q_proj = LoraLike(projection.in_features, projection.out_features, bias=False)
-    assert not decoding.supports_lean_decoding(lm)
-    with decoding.lean_decoding(lm, model.adapter):
+    assert not lean_llama.supports_lean_inference(lm)
+    with lean_llama.lean_inference(lm, model.adapter):
         assert "forward" not in vars(lm)
 
 
 def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
     """On a CPU without bf16 units a single bf16 row meets large matrices through torch.mv (faster there); forced
     here on every matrix of a tiny model, the logits are F.linear's up to bf16 rounding."""
-    monkeypatch.setattr(decoding, "MV_MIN_WEIGHTS", 0)
-    monkeypatch.setattr(decoding, "_cpu_without_bf16_units", lambda: True)
+    monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
+    monkeypatch.setattr(lean_llama, "_cpu_without_bf16_units", lambda: True)
     model = _model().to(torch.bfloat16)
     lm = model.language_model
     embeds, _ = _prompt(model, 1, 6, False)
-    assert decoding._single_row_mv(embeds[:, :1].bfloat16()) and not decoding._single_row_mv(embeds[:, :1])
+    assert lean_llama._single_row_mv(embeds[:, :1].bfloat16()) and not lean_llama._single_row_mv(embeds[:, :1])
     logits = {}
     with torch.inference_mode():
         for path in ("mv", "linear"):
             cache = DynamicCache(config=lm.config)
             lm(inputs_embeds=embeds.bfloat16(), cache=cache, use_cache=True)
             if path == "linear":
-                monkeypatch.setattr(decoding, "_cpu_without_bf16_units", lambda: False)
-            logits[path] = decoding.decode_step(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache).logits
+                monkeypatch.setattr(lean_llama, "_cpu_without_bf16_units", lambda: False)
+            logits[path] = lean_llama.lean_forward(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache).logits
     torch.testing.assert_close(logits["mv"].float(), logits["linear"].float(), rtol=2e-2, atol=2e-2)

@@ -1,0 +1,201 @@
+"""Lean inference passes of the LLaMA and its prefix adapter: decoding steps and unpadded prompts, no gradients.
+
+At the demo's sizes a pass of transformers' LlamaForCausalLM spends much of its time outside the matrix products:
+module calls and their decorators, mask building, and the adapter's forward hooks (which project the queries a
+second time). Inside `lean_inference(model, adapter)` the model's forward takes two kinds of call without
+gradients, a one-token decoding step on a filled DynamicCache (left padding allowed) and a prompt on an empty cache
+with no padding, with the same arithmetic in a few tensor operations per layer, reading the model's own weights
+(nothing is copied: loading, training and saving see the model as it is); every other call (padded prompts, labels,
+gradients, attention outputs) goes to transformers. `generate()` around it is unchanged, so sampling, stop strings,
+streamers and end tokens behave as before; the logits equal transformers' up to float rounding (the adapter's
+output joins the attention's before `o_proj` instead of after it) and the tokens are the same
+(tests/test_lean_llama.py: greedy and seeded sampling, padded batches).
+
+The forward is replaced only while a pass or a generation runs (counted per model, so concurrent ones share it),
+so a model copied, pickled or traced at any other time is transformers' own.
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import TYPE_CHECKING, Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import DynamicCache, LlamaForCausalLM
+from transformers.modeling_outputs import CausalLMOutputWithPast
+from transformers.models.llama.modeling_llama import LlamaRMSNorm, rotate_half
+
+if TYPE_CHECKING:
+    from embodiedgpt.models.language import PrefixAdapter
+
+# what generate() and a plain forward pass; a call with anything else goes to transformers
+_LEAN_ARGUMENTS = frozenset(
+    {"input_ids", "cache", "past_key_values", "position_ids", "attention_mask", "logits_to_keep", "use_cache",
+     "return_dict", "cache_position", "inputs_embeds", "labels", "output_attentions", "output_hidden_states"}
+)  # fmt: skip
+_LOCK = threading.Lock()
+_ACTIVE: dict[int, int] = {}  # id(model) -> generations running with the lean step installed
+
+
+def supports_lean_inference(model: nn.Module) -> bool:
+    """A plain LLaMA on one device: its projections are torch Linears (not LoRA, quantised or offloaded ones) and its
+    attention is transformers' sdpa or eager."""
+    if not isinstance(model, LlamaForCausalLM) or hasattr(model, "hf_device_map"):
+        return False
+    if model.config._attn_implementation not in ("sdpa", "eager") or type(model.lm_head) is not nn.Linear:
+        return False
+    for layer in model.model.layers:
+        attention, mlp = layer.self_attn, layer.mlp
+        projections = (attention.q_proj, attention.k_proj, attention.v_proj, attention.o_proj)
+        if any(type(p) is not nn.Linear for p in (*projections, mlp.gate_proj, mlp.up_proj, mlp.down_proj)):
+            return False
+        if type(layer.input_layernorm) is not LlamaRMSNorm or type(layer.post_attention_layernorm) is not LlamaRMSNorm:
+            return False
+    return type(model.model.norm) is LlamaRMSNorm
+
+
+@contextmanager
+def lean_inference(model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabled: bool = True) -> Iterator[None]:
+    """Within: `model`'s decoding steps and unpadded prompts without gradients run through `lean_forward` (a no-op
+    when not `enabled` or when the model is not a plain LLaMA)."""
+    if not enabled or not supports_lean_inference(model):
+        yield
+        return
+    key = id(model)
+    with _LOCK:
+        if _ACTIVE.get(key, 0) == 0:
+            original = model.forward
+
+            @functools.wraps(original)  # generate() reads the signature of forward
+            def forward(*args: Any, **kwargs: Any) -> Any:
+                if not args and _lean_applies(model, kwargs):
+                    return lean_forward(model, adapter, **kwargs)
+                return original(*args, **kwargs)
+
+            model.forward = forward
+        _ACTIVE[key] = _ACTIVE.get(key, 0) + 1
+    try:
+        yield
+    finally:
+        with _LOCK:
+            _ACTIVE[key] -= 1
+            if _ACTIVE[key] == 0:
+                del _ACTIVE[key]
+                del model.forward  # the class's own again
+
+
+def _lean_applies(model: LlamaForCausalLM, kwargs: dict[str, Any]) -> bool:
+    """A decoding step (one token per row on a filled DynamicCache) or an unpadded prompt on an empty one (or on
+    none), without gradients, labels or extra outputs."""
+    ids, embeds = kwargs.get("input_ids"), kwargs.get("inputs_embeds")
+    cache = kwargs.get("cache", kwargs.get("past_key_values"))
+    mask, keep = kwargs.get("attention_mask"), kwargs.get("logits_to_keep", 0)
+    if torch.is_grad_enabled() or not set(kwargs) <= _LEAN_ARGUMENTS or kwargs.get("labels") is not None:
+        return False
+    if kwargs.get("output_attentions") or kwargs.get("output_hidden_states") or not isinstance(keep, int):
+        return False
+    if (
+        (ids is None) == (embeds is None)
+        or (ids is not None and ids.dim() != 2)
+        or (embeds is not None and embeds.dim() != 3)
+    ):
+        return False
+    if cache is not None and type(cache) is not DynamicCache:
+        return False
+    length = (ids if ids is not None else embeds).shape[1]  # type: ignore[union-attr]
+    past = cache.get_seq_length() if cache is not None else 0
+    if length == 1 and past > 0:
+        return True  # a decoding step: left padding is masked
+    return past == 0 and length >= 1 and (mask is None or bool(mask.all())) and kwargs.get("cache_position") is None
+
+
+def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
+    """LlamaRMSNorm.forward, without the module call."""
+    x = hidden.float()
+    x = x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + norm.variance_epsilon)
+    return norm.weight * x.to(hidden.dtype)
+
+
+# A CPU without bf16 units (no AMX, no AVX512-BF16) multiplies one bf16 row by a large matrix 1.4-1.9x faster
+# through torch.mv than through F.linear, and small ones 0.4-0.8x as fast (benchmarks/bench_paper_decode.py,
+# README): from about a million weights on, a single row goes through mv there.
+MV_MIN_WEIGHTS = 1 << 20
+
+
+@functools.cache
+def _cpu_without_bf16_units() -> bool:
+    return not (torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
+def _single_row_mv(hidden: torch.Tensor) -> bool:
+    """Whether this step's one row of bf16 activations goes through torch.mv for large matrices."""
+    single = hidden.shape[0] * hidden.shape[1] == 1
+    return single and hidden.dtype == torch.bfloat16 and hidden.device.type == "cpu" and _cpu_without_bf16_units()
+
+
+def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:
+    if mv and layer.weight.numel() >= MV_MIN_WEIGHTS:
+        out = torch.mv(layer.weight, x.reshape(-1)).view(*x.shape[:-1], -1)
+        return out if layer.bias is None else out + layer.bias
+    return F.linear(x, layer.weight, layer.bias)
+
+
+def lean_forward(
+    model: LlamaForCausalLM,
+    adapter: PrefixAdapter | None,
+    *,
+    input_ids: torch.Tensor | None = None,
+    inputs_embeds: torch.Tensor | None = None,
+    cache: DynamicCache | None = None,
+    past_key_values: DynamicCache | None = None,
+    position_ids: torch.Tensor | None = None,
+    attention_mask: torch.Tensor | None = None,
+    use_cache: bool | None = None,
+    logits_to_keep: int = 0,
+    **_: Any,
+) -> CausalLMOutputWithPast:
+    """LlamaForCausalLM.forward for what `_lean_applies` admits: tokens (B, S) or embeddings (B, S, D) -> logits
+    (B, S or logits_to_keep, V), and the cache extended by them (made, as transformers does, when none is given and
+    the model uses one)."""
+    cache = cache if cache is not None else past_key_values
+    if cache is None and (use_cache if use_cache is not None else model.config.use_cache):
+        cache = DynamicCache(config=model.config)
+    hidden = model.model.embed_tokens(input_ids) if inputs_embeds is None else inputs_embeds
+    batch, length = hidden.shape[:2]
+    past = cache.get_seq_length() if cache is not None else 0
+    if position_ids is None:
+        position_ids = torch.arange(past, past + length, device=hidden.device).expand(batch, -1)
+    cos, sin = (t.unsqueeze(1) for t in model.model.rotary_emb(hidden, position_ids))  # (B, 1, S, d)
+    mask = None
+    if length == 1 and attention_mask is not None and not bool(attention_mask.all()):
+        mask = attention_mask[:, None, None, :].bool()  # (B, 1, 1, T): a decoding step's left padding
+    causal = length > 1  # an unpadded prompt on an empty cache
+    adapted = adapter is not None and adapter.enabled
+    mv = _single_row_mv(hidden)
+    for index, layer in enumerate(model.model.layers):
+        attention = layer.self_attn
+        d = attention.head_dim
+        normed = _rms(hidden, layer.input_layernorm)
+        q = _linear(normed, attention.q_proj, mv).view(batch, length, -1, d).transpose(1, 2)  # (B, H, S, d)
+        k = _linear(normed, attention.k_proj, mv).view(batch, length, -1, d).transpose(1, 2)  # (B, Hkv, S, d)
+        v = _linear(normed, attention.v_proj, mv).view(batch, length, -1, d).transpose(1, 2)
+        q, k = q * cos + rotate_half(q) * sin, k * cos + rotate_half(k) * sin
+        if cache is not None:
+            k, v = cache.update(k, v, index)
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, is_causal=causal, scale=attention.scaling, enable_gqa=q.shape[1] != k.shape[1]
+        )
+        if adapted and index >= adapter.first_layer:  # type: ignore[union-attr]
+            out = out + adapter.prompt_attention(attention, index - adapter.first_layer, q)  # type: ignore[union-attr]
+        hidden = hidden + _linear(out.transpose(1, 2).reshape(batch, length, -1), attention.o_proj, mv)
+        normed = _rms(hidden, layer.post_attention_layernorm)
+        mlp = layer.mlp
+        gated = mlp.act_fn(_linear(normed, mlp.gate_proj, mv)) * _linear(normed, mlp.up_proj, mv)
+        hidden = hidden + _linear(gated, mlp.down_proj, mv)
+    hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm)
+    return CausalLMOutputWithPast(logits=_linear(hidden, model.lm_head, mv), cache=cache)
