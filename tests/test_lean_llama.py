@@ -62,19 +62,27 @@ def test_a_lean_step_gives_transformers_logits_and_cache(kv_heads, padded, adapt
 @pytest.mark.parametrize("kv_heads", [1, 2])
 @pytest.mark.parametrize("adapter_on", [True, False])
 @pytest.mark.parametrize("as_ids", [True, False])
-@pytest.mark.parametrize("keep", [0, 1])
-def test_an_unpadded_prompt_gives_transformers_logits_and_cache(kv_heads, adapter_on, as_ids, keep):
+@pytest.mark.parametrize("padding", ["none", "left", "right"])
+def test_a_prompt_gives_transformers_logits_and_cache(kv_heads, adapter_on, as_ids, padding):
     model = _model(kv_heads)
     lm = model.language_model
     embeds, _ = _prompt(model, 2, 7, False)
     prompt = {"input_ids": torch.arange(3, 17).view(2, 7)} if as_ids else {"inputs_embeds": embeds}
+    mask = torch.ones(2, 7, dtype=torch.long)
+    if padding != "none":
+        mask[0, :3] = 0 if padding == "left" else 1
+        mask[1, 4:] = 0 if padding == "right" else 1
+    real = mask.bool()
     with torch.inference_mode(), model.adapter_disabled() if not adapter_on else torch.inference_mode():
-        expected = lm(**prompt, logits_to_keep=keep, use_cache=True)
-        got = lean_llama.lean_forward(lm, model.adapter, **prompt, logits_to_keep=keep)
-        assert got.logits.shape == expected.logits.shape == (2, keep or 7, lm.config.vocab_size)
-        torch.testing.assert_close(got.logits, expected.logits, rtol=1e-5, atol=1e-5)
-        for mine, reference in zip(got.cache.layers, expected.cache.layers, strict=True):  # made, as transformers does
-            torch.testing.assert_close(mine.keys, reference.keys)
+        for keep in (0, 1) if padding == "none" else (0,):
+            expected = lm(**prompt, attention_mask=mask, logits_to_keep=keep, use_cache=True)
+            got = lean_llama.lean_forward(lm, model.adapter, **prompt, attention_mask=mask, logits_to_keep=keep)
+            assert got.logits.shape == expected.logits.shape == (2, keep or 7, lm.config.vocab_size)
+            assert torch.isfinite(got.logits).all()
+            rows = real[:, -keep:] if keep else real  # padded positions: values that reach no other token
+            torch.testing.assert_close(got.logits[rows], expected.logits[rows], rtol=1e-5, atol=1e-5)
+            for mine, reference in zip(got.cache.layers, expected.cache.layers, strict=True):  # made, as transformers
+                torch.testing.assert_close(mine.keys.transpose(1, 2)[real], reference.keys.transpose(1, 2)[real])
         assert lean_llama.lean_forward(lm, model.adapter, **prompt, use_cache=False).cache is None
 
 
@@ -109,10 +117,10 @@ def test_generate_gives_the_same_tokens_with_and_without_the_lean_passes(options
     with torch.inference_mode():
         lean = model.generate(ids, mask, max_new_tokens=12, **options)
         steps = [1] * (lean.shape[1] - 1)
-        assert lean_lengths == (steps if padded else [6, *steps])  # a padded prompt is left to transformers
+        assert lean_lengths == [6, *steps]
         model.lean_inference = False
         reference = model.generate(ids, mask, max_new_tokens=12, **options)
-    assert len(lean_lengths) == len(steps) + (not padded) and len(steps) > 0
+    assert len(lean_lengths) == len(steps) + 1 and len(steps) > 0
     assert torch.equal(lean, reference)
     assert "forward" not in vars(model.language_model)  # transformers' own forward again
 
@@ -144,7 +152,7 @@ def test_everything_else_is_transformers_own(lean_lengths):
         loss = lm(input_ids=torch.tensor([[5]]), cache=cache, labels=torch.tensor([[5]])).loss
         assert loss is not None and loss.requires_grad
         with torch.no_grad():
-            lm(inputs_embeds=embeds, attention_mask=mask)  # a padded prompt
+            lm(inputs_embeds=embeds, attention_mask=mask[:, 1:])  # a mask that does not fit
             lm(inputs_embeds=embeds[:1], output_hidden_states=True)
             lm(input_ids=torch.tensor([[5, 6]]), cache=cache)  # two tokens on a filled cache
             assert lean_lengths == []

@@ -1,14 +1,15 @@
-"""Lean inference passes of the LLaMA and its prefix adapter: decoding steps and unpadded prompts, no gradients.
+"""Lean inference passes of the LLaMA and its prefix adapter: prompts and decoding steps without gradients.
 
 At the demo's sizes a pass of transformers' LlamaForCausalLM spends much of its time outside the matrix products:
 module calls and their decorators, mask building, and the adapter's forward hooks (which project the queries a
 second time). Inside `lean_inference(model, adapter)` the model's forward takes two kinds of call without
-gradients, a one-token decoding step on a filled DynamicCache (left padding allowed) and a prompt on an empty cache
-with no padding, with the same arithmetic in a few tensor operations per layer, reading the model's own weights
-(nothing is copied: loading, training and saving see the model as it is); every other call (padded prompts, labels,
-gradients, attention outputs) goes to transformers. `generate()` around it is unchanged, so sampling, stop strings,
-streamers and end tokens behave as before; the logits equal transformers' up to float rounding (the adapter's
-output joins the attention's before `o_proj` instead of after it) and the tokens are the same
+gradients, a prompt on an empty DynamicCache (or none) and a one-token decoding step on a filled one, padded or not,
+with the same arithmetic in a few tensor operations per layer, reading the model's own weights (nothing is copied:
+loading, training and saving see the model as it is); every other call (labels, gradients, attention outputs,
+chunked prompts) goes to transformers. `generate()` around it is unchanged, so sampling, stop strings,
+streamers and end tokens behave as before; the logits equal transformers' up to float rounding at every position
+that is not padding (the adapter's output joins the attention's before `o_proj` instead of after it) and the
+tokens are the same
 (tests/test_lean_llama.py: greedy and seeded sampling, padded batches).
 
 The forward is replaced only while a pass or a generation runs (counted per model, so concurrent ones share it),
@@ -61,7 +62,7 @@ def supports_lean_inference(model: nn.Module) -> bool:
 
 @contextmanager
 def lean_inference(model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabled: bool = True) -> Iterator[None]:
-    """Within: `model`'s decoding steps and unpadded prompts without gradients run through `lean_forward` (a no-op
+    """Within: `model`'s prompts and decoding steps without gradients run through `lean_forward` (a no-op
     when not `enabled` or when the model is not a plain LLaMA)."""
     if not enabled or not supports_lean_inference(model):
         yield
@@ -73,7 +74,7 @@ def lean_inference(model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabl
 
             @functools.wraps(original)  # generate() reads the signature of forward
             def forward(*args: Any, **kwargs: Any) -> Any:
-                if not args and _lean_applies(model, kwargs):
+                if not args and _lean_applies(kwargs):
                     return lean_forward(model, adapter, **kwargs)
                 return original(*args, **kwargs)
 
@@ -89,9 +90,9 @@ def lean_inference(model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabl
                 del model.forward  # the class's own again
 
 
-def _lean_applies(model: LlamaForCausalLM, kwargs: dict[str, Any]) -> bool:
-    """A decoding step (one token per row on a filled DynamicCache) or an unpadded prompt on an empty one (or on
-    none), without gradients, labels or extra outputs."""
+def _lean_applies(kwargs: dict[str, Any]) -> bool:
+    """A decoding step (one token per row on a filled DynamicCache) or a prompt on an empty one (or on none),
+    without gradients, labels or extra outputs."""
     ids, embeds = kwargs.get("input_ids"), kwargs.get("inputs_embeds")
     cache = kwargs.get("cache", kwargs.get("past_key_values"))
     mask, keep = kwargs.get("attention_mask"), kwargs.get("logits_to_keep", 0)
@@ -109,9 +110,9 @@ def _lean_applies(model: LlamaForCausalLM, kwargs: dict[str, Any]) -> bool:
         return False
     length = (ids if ids is not None else embeds).shape[1]  # type: ignore[union-attr]
     past = cache.get_seq_length() if cache is not None else 0
-    if length == 1 and past > 0:
-        return True  # a decoding step: left padding is masked
-    return past == 0 and length >= 1 and (mask is None or bool(mask.all())) and kwargs.get("cache_position") is None
+    if mask is not None and (mask.dim() != 2 or mask.shape[1] != past + length):
+        return False
+    return kwargs.get("cache_position") is None and ((length == 1 and past > 0) or (past == 0 and length >= 1))
 
 
 def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
@@ -145,6 +146,20 @@ def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor
     return F.linear(x, layer.weight, layer.bias)
 
 
+def _attention_mask(attention_mask: torch.Tensor | None, length: int) -> tuple[torch.Tensor | None, bool]:
+    """(SDPA's boolean mask or None, is_causal) for `length` new tokens; a padded prompt is on an empty cache. Each
+    padded query also sees itself, so that no row is masked whole (it would give NaN where transformers gives
+    finite values; padded positions are masked for every other query, so their values reach no other token)."""
+    padded = attention_mask is not None and not bool(attention_mask.all())
+    if not padded:
+        return None, length > 1
+    keys = attention_mask[:, None, None, :].bool()  # type: ignore[index]  # (B, 1, 1, T)
+    if length == 1:
+        return keys, False  # a decoding step's left padding
+    ones = torch.ones(length, length, dtype=torch.bool, device=keys.device)
+    return (ones.tril() & keys) | torch.eye(length, dtype=torch.bool, device=keys.device), False
+
+
 def lean_forward(
     model: LlamaForCausalLM,
     adapter: PrefixAdapter | None,
@@ -171,10 +186,7 @@ def lean_forward(
     if position_ids is None:
         position_ids = torch.arange(past, past + length, device=hidden.device).expand(batch, -1)
     cos, sin = (t.unsqueeze(1) for t in model.model.rotary_emb(hidden, position_ids))  # (B, 1, S, d)
-    mask = None
-    if length == 1 and attention_mask is not None and not bool(attention_mask.all()):
-        mask = attention_mask[:, None, None, :].bool()  # (B, 1, 1, T): a decoding step's left padding
-    causal = length > 1  # an unpadded prompt on an empty cache
+    mask, causal = _attention_mask(attention_mask, length)
     adapted = adapter is not None and adapter.enabled
     mv = _single_row_mv(hidden)
     for index, layer in enumerate(model.model.layers):
