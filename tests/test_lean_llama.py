@@ -161,6 +161,15 @@ def test_everything_else_is_transformers_own(lean_lengths):
     assert lean_lengths == [1, 5] and "forward" not in vars(lm)
 
 
+def test_a_sharded_llama_is_left_to_transformers():
+    """FSDP2's fully_shard swaps each layer's class for a subclass that gathers its shards around its forward."""
+    model = _model()
+    lm = model.language_model
+    layer = lm.model.layers[1]
+    layer.__class__ = type("FSDPLlamaDecoderLayer", (type(layer),), {})
+    assert not lean_llama.supports_lean_inference(lm)
+
+
 def test_a_llama_with_other_layers_is_left_to_transformers():
     model = _model()
     lm = model.language_model

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 from transformers import DynamicCache, LlamaForCausalLM
 from transformers.modeling_outputs import CausalLMOutputWithPast
-from transformers.models.llama.modeling_llama import LlamaRMSNorm, rotate_half
+from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm, rotate_half
 
 if TYPE_CHECKING:
     from embodiedgpt.models.language import PrefixAdapter
@@ -44,13 +44,16 @@ _ACTIVE: dict[int, int] = {}  # id(model) -> generations running with the lean s
 
 
 def supports_lean_inference(model: nn.Module) -> bool:
-    """A plain LLaMA on one device: its projections are torch Linears (not LoRA, quantised or offloaded ones) and its
-    attention is transformers' sdpa or eager."""
+    """A plain LLaMA on one device: its layers are transformers' own (FSDP2 swaps their class for one that gathers
+    the shards around its forward, which a lean pass would bypass), its projections torch Linears (not LoRA,
+    quantised or offloaded ones) and its attention transformers' sdpa or eager."""
     if not isinstance(model, LlamaForCausalLM) or hasattr(model, "hf_device_map"):
         return False
     if model.config._attn_implementation not in ("sdpa", "eager") or type(model.lm_head) is not nn.Linear:
         return False
     for layer in model.model.layers:
+        if type(layer) is not LlamaDecoderLayer:
+            return False
         attention, mlp = layer.self_attn, layer.mlp
         projections = (attention.q_proj, attention.k_proj, attention.v_proj, attention.o_proj)
         if any(type(p) is not nn.Linear for p in (*projections, mlp.gate_proj, mlp.up_proj, mlp.down_proj)):
