@@ -154,6 +154,10 @@ def test_everything_else_is_transformers_own(lean_lengths):
         with torch.no_grad():
             lm(inputs_embeds=embeds, attention_mask=mask[:, 1:])  # a mask that does not fit
             lm(inputs_embeds=embeds[:1], output_hidden_states=True)
+            lm.config.attention_dropout = 0.1
+            lm.train()
+            lm(inputs_embeds=embeds[:1])  # attention dropout, in training mode
+            lm.eval()
             lm(input_ids=torch.tensor([[5, 6]]), cache=cache)  # two tokens on a filled cache
             assert lean_lengths == []
             lm(input_ids=torch.tensor([[5]]), past_key_values=cache)  # a step, by the argument's old name

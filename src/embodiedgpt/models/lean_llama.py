@@ -77,7 +77,8 @@ def lean_inference(model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabl
 
             @functools.wraps(original)  # generate() reads the signature of forward
             def forward(*args: Any, **kwargs: Any) -> Any:
-                if not args and _lean_applies(kwargs):
+                dropout = model.training and model.config.attention_dropout > 0  # the lean pass has none
+                if not args and not dropout and _lean_applies(kwargs):
                     return lean_forward(model, adapter, **kwargs)
                 return original(*args, **kwargs)
 
