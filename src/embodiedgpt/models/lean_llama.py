@@ -77,7 +77,7 @@ def lean_inference(model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabl
 
             @functools.wraps(original)  # generate() reads the signature of forward
             def forward(*args: Any, **kwargs: Any) -> Any:
-                dropout = model.training and model.config.attention_dropout > 0  # the lean pass has none
+                dropout = model.training and bool(model.config.attention_dropout)  # the lean pass has none
                 if not args and not dropout and _lean_applies(kwargs):
                     return lean_forward(model, adapter, **kwargs)
                 return original(*args, **kwargs)
