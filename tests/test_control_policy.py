@@ -13,8 +13,10 @@ from safetensors.torch import load_file, save_file
 from embodiedgpt.control.bc import BCConfig, Demonstrations, train_policy
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
+from embodiedgpt.inference import plan_prompt
 from embodiedgpt.keys import ACTION, OBS_STATE, TASK, image_key
 from embodiedgpt.models.policy_networks import GlobalEncoder, NetworkConfig, PolicyHead
+from embodiedgpt.processing.prompts import COT_PRETRAIN_PROMPT
 
 TINY = NetworkConfig(resnet_layout="tiny", resnet_image_size=32)
 PLAN_A = "Task: open the drawer Plan: grasp the handle and pull it. Actions: 1. grasp(handle) 2. pull(handle)"
@@ -257,8 +259,10 @@ def test_a_reset_planned_again_reuses_its_greedy_plan(model, monkeypatch):
     import embodiedgpt.control.features as features
 
     replies: list[str] = []
+    questions: list[str] = []
 
-    def respond(*args, **kwargs):
+    def respond(model, conversation, visual, options):
+        questions.append(conversation[-1].content)
         replies.append(f"plan {len(replies)}")
         return replies[-1]
 
@@ -270,3 +274,5 @@ def test_a_reset_planned_again_reuses_its_greedy_plan(model, monkeypatch):
     assert extractor.plan(other, "open the drawer") == "plan 1"
     assert extractor.plan(frame, "press the button") == "plan 2"  # the task is part of the key
     assert len(replies) == 3
+    assert questions[0] == plan_prompt("open the drawer") and questions[0].startswith(COT_PRETRAIN_PROMPT)
+    assert questions[0].endswith("\nTask: open the drawer")  # Listing 1, then the task an image does not show

@@ -26,11 +26,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from embodiedgpt.inference import GenerationOptions, Visual, respond
+from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.models.policy_networks import GlobalEncoder
 from embodiedgpt.processing.processor import Message
-from embodiedgpt.processing.prompts import plan_question
 
 TextSource = Literal["plan", "task"] | None
 Pooling = Literal["flatten", "mean"]
@@ -161,8 +160,12 @@ class FeatureExtractor:
     @torch.no_grad()
     def plan(self, observation: np.ndarray, task: str) -> str:
         """The model's chain-of-thought plan for `task` from the episode's first observation (H, W, 3): behaviour
-        cloning and rollouts plan from the same view, with the same prompt (section 3.4's planning question, which
-        stage 3 trains on) and the same length, so the policy meets at test time the z_instance it learned on."""
+        cloning and rollouts plan from the same view, with the same prompt and the same length, so the policy meets
+        at test time the z_instance it learned on. The prompt is Listing 1 with the task appended (`plan_prompt`, as
+        `embodiedgpt plan --task` asks about an image): stage 3 trains Listing 1 on every other clip, and a first
+        frame does not show the task the way a clip does. Section 3.4's "How to do the task that ...?", which stage 3
+        trains on the others with the clip's grounded caption, made the demo's model name the wrong task on two of
+        three Meta-World tasks (README, the cpu protocol)."""
         assert self.model is not None and self.model.processor is not None
         if observation.ndim != 3:
             raise ValueError(f"a plan is made from one observation (H, W, 3), got shape {observation.shape}")
@@ -176,7 +179,7 @@ class FeatureExtractor:
     def _generate_plan(self, observation: np.ndarray, task: str) -> str:
         assert self.model is not None and self.model.processor is not None
         visual = Visual(self.model.processor.preprocess_images(observation), "image")
-        conversation = [Message("human", plan_question(task))]
+        conversation = [Message("human", plan_prompt(task))]
         reply = respond(self.model, conversation, visual, GenerationOptions(max_new_tokens=self.plan_tokens))
         return reply or task  # an empty generation falls back to the task itself
 
