@@ -9,8 +9,7 @@ loading, training and saving see the model as it is); every other call (labels, 
 chunked prompts) goes to transformers. `generate()` around it is unchanged, so sampling, stop strings,
 streamers and end tokens behave as before; the logits equal transformers' up to float rounding at every position
 that is not padding (the adapter's output joins the attention's before `o_proj` instead of after it) and the
-tokens are the same
-(tests/test_lean_llama.py: greedy and seeded sampling, padded batches).
+tokens are the same (tests/test_lean_llama.py: greedy and seeded sampling, padded batches).
 
 The forward is replaced only while a pass or a generation runs (counted per model, so concurrent ones share it),
 so a model copied, pickled or traced at any other time is transformers' own.
@@ -34,13 +33,13 @@ from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMS
 if TYPE_CHECKING:
     from embodiedgpt.models.language import PrefixAdapter
 
-# what generate() and a plain forward pass; a call with anything else goes to transformers
+# the arguments generate() and a plain forward pass; a call with any other goes to transformers
 _LEAN_ARGUMENTS = frozenset(
     {"input_ids", "cache", "past_key_values", "position_ids", "attention_mask", "logits_to_keep", "use_cache",
      "return_dict", "cache_position", "inputs_embeds", "labels", "output_attentions", "output_hidden_states"}
 )  # fmt: skip
 _LOCK = threading.Lock()
-_ACTIVE: dict[int, int] = {}  # id(model) -> generations running with the lean step installed
+_ACTIVE: dict[int, int] = {}  # id(model) -> calls running with the lean forward installed
 
 
 def supports_lean_inference(model: nn.Module) -> bool:
