@@ -38,8 +38,13 @@ def bf16_in_hardware() -> bool:
     a quarter of fp32's speed, where AMX machines run it about 7x faster than fp32."""
     import torch
 
-    if torch.cuda.is_available():
-        return True
+    return torch.cuda.is_available() or cpu_bf16_in_hardware()
+
+
+def cpu_bf16_in_hardware() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX tiles or AVX512-BF16)."""
+    import torch
+
     return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
 
 

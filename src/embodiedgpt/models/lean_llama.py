@@ -30,6 +30,8 @@ from transformers import DynamicCache, LlamaForCausalLM
 from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm, rotate_half
 
+from embodiedgpt.runinfo import cpu_bf16_in_hardware
+
 if TYPE_CHECKING:
     from embodiedgpt.models.language import PrefixAdapter
 
@@ -133,7 +135,7 @@ MV_MIN_WEIGHTS = 1 << 20
 
 @functools.cache
 def _cpu_without_bf16_units() -> bool:
-    return not (torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    return not cpu_bf16_in_hardware()
 
 
 def _single_row_mv(hidden: torch.Tensor) -> bool:
