@@ -107,6 +107,7 @@ def lean_lengths(monkeypatch):
         {},
         {"do_sample": True, "temperature": 0.9, "top_p": 0.9, "seed": 3},
         {"do_sample": True, "temperature": 1.3, "top_k": 20, "seed": 4},
+        {"stop_strings": ("###", "zzzz")},  # generate() then hands its tokenizer to every pass
     ],
 )
 @pytest.mark.parametrize("padded", [True, False])

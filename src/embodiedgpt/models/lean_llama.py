@@ -35,10 +35,13 @@ from embodiedgpt.runinfo import cpu_bf16_in_hardware
 if TYPE_CHECKING:
     from embodiedgpt.models.language import PrefixAdapter
 
-# the arguments generate() and a plain forward pass; a call with any other goes to transformers
+# the arguments of generate() and of a plain forward pass; a call with any other goes to transformers. generate()
+# with stop strings hands its `tokenizer` on to every pass, where LLaMA ignores it (without it here, every reply the
+# CLI, the server and the control loop generate, all of which stop at "###", went through transformers' passes)
 _LEAN_ARGUMENTS = frozenset(
     {"input_ids", "cache", "past_key_values", "position_ids", "attention_mask", "logits_to_keep", "use_cache",
-     "return_dict", "cache_position", "inputs_embeds", "labels", "output_attentions", "output_hidden_states"}
+     "return_dict", "cache_position", "inputs_embeds", "labels", "output_attentions", "output_hidden_states",
+     "tokenizer"}
 )  # fmt: skip
 _LOCK = threading.Lock()
 _ACTIVE: dict[int, int] = {}  # id(model) -> calls running with the lean forward installed

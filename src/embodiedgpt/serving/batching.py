@@ -1,9 +1,14 @@
 """Micro-batching for the server: requests wait in a bounded queue and one worker thread answers them in groups.
 
-The worker waits for the first request, then up to `wait_s` for more, up to `max_batch`, but only for as many as
-are in flight (submitted and not answered) or came in the last batch (its clients are likely sending their next
-requests, a few milliseconds apart), so a lone client never waits; a full queue refuses a request at once (Busy:
-503 with Retry-After), so nothing hangs. `run_batch` answers every request's future (result or error)."""
+The worker waits for the first request, then for more, up to `max_batch`, for `wait_s` or a quarter of the last
+batch's run time, whichever is longer (so that waiting costs at most a quarter of the throughput when nobody
+comes, and the clients of a batch that takes half a second have time to send again), but only for as many as
+are in flight (submitted and not answered) or were in play when the last batch ended: that batch's own (their
+clients are likely sending their next requests, a few milliseconds apart) and those that queued while it ran. So
+a lone client never waits, and groups of clients that fell out of step (8 chat clients served as batches of 3 and 5
+in turn, each group queueing while the other's batch ran) are gathered again into one batch. A full queue refuses
+a request at once (Busy: 503 with Retry-After), so nothing hangs. `run_batch` answers every request's future
+(result or error)."""
 
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
+WAIT_FRACTION = 0.25  # of the last batch's run time: the longest wait for company, unless wait_s is longer
 
 
 class Busy(RuntimeError):
@@ -50,7 +56,8 @@ class MicroBatcher(Generic[T]):
         self.queue: queue.Queue[Pending[T]] = queue.Queue(maxsize=queue_size)
         self.batches: list[int] = []  # sizes of the batches run (for tests and the benchmarks)
         self.in_flight = 0
-        self._last = 1  # the last batch's size
+        self._demand = 1  # requests in play when the last batch ended: its own and those queued meanwhile
+        self._run_s = 0.0  # how long the last batch ran
         self._flight_lock = threading.Lock()
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, daemon=True)
@@ -79,8 +86,8 @@ class MicroBatcher(Generic[T]):
             except queue.Empty:
                 continue
             batch = [first]
-            deadline = time.monotonic() + self.wait_s
-            while len(batch) < min(self.max_batch, max(self.in_flight, self._last)):
+            deadline = time.monotonic() + max(self.wait_s, WAIT_FRACTION * self._run_s)
+            while len(batch) < min(self.max_batch, max(self.in_flight, self._demand)):
                 remaining = deadline - time.monotonic()
                 try:
                     batch.append(
@@ -88,13 +95,15 @@ class MicroBatcher(Generic[T]):
                     )
                 except queue.Empty:
                     break
-            self._last = len(batch)
+            started = time.monotonic()
             try:
                 self.run_batch(batch)
             except Exception as error:  # whatever run_batch left unanswered learns of it; the worker lives on
                 for pending in batch:
                     if not pending.future.done():
                         pending.future.set_exception(error)
+            self._demand = len(batch) + self.queue.qsize()
+            self._run_s = time.monotonic() - started
 
     def close(self) -> None:
         self._stop.set()
