@@ -24,7 +24,7 @@ from PIL import Image
 from torch.utils.flop_counter import FlopCounterMode
 
 from embodiedgpt.training.config import TrainConfig
-from embodiedgpt.training.data import StageData, answer_token_loss, collate
+from embodiedgpt.training.data import StageData, collate
 from embodiedgpt.training.stages import apply_stage
 from embodiedgpt.training.trainer import Trainer, build_model
 
@@ -70,8 +70,7 @@ def flops_per_step(config: TrainConfig) -> int:
     counter = FlopCounterMode(display=False)
     with counter:
         batch = collate(data.train_examples(0, config.batch_size, 0, 1).examples, model.processor)
-        labels = batch.pop("labels")
-        answer_token_loss(model(**batch).logits, labels).backward()
+        model(**batch, answer_loss_only=True).loss.backward()  # what the trainer runs
     return counter.get_total_flops()
 
 

@@ -211,9 +211,13 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         former_input_ids: torch.Tensor | None = None,
         former_attention_mask: torch.Tensor | None = None,
         visual_groups: Sequence[VisualGroup] | None = None,
+        answer_loss_only: bool = False,
     ) -> CausalLMOutputWithPast:
         """Logits, and the next-token loss on `labels` (placeholder positions are always masked out). A batch that
-        mixes modalities gives its visual inputs as `visual_groups` instead of `pixel_values`."""
+        mixes modalities gives its visual inputs as `visual_groups` instead of `pixel_values`. With
+        `answer_loss_only` (training), only the loss: summed over the labelled tokens, with the LM head run only
+        where a label follows (answers are a small part of a prompt, and the head's logits and their softmax were
+        a tenth of a training step at the demo's sizes); no logits are returned."""
         if visual_groups is not None:
             if pixel_values is not None:
                 raise ValueError("give pixel_values or visual_groups, not both")
@@ -222,8 +226,23 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             embeds = self._prepare(input_ids, pixel_values, former_input_ids, former_attention_mask)
         if labels is not None:
             labels = labels.masked_fill(self._placeholder_mask(input_ids), -100)
+        if answer_loss_only:
+            if labels is None:
+                raise ValueError("answer_loss_only needs labels")
+            return CausalLMOutputWithPast(loss=self._summed_answer_loss(embeds, attention_mask, labels))
         with lean_inference(self.language_model, self.adapter, self.lean_inference):  # without gradients only
             return self.language_model(inputs_embeds=embeds, attention_mask=attention_mask, labels=labels)
+
+    def _summed_answer_loss(
+        self, embeds: torch.Tensor, attention_mask: torch.Tensor | None, labels: torch.Tensor
+    ) -> torch.Tensor:
+        """The summed next-token cross-entropy over the tokens with a label, in fp32: the LM's hidden states
+        everywhere, its head only at the positions that predict a labelled token."""
+        hidden = self.language_model.model(inputs_embeds=embeds, attention_mask=attention_mask).last_hidden_state
+        targets = labels[:, 1:]
+        predicting = targets != -100
+        logits = self.language_model.lm_head(hidden[:, :-1][predicting])
+        return nn.functional.cross_entropy(logits.float(), targets[predicting], reduction="sum")
 
     @torch.no_grad()
     def generate(

@@ -118,13 +118,6 @@ def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: [g.to(device) for g in v] if k == "visual_groups" else v.to(device) for k, v in batch.items()}
 
 
-def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """The summed next-token cross-entropy over answer tokens (normalised later by the global token count)."""
-    return torch.nn.functional.cross_entropy(
-        logits[:, :-1].flatten(0, 1).float(), labels[:, 1:].flatten(), ignore_index=-100, reduction="sum"
-    )
-
-
 def count_answer_tokens(examples: Sequence[Example]) -> int:
     return sum(e.num_answer_tokens for e in examples)
 

@@ -33,7 +33,6 @@ from embodiedgpt.training.config import TrainConfig
 from embodiedgpt.training.data import (
     Batch,
     StageData,
-    answer_token_loss,
     append_skipped,
     collate,
     count_answer_tokens,
@@ -231,10 +230,8 @@ class Trainer:
         seen_tokens = 0
         for chunk in _chunks(examples, config.micro_batch_size):
             batch = to_device(collate(chunk, processor), self.dist.device)
-            labels = batch.pop("labels")
             with self._autocast():
-                logits = model(**batch).logits
-            loss = answer_token_loss(logits, labels)
+                loss = model(**batch, answer_loss_only=True).loss
             scaler.scale(loss * self.loss_scale / norm).backward()
             loss_sum += loss.detach().double().cpu()
             seen_tokens += int(batch["attention_mask"].sum())
@@ -269,10 +266,9 @@ class Trainer:
         model.eval()
         for chunk in _chunks(self.val_batch.examples, self.config.micro_batch_size):
             batch = to_device(collate(chunk, processor), self.dist.device)
-            labels = batch.pop("labels")
+            answers = float((batch["labels"] != -100).sum())
             with self._autocast():
-                logits = model(**batch).logits
-            total += torch.tensor([answer_token_loss(logits, labels).item(), float((labels != -100).sum())])
+                total += torch.tensor([model(**batch, answer_loss_only=True).loss.item(), answers])
         train_mode(model)
         total = self.dist.all_sum(total)
         return None if total[1] == 0 else float(total[0] / total[1])
