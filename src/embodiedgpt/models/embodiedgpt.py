@@ -22,6 +22,7 @@ from safetensors.torch import save_file, save_model
 from torch import nn
 from transformers import LogitsProcessor, LogitsProcessorList
 from transformers.modeling_outputs import CausalLMOutputWithPast
+from transformers.models.llama.modeling_llama import LlamaDecoderLayer
 
 from embodiedgpt.configs import HUB_OPTIONS, EmbodiedGPTConfig
 from embodiedgpt.models.cls_prompts import LevelTokens
@@ -35,6 +36,7 @@ if TYPE_CHECKING:
     from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 
 CONFIG_NAME = "config.json"
+SHARED_PREFIX_MIN = 8  # tokens: a shorter prefix common to a training batch's rows is not worth a pass of its own
 
 
 class FiniteLogits(LogitsProcessor):
@@ -229,20 +231,50 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         if answer_loss_only:
             if labels is None:
                 raise ValueError("answer_loss_only needs labels")
-            return CausalLMOutputWithPast(loss=self._summed_answer_loss(embeds, attention_mask, labels))
+            return CausalLMOutputWithPast(loss=self._summed_answer_loss(input_ids, embeds, attention_mask, labels))
         with lean_inference(self.language_model, self.adapter, self.lean_inference):  # without gradients only
             return self.language_model(inputs_embeds=embeds, attention_mask=attention_mask, labels=labels)
 
     def _summed_answer_loss(
-        self, embeds: torch.Tensor, attention_mask: torch.Tensor | None, labels: torch.Tensor
+        self, input_ids: torch.Tensor, embeds: torch.Tensor, attention_mask: torch.Tensor | None, labels: torch.Tensor
     ) -> torch.Tensor:
         """The summed next-token cross-entropy over the tokens with a label, in fp32: the LM's hidden states
-        everywhere, its head only at the positions that predict a labelled token."""
-        hidden = self.language_model.model(inputs_embeds=embeds, attention_mask=attention_mask).last_hidden_state
+        everywhere, its head only at the positions that predict a labelled token. The leading tokens every row
+        shares (the system prompt: 37 of a demo caption's 83) run once, for one row, and the rows read their keys
+        and values from a cache; autograd sums the rows' gradients through the repeat, so loss and gradients are
+        those of the whole batch."""
+        lm, shared = self.language_model.model, self._shared_prefix(input_ids, attention_mask, labels)
+        if shared:
+            cache = lm(inputs_embeds=embeds[:1, :shared], use_cache=True).cache
+            cache.batch_repeat_interleave(embeds.shape[0])
+            suffix = embeds[:, shared:]
+            hidden = lm(inputs_embeds=suffix, attention_mask=attention_mask, cache=cache).last_hidden_state
+            labels = labels[:, shared:]
+        else:
+            hidden = lm(inputs_embeds=embeds, attention_mask=attention_mask).last_hidden_state
         targets = labels[:, 1:]
         predicting = targets != -100
         logits = self.language_model.lm_head(hidden[:, :-1][predicting])
         return nn.functional.cross_entropy(logits.float(), targets[predicting], reduction="sum")
+
+    def _shared_prefix(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None, labels: torch.Tensor) -> int:
+        """How many leading tokens the loss may run once for the whole batch: the same text in every row, before
+        any visual prompt, padding or labelled token (0 when that is under SHARED_PREFIX_MIN tokens, for one row,
+        under FSDP, whose layers gather their shards per call, or with attention dropout, which differs by row)."""
+        layers = self.language_model.model.layers
+        if input_ids.shape[0] < 2 or any(type(layer) is not LlamaDecoderLayer for layer in layers):
+            return 0
+        if self.training and self.language_model.config.attention_dropout:
+            return 0
+        plain = (input_ids == input_ids[:1]).all(0) & ~self._placeholder_mask(input_ids).any(0)
+        if attention_mask is not None:
+            plain &= attention_mask.bool().all(0)
+        labelled = (labels != -100).any(0).nonzero()
+        limit = int(labelled[0]) - 1 if len(labelled) else input_ids.shape[1] - 1  # the prediction of the first
+        # labelled token comes from the position before it, which must be the rows' own
+        breaks = (~plain).nonzero()
+        shared = min(int(breaks[0]) if len(breaks) else input_ids.shape[1], limit)
+        return shared if shared >= SHARED_PREFIX_MIN else 0
 
     @torch.no_grad()
     def generate(
