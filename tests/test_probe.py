@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from embodiedgpt.cli import main
-from embodiedgpt.control.probe import FEATURE_SETS, TARGETS, ProbeConfig, cross_validated_r2, targets_of
+from embodiedgpt.control.probe import (
+    FEATURE_SETS,
+    TARGETS,
+    ProbeConfig,
+    cross_validated_r2,
+    plan_effect,
+    targets_of,
+)
 
 
 def test_targets_are_the_offset_to_the_object_and_its_travel():
@@ -36,6 +43,22 @@ def test_cross_validation_keeps_episodes_apart():
     assert r2[0] > 0.95 and alphas[0] in ProbeConfig().alphas
 
 
+def test_the_plan_effect_tells_a_shift_and_scale_from_new_information():
+    rng = np.random.default_rng(0)
+    without = rng.normal(size=(200, 6))
+    shifted = 3.0 * without + rng.normal(size=6)  # each feature moved and scaled: nothing new
+    assert plan_effect(shifted, without) == pytest.approx({"affine_r2": 1.0, "median_correlation": 1.0})
+    mixed = without @ rng.normal(size=(6, 6))  # the dimensions mixed: linearly the same information, not affine
+    assert plan_effect(mixed, without)["affine_r2"] < 0.6
+    other = rng.normal(size=(200, 6))  # what the image alone did not give
+    effect = plan_effect(other, without)
+    assert effect["affine_r2"] < 0.05 and abs(effect["median_correlation"]) < 0.2
+    half = np.concatenate([without[:, :3], other[:, 3:]], axis=1) * [1, 1, 1, 10, 10, 10]  # new where the variance is
+    assert plan_effect(half, without)["affine_r2"] < 0.05
+    constant = np.concatenate([without[:, :1], np.ones((200, 1))], axis=1)  # a dimension that never moves counts 0
+    assert plan_effect(constant, without[:, :2] * 2)["affine_r2"] == pytest.approx(1.0)
+
+
 @pytest.mark.slow
 def test_probe_command_end_to_end(model, tmp_path, capsys):
     from embodiedgpt.control.record import RecordConfig, record
@@ -53,8 +76,9 @@ def test_probe_command_end_to_end(model, tmp_path, capsys):
     for name in FEATURE_SETS:
         assert set(result[name]["r2"]) == set(TARGETS) and all(np.isfinite(list(result[name]["r2"].values())))
     assert result["pixels"]["dim"] == 8 * 8 * 3
+    assert 0.0 <= result["plan_effect"]["affine_r2"] <= 1.0 + 1e-9
     assert (tmp_path / "probe/probe.png").stat().st_size > 1000
     out = capsys.readouterr().out
-    assert "| drawer-open-v3 | z_instance + plan |" in out
+    assert "| drawer-open-v3 | z_instance + plan |" in out and "per-dimension affine R^2: drawer-open-v3 " in out
     assert main(["control", "probe", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "probe")]) == 2
     assert "no recorded task folders" in capsys.readouterr().err

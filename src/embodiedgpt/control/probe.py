@@ -145,11 +145,26 @@ def cross_validated_r2(
     return table[best, np.arange(table.shape[1])], np.asarray(config.alphas)[best]
 
 
+def plan_effect(with_plan: np.ndarray, without_text: np.ndarray) -> dict[str, float]:
+    """How much of z_instance + plan is no more than z_instance without text, shifted and scaled dimension by
+    dimension: the variance-weighted mean over dimensions of the squared correlation between the two (the R^2 of
+    the best per-dimension affine map; 1.0: the plan moves each feature by a constant and a scale, which the
+    policy's BatchNorm removes, so it can carry nothing the image did not), and the median correlation. A task's
+    plan is the same text in every episode, so it could only change what the queries read in the image."""
+    a, b = with_plan - with_plan.mean(0), without_text - without_text.mean(0)
+    norms = np.linalg.norm(a, axis=0) * np.linalg.norm(b, axis=0)
+    correlation = np.divide((a * b).sum(0), norms, out=np.zeros(a.shape[1]), where=norms > 0)
+    variance = a.var(0)
+    weighted = float((variance * correlation**2).sum() / variance.sum()) if variance.sum() > 0 else 1.0
+    return {"affine_r2": weighted, "median_correlation": float(np.median(correlation))}
+
+
 def probe_task(data: ProbeData, config: ProbeConfig) -> dict[str, Any]:
-    """{feature set: {target: R^2}, ...} with the chosen ridge strengths, for one task."""
+    """{feature set: {target: R^2}, ...} with the chosen ridge strengths, for one task, and the plan's effect."""
     if len(np.unique(data.episodes)) < 2:
         raise ValueError("the probe cross-validates by episode: it needs at least 2 episodes")
     result: dict[str, Any] = {"frames": len(data.targets), "episodes": len(np.unique(data.episodes))}
+    result["plan_effect"] = plan_effect(data.features["z_instance + plan"], data.features["z_instance, no text"])
     for name, rows in data.features.items():
         r2, alphas = cross_validated_r2(rows, data.targets, data.episodes, config)
         result[name] = {
@@ -161,12 +176,22 @@ def probe_task(data: ProbeData, config: ProbeConfig) -> dict[str, Any]:
 
 
 def probe_table(results: dict[str, dict[str, Any]]) -> str:
-    """Markdown: one row per task and feature set, one column per target."""
+    """Markdown: one row per task and feature set, one column per target; then the plan's effect per task."""
     lines = ["| task | features | " + " | ".join(TARGETS) + " |", "|---|---|" + "---:|" * len(TARGETS)]
     for task, result in results.items():
         for name in FEATURE_SETS:
             r2 = result[name]["r2"]
             lines.append(f"| {task} | {name} | " + " | ".join(f"{r2[t]:.2f}" for t in TARGETS) + " |")
+    effects = [
+        f"{task} {result['plan_effect']['affine_r2']:.4f}"
+        for task, result in results.items()
+        if "plan_effect" in result
+    ]
+    if effects:
+        lines += [
+            "",
+            "z_instance + plan explained by z_instance without text, per-dimension affine R^2: " + ", ".join(effects),
+        ]
     return "\n".join(lines)
 
 
