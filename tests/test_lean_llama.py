@@ -208,3 +208,38 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
                 monkeypatch.setattr(lean_llama, "_cpu_without_bf16_units", lambda: False)
             logits[path] = lean_llama.lean_forward(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache).logits
     torch.testing.assert_close(logits["mv"].float(), logits["linear"].float(), rtol=2e-2, atol=2e-2)
+
+
+def test_the_lean_cache_appends_in_place_and_follows_what_transformers_does_to_it():
+    """`_append` keeps each layer's keys and values as views of buffers with room (a step copies only its own
+    token) and agrees with DynamicCache.update through growth, a crop, a reorder and a reset."""
+    generator = torch.Generator().manual_seed(0)
+    lean, reference = DynamicCache(), DynamicCache()
+
+    def both(length: int, batch: int = 2) -> None:
+        k, v = torch.randn(2, batch, 3, length, 4, generator=generator)
+        got = lean_llama._append(lean, 0, k, v)
+        want = reference.update(k, v, 0)
+        for g, w in zip(got, want, strict=True):
+            assert torch.equal(g, w)
+        assert torch.equal(lean.layers[0].keys, reference.layers[0].keys)
+        assert lean.get_seq_length() == reference.get_seq_length()
+
+    both(5)  # a prompt (the layer made by DynamicCache.update: this cache was built without a config)
+    both(1)  # buffers with room for 70 tokens
+    pointer = lean.layers[0].keys.data_ptr()
+    for _ in range(59):
+        both(1)
+    assert lean.layers[0].keys.data_ptr() == pointer  # 59 steps, no copy of the past
+    for _ in range(10):
+        both(1)  # past the room: new buffers, twice as large
+    assert lean.layers[0].keys.data_ptr() != pointer
+    lean.crop(-3), reference.crop(-3)  # assisted decoding's rollback
+    both(1)
+    indices = torch.tensor([1, 0])
+    lean.batch_select_indices(indices), reference.batch_select_indices(indices)  # a reorder: new tensors
+    both(1)
+    lean.batch_repeat_interleave(2), reference.batch_repeat_interleave(2)
+    both(1, batch=4)
+    lean.reset(), reference.reset()
+    both(4, batch=4)

@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from transformers import DynamicCache, LlamaForCausalLM
+from transformers.cache_utils import DynamicLayer
 from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm, rotate_half
 
@@ -154,6 +155,48 @@ def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor
     return F.linear(x, layer.weight, layer.bias)
 
 
+KV_ROOM = 64  # tokens: the least room a layer's key / value buffers gain when they grow (they at least double)
+
+
+def _append(cache: DynamicCache, index: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`cache.update(k, v, index)` without copying the past at every step. DynamicLayer.update concatenates, so a
+    step copied the whole cache (38 % of a batch-8 decoding step at the demo's size); here the layer's keys and
+    values are views of buffers with room to grow, and a step writes its own tokens alone. Whatever replaced the
+    views (a crop, a reorder, another cache's tensors) makes new buffers from what the layer holds."""
+    layer = cache.layers[index] if index < len(cache.layers) else None
+    if not isinstance(layer, DynamicLayer) or type(layer) is not DynamicLayer:  # a sliding window keeps its own
+        return cache.update(k, v, index)
+    length = layer.get_seq_length()
+    end = length + k.shape[-2]
+    buffers: tuple[torch.Tensor, torch.Tensor] | None = getattr(layer, "lean_buffers", None)
+    if buffers is None or not _prefix_views(layer, buffers, k) or end > buffers[0].shape[-2]:
+        capacity = max(2 * end, end + KV_ROOM)
+        buffers = (k.new_empty(*k.shape[:2], capacity, k.shape[-1]), v.new_empty(*v.shape[:2], capacity, v.shape[-1]))
+        if length:
+            assert layer.keys is not None and layer.values is not None
+            buffers[0][..., :length, :].copy_(layer.keys)
+            buffers[1][..., :length, :].copy_(layer.values)
+        setattr(layer, "lean_buffers", buffers)  # noqa: B010  # not an attribute transformers declares
+    buffers[0][..., length:end, :].copy_(k)
+    buffers[1][..., length:end, :].copy_(v)
+    keys, values = buffers[0][..., :end, :], buffers[1][..., :end, :]
+    layer.keys, layer.values = keys, values
+    layer.device, layer.is_initialized = k.device, True  # what DynamicLayer.lazy_initialization sets
+    return keys, values
+
+
+def _prefix_views(layer: DynamicLayer, buffers: tuple[torch.Tensor, torch.Tensor], k: torch.Tensor) -> bool:
+    """Whether the layer's keys and values are still the leading views of `buffers`, and `k` fits them."""
+    fits = buffers[0].shape[:2] == k.shape[:2] and buffers[0].shape[-1] == k.shape[-1] and buffers[0].dtype == k.dtype
+    if not fits or layer.get_seq_length() == 0:
+        return fits
+    held = (layer.keys, layer.values)
+    return all(
+        t is not None and t.data_ptr() == b.data_ptr() and t.stride() == b.stride()
+        for t, b in zip(held, buffers, strict=True)
+    )
+
+
 def _attention_mask(attention_mask: torch.Tensor | None, length: int) -> tuple[torch.Tensor | None, bool]:
     """(SDPA's boolean mask or None, is_causal) for `length` new tokens; a padded prompt is on an empty cache. Each
     padded query also sees itself, so that no row is masked whole (it would give NaN where transformers gives
@@ -206,7 +249,7 @@ def lean_forward(
         v = _linear(normed, attention.v_proj, mv).view(batch, length, -1, d).transpose(1, 2)
         q, k = q * cos + rotate_half(q) * sin, k * cos + rotate_half(k) * sin
         if cache is not None:
-            k, v = cache.update(k, v, index)
+            k, v = _append(cache, index, k, v)
         out = F.scaled_dot_product_attention(
             q, k, v, attn_mask=mask, is_causal=causal, scale=attention.scaling, enable_gqa=q.shape[1] != k.shape[1]
         )
