@@ -6,6 +6,7 @@ pulled, a button pressed), read from the privileged environment state. The featu
 
     z_instance + plan     the Embodied-former's queries reading the model's plan (the embodiedgpt variant)
     z_instance, no text   the same queries without text (no-closed-loop)
+    visual tokens         the frozen ViT's tokens the former reads, flattened: what the queries could take
     z_global              the ResNet's pooled features (what every variant also gets; r3m's alone)
     pixels                the frame at `pixels` x `pixels`, as a floor
 
@@ -38,7 +39,7 @@ from embodiedgpt.envs.grounding import positions
 from embodiedgpt.fileio import write_text_atomic
 
 TARGETS = ("offset x", "offset y", "offset z", "object moved")
-FEATURE_SETS = ("z_instance + plan", "z_instance, no text", "z_global", "pixels")
+FEATURE_SETS = ("z_instance + plan", "z_instance, no text", "visual tokens", "z_global", "pixels")
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,7 @@ def collect(
                 extractor.instance(observation.tokens, observation.text_ids, observation.text_mask).numpy()
             )
             rows["z_instance, no text"].append(extractor.instance(observation.tokens, None, None).numpy())
+            rows["visual tokens"].append(observation.tokens.float().flatten(1).numpy())
             rows["z_global"].append(observation.global_features.float().numpy())
             rows["pixels"].append(small_pixels(frames[chosen], config.pixels))
         targets.append(targets_of(task, episode.environment_state)[picked])
