@@ -160,7 +160,8 @@ KV_ROOM = 64  # tokens: the least room a layer's key / value buffers gain when t
 
 def _append(cache: DynamicCache, index: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """`cache.update(k, v, index)` without copying the past at every step. DynamicLayer.update concatenates, so a
-    step copied the whole cache (38 % of a batch-8 decoding step at the demo's size); here the layer's keys and
+    step copied the whole cache (a cost that grows with batch x length: 1.23x a batch-8 step after a 400-token
+    prompt, 1.05x after 74, README); here the layer's keys and
     values are views of buffers with room to grow, and a step writes its own tokens alone. Whatever replaced the
     views (a crop, a reorder, another cache's tensors) makes new buffers from what the layer holds."""
     layer = cache.layers[index] if index < len(cache.layers) else None
