@@ -206,7 +206,7 @@ def test_a_broken_dataset_file_is_named(tmp_path, fmt, name, content, words):
         ("coco", "expected FORMAT:PATH"),
         ("coco:", "expected FORMAT:PATH"),
         ("nope:x.json", "unknown data format 'nope'"),
-        ("coco:x.json,colour=red", "option 'colour=red' is not root=DIR or weight=W"),
+        ("coco:x.json,colour=red", "option 'colour=red' is not root=DIR, weight=W or former_only=P"),
         ("alpaca:x.json,weight=heavy", "weight 'heavy' is not a number"),
         ("alpaca:x.json,weight=-1", "weight must be > 0"),
         ("coco:x.json", "needs root=DIR"),

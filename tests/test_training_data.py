@@ -16,7 +16,8 @@ from embodiedgpt.data.mixture import CHUNK, WeightedMixture
 from embodiedgpt.data.records import Record, RecordFormatError, read_egocot_release, read_egocot_shards
 from embodiedgpt.data.sources import DataSource, expand_shards
 from embodiedgpt.processing.processor import Message
-from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PROMPTS
+from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PROMPTS, FORMER_ONLY_PROMPT
+from embodiedgpt.training.data import StageData
 
 
 def _png(colour: int) -> bytes:
@@ -83,13 +84,17 @@ def test_egocot_release_and_builder_shards(tmp_path):
 
 def test_source_specs_and_their_errors(tmp_path):
     source = DataSource.parse("coco:ann.json,root=images,weight=2.5")
-    assert (source.format, source.root.name, source.weight) == ("coco", "images", 2.5)
+    assert (source.format, source.root.name, source.weight, source.former_only) == ("coco", "images", 2.5, 0.0)
+    questions = DataSource.parse("llava:q.json,root=images,former_only=0.5")
+    assert questions.former_only == 0.5 and DataSource.parse(str(questions)) == questions
     for bad, message in [
         ("nope:x", "unknown data format"),
         ("coco", "expected FORMAT:PATH"),
-        ("coco:x,depth=3", "is not root=DIR or weight=W"),
+        ("coco:x,depth=3", "is not root=DIR, weight=W or former_only=P"),
         ("coco:x,weight=heavy", "is not a number"),
         ("coco:x,weight=0", "weight must be > 0"),
+        ("llava:x,former_only=most", "former_only 'most' is not a number"),
+        ("llava:x,former_only=1.5", r"former_only must be a share in \[0, 1\], got 1.5"),
     ]:
         with pytest.raises(ValueError, match=message):
             DataSource.parse(bad)
@@ -157,6 +162,47 @@ def test_encode_example_labels_only_the_answer(tmp_path, processor):
     missing = Record([Message("assistant", "x")], tmp_path / "gone.png", "pairs:2")
     with pytest.raises(ExampleError, match="pairs:2: image not found"):
         encode_example(missing, 0, processor, augmentation=None, seed=0)
+
+
+def test_former_only_questions_reach_the_former_and_not_the_llm(tmp_path, processor):
+    Image.fromarray(np.full((20, 24, 3), 90, np.uint8)).save(tmp_path / "a.png")
+    question = "Where is the cup relative to the gripper?"
+    turns = [Message("human", f"<image>\n{question}"), Message("assistant", "to the left")]
+    asked = Record(turns, tmp_path / "a.png", "q:1")
+
+    def encoded(record, index, share):
+        example = encode_example(record, index, processor, augmentation=None, seed=5, former_only=share)
+        text = processor.tokenizer.decode(example.input_ids, skip_special_tokens=True)
+        answer = [t for t, label in zip(example.input_ids, example.labels, strict=True) if label != -100]
+        return example, text, processor.tokenizer.decode(answer, skip_special_tokens=True).strip()
+
+    seen, text, answer = encoded(asked, 0, 0.0)
+    assert question in text and FORMER_ONLY_PROMPT not in text and seen.former_text == question
+    hidden, text, hidden_answer = encoded(asked, 0, 1.0)
+    assert question not in text and FORMER_ONLY_PROMPT in text and hidden.former_text == question
+    assert hidden_answer == answer == "to the left"
+    visual = processor.image_token_id
+    assert hidden.input_ids.count(visual) == seen.input_ids.count(visual) > 0  # the visual prompt stays
+    caption = Record([Message("assistant", "a red cup")], tmp_path / "a.png", "pairs:1")
+    assert encoded(caption, 0, 1.0)[1] == encoded(caption, 0, 0.0)[1]  # our own prompt hides nothing
+    draws = [FORMER_ONLY_PROMPT in encoded(asked, i, 0.5)[1] for i in range(60)]
+    assert 15 <= sum(draws) <= 45 and draws == [FORMER_ONLY_PROMPT in encoded(asked, i, 0.5)[1] for i in range(60)]
+
+
+def test_stage_data_hides_the_questions_of_a_former_only_source(tmp_path, processor):
+    Image.fromarray(np.full((20, 24, 3), 90, np.uint8)).save(tmp_path / "a.png")
+    question = "Is the drawer open?"
+
+    def records(name):
+        turns = [Message("human", f"<image>\n{question}"), Message("assistant", "no")]
+        return [Record(turns, tmp_path / "a.png", f"{name}:{i}") for i in range(4)]
+
+    sources = [DataSource("llava", tmp_path / "q.json", former_only=1.0), DataSource("llava", tmp_path / "q.json")]
+    data = StageData(sources, [records("hidden"), records("seen")], processor, seed=0, val_fraction=0.0,
+                     augmentation=None)  # fmt: skip
+    examples = data.train_examples(0, 24, 0, 1).examples
+    asked = {e.source.split(":")[0]: question in processor.tokenizer.decode(e.input_ids) for e in examples}
+    assert asked == {"hidden": False, "seen": True} and {e.former_text for e in examples} == {question}
 
 
 def test_a_mixed_batch_forward_equals_each_example_alone(tmp_path, model, processor):

@@ -106,8 +106,8 @@ def protocol(name: str, suite: str, **overrides: Any) -> BenchmarkConfig:
     """`paper`: the full protocol; `cpu`: the protocol at CPU scale (issue 18: 3 Meta-World tasks, one of which
     needs vision, 10 and 25 demonstrations, 3 seeds, 25 test resets, checkpoints chosen on 25 validation resets,
     the paper's four methods; checkpoints after 750 and 1500 steps chosen on 10 validation resets; 72 cells of
-    10-18 minutes each on 2 cores beside other work, measured); `quick`: two tasks, one view and seed,
-    a few demonstrations, minutes on CPU."""
+    10-18 minutes each on 2 AMX cores beside other work, 25-45 without AMX, measured); `quick`: two tasks, one
+    view and seed, a few demonstrations, minutes on CPU."""
     tasks = PAPER_TASKS.get(suite, ())
     if name == "paper":
         config = BenchmarkConfig(  # section 4.3 and appendix A: 100 random evaluations, only visual observations,

@@ -22,8 +22,15 @@ import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 
 from embodiedgpt.data.records import Record, TarMember
-from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message, instruction
-from embodiedgpt.processing.prompts import CAPTION_PROMPTS, COT_PROMPTS, VIDEO_CAPTION_PROMPTS, pick, plan_question
+from embodiedgpt.processing.processor import PLACEHOLDER, EmbodiedGPTProcessor, Message, instruction
+from embodiedgpt.processing.prompts import (
+    CAPTION_PROMPTS,
+    COT_PROMPTS,
+    FORMER_ONLY_PROMPT,
+    VIDEO_CAPTION_PROMPTS,
+    pick,
+    plan_question,
+)
 from embodiedgpt.processing.video import IMAGE_FORMATS, read_image, read_video
 
 Modality = Literal["image", "video"]
@@ -129,6 +136,15 @@ class Example:
         return sum(label != -100 for label in self.labels)
 
 
+def hide_question(conversation: list[Message]) -> list[Message]:
+    """The conversation as the LLM reads it when only the Embodied-former reads its question: the first human
+    turn keeps its visual placeholders, its words become FORMER_ONLY_PROMPT."""
+    first = next(i for i, message in enumerate(conversation) if message.role == "human")
+    placeholders = "".join(PLACEHOLDER.findall(conversation[first].content))
+    hidden = Message("human", f"{placeholders}\n{FORMER_ONLY_PROMPT}" if placeholders else FORMER_ONLY_PROMPT)
+    return [*conversation[:first], hidden, *conversation[first + 1 :]]
+
+
 def encode_example(
     record: Record,
     index: int,
@@ -136,9 +152,15 @@ def encode_example(
     *,
     augmentation: Augmentation | None,
     seed: int,
+    former_only: float = 0.0,
 ) -> Example:
-    """One record -> token ids with answer-only labels and its pixels; `augmentation` None for validation."""
+    """One record -> token ids with answer-only labels and its pixels; `augmentation` None for validation.
+    A question of the record's own (not a caption or plan prompt) goes to the Embodied-former alone with
+    probability `former_only`, drawn from (`seed`, `index`) apart from the augmentation's draws."""
     conversation = conversation_for(record, index)
+    former_text = instruction(conversation)
+    asks = bool(record.conversation) and record.conversation[0].role == "human" and bool(former_text)
+    hidden = asks and former_only > 0 and np.random.default_rng([seed, index, 3]).random() < former_only
     loaded = load_frames(record, processor.num_frames)
     pixels, modality = None, None
     if loaded is not None:
@@ -150,10 +172,11 @@ def encode_example(
             if modality == "video"
             else processor.preprocess_images(frames[0])[0]
         )
+    llm_conversation = hide_question(conversation) if hidden else conversation
     try:
-        encoded = processor.encode_conversation(conversation, visual=modality, truncation="right")
+        encoded = processor.encode_conversation(llm_conversation, visual=modality, truncation="right")
     except ValueError as error:
         raise ExampleError(f"{record.source}: {error}") from error
     if not any(label != -100 for label in encoded["labels"]):
         raise ExampleError(f"{record.source}: no answer token is left within max_length={processor.max_length}")
-    return Example(encoded["input_ids"], encoded["labels"], instruction(conversation), pixels, modality, record.source)
+    return Example(encoded["input_ids"], encoded["labels"], former_text, pixels, modality, record.source)

@@ -1,9 +1,14 @@
-"""Data sources named on the command line: `FORMAT:PATH[,root=DIR][,weight=W]`, e.g.
+"""Data sources named on the command line: `FORMAT:PATH[,root=DIR][,weight=W][,former_only=P]`, e.g.
 
 coco:annotations/captions_train2017.json,root=train2017,weight=2
 webdataset:laion/{00000..00099}.tar          (a brace range, a glob or a folder of .tar shards)
 llava:llava_instruct_150k.json,root=coco/train2017
 egocot:EgoCOT.json,root=EgoCOT_clips          egocot-shards:build/egocot
+llava:questions.json,root=images,former_only=0.5
+
+`former_only=P` (beyond the paper, issue 18): that share of the source's questions is read by the Embodied-former
+alone, the LLM seeing `FORMER_ONLY_PROMPT` in its place, so that the answer must come through the queries. When the
+LLM reads every question, nothing makes the queries read it: the demo's former came out ignoring its text.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from embodiedgpt.data.records import (
 )
 
 Reader = Callable[[Path, Path | None], Iterator[Record]]
+OPTIONS = "[,root=DIR][,weight=W][,former_only=P]"
 
 
 def _needs_root(format_name: str, reader: Callable[[Path, Path], Iterator[Record]]) -> Reader:
@@ -88,34 +94,41 @@ class DataSource(Config):
     path: Path
     root: Path | None = None
     weight: float = 1.0
+    former_only: float = 0.0  # the share of its questions that only the Embodied-former reads
 
     def problems(self) -> list[str]:
         if self.format not in FORMATS:
             return [f"unknown data format {self.format!r}; expected one of {sorted(FORMATS)}"]
-        return rule(self.weight > 0, f"data source {self.format}:{self.path}: weight must be > 0, got {self.weight}")
+        name = f"data source {self.format}:{self.path}"
+        return rule(self.weight > 0, f"{name}: weight must be > 0, got {self.weight}") + rule(
+            0 <= self.former_only <= 1, f"{name}: former_only must be a share in [0, 1], got {self.former_only}"
+        )
 
     @classmethod
     def parse(cls, text: str) -> DataSource:
         format_name, sep, rest = text.partition(":")
         if not sep or not rest:
-            raise ValueError(f"data source {text!r}: expected FORMAT:PATH[,root=DIR][,weight=W]")
+            raise ValueError(f"data source {text!r}: expected FORMAT:PATH{OPTIONS}")
         path, *options = rest.split(",")
         settings: dict[str, str] = {}
         for option in options:
             key, eq, value = option.partition("=")
-            if not eq or key not in ("root", "weight"):
-                raise ValueError(f"data source {text!r}: option {option!r} is not root=DIR or weight=W")
+            if not eq or key not in ("root", "weight", "former_only"):
+                raise ValueError(f"data source {text!r}: option {option!r} is not root=DIR, weight=W or former_only=P")
             settings[key] = value
-        try:
-            weight = float(settings.get("weight", 1.0))
-        except ValueError as error:
-            raise ValueError(f"data source {text!r}: weight {settings['weight']!r} is not a number") from error
+        shares = {}
+        for key, default in (("weight", 1.0), ("former_only", 0.0)):
+            try:
+                shares[key] = float(settings.get(key, default))
+            except ValueError as error:
+                raise ValueError(f"data source {text!r}: {key} {settings[key]!r} is not a number") from error
         root = Path(settings["root"]) if "root" in settings else None
-        return cls(format_name, Path(path), root, weight)
+        return cls(format_name, Path(path), root, **shares)
 
     def __str__(self) -> str:
         root = f",root={self.root}" if self.root else ""
-        return f"{self.format}:{self.path}{root},weight={self.weight:g}"
+        former_only = f",former_only={self.former_only:g}" if self.former_only else ""
+        return f"{self.format}:{self.path}{root},weight={self.weight:g}{former_only}"
 
     def records(self) -> list[Record]:
         records = list(FORMATS[self.format](self.path, self.root))

@@ -64,6 +64,7 @@ class DemoConfig(Config):
     grounding_stride: int = 6  # every how many steps a frame is captioned from the simulator's state (stage 1)
     narration_moments: int = 1  # > 1: that many grounded narrations (and clips) per video, through the builders
     grounding_questions: int = 60  # held-out grounded questions asked after training
+    former_only: float = 0.0  # the share of grounded and EgoVQA questions only the former reads (`DataSource`)
     probe_stride: int = 8
     probe_episodes: int = 15  # per task
     workers: int = 1  # control cells at once (spawned processes; on 2 cores 2 workers were no faster)
@@ -104,6 +105,7 @@ class DemoConfig(Config):
                   "workers", "narration_moments")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
         problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
+        problems += rule(0 <= self.former_only <= 1, f"former_only must be a share in [0, 1], got {self.former_only}")
         problems += one_of(self, "suite", ("metaworld", "kitchen"))
         if self.horizon is not None:
             problems += at_least(self, 1, "horizon")
@@ -125,6 +127,7 @@ SCALES: dict[str, DemoConfig] = {
         tasks=("drawer-open-v3", "button-press-topdown-v3"),
         episodes=3,
         narration_moments=2,
+        former_only=0.5,  # the CI test's scale runs that path too
         held_out=1,
         size=32,
         model_preset="tiny",
@@ -280,6 +283,9 @@ class Demo:
         from embodiedgpt.training.trainer import Trainer
 
         c, world, train_dir = self.config, self.out / "world", self.out / "train"
+        images, former_only = f"root={world / 'grounded' / 'images'}", f"former_only={c.former_only:g}"
+        questions = f"llava:{world / 'grounded' / 'questions_train.json'},{images},{former_only}"
+        captions = f"image-text:{world / 'grounded' / 'captions_train.jsonl'},{images}"
         common: dict[str, Any] = {
             "batch_size": c.batch_size,
             "micro_batch_size": c.batch_size,
@@ -296,10 +302,7 @@ class Demo:
             out=str(train_dir / "captions"),
             preset=c.model_preset,
             model=dict(c.model_overrides),
-            data=[
-                f"image-text:{world / 'grounded' / 'captions_train.jsonl'},root={world / 'grounded' / 'images'}",
-                f"llava:{world / 'grounded' / 'questions_train.json'},root={world / 'grounded' / 'images'}",
-            ],
+            data=[captions, questions],
             steps=c.caption_steps,
             extra_trainable=["vision", "language_model"],
             **common,
@@ -311,10 +314,9 @@ class Demo:
             init=str(first.final),
             data=[  # the grounded questions and captions stay in the mix, so that planning does not erase them
                 f"egocot-shards:{world / 'egocot_train'}",
-                f"egocot-shards:{world / 'egovqa_train'},weight=0.5",
-                f"llava:{world / 'grounded' / 'questions_train.json'},root={world / 'grounded' / 'images'},weight=0.15",
-                f"image-text:{world / 'grounded' / 'captions_train.jsonl'},root={world / 'grounded' / 'images'},"
-                "weight=0.15",
+                f"egocot-shards:{world / 'egovqa_train'},weight=0.5,{former_only}",
+                f"{questions},weight=0.15",
+                f"{captions},weight=0.15",
             ],
             steps=c.plan_steps,
             extra_trainable=["vision", "language_model"],  # the former keeps its stage-1 reading, as in the paper

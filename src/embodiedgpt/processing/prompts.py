@@ -40,6 +40,8 @@ COT_PROMPTS: tuple[str, ...] = (
 
 # Section 3: planning posed as VQA, "how to do the task that + original caption".
 PLAN_QUESTION_TEMPLATE = "How to do the task that {caption}"
+# what the LLM reads in place of a question that only the Embodied-former reads (a source's former_only share)
+FORMER_ONLY_PROMPT = "Answer the question."
 
 # Listing 2: the prompt used to create EgoCOT with an LLM (its few-shot example included).
 EGOCOT_PROMPT = (

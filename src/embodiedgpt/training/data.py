@@ -65,8 +65,9 @@ class StageData:
         record = self.records[source][index]
         try:
             return encode_example(
-                record, index, self.processor, augmentation=self.augmentation if augment else None, seed=seed
-            )
+                record, index, self.processor, augmentation=self.augmentation if augment else None, seed=seed,
+                former_only=self.sources[source].former_only,
+            )  # fmt: skip
         except ExampleError as error:
             if not self.skip_bad_records:
                 raise
