@@ -15,6 +15,7 @@ from embodiedgpt.control.probe import (
     ProbeConfig,
     cross_validated_r2,
     plan_effect,
+    pooled_tokens,
     targets_of,
 )
 
@@ -60,6 +61,21 @@ def test_the_plan_effect_tells_a_shift_and_scale_from_new_information():
 
 
 @pytest.mark.slow
+def test_visual_tokens_keep_cls_and_pool_the_patch_grid():
+    import torch
+
+    tokens = torch.randn(2, 1 + 16, 3)  # CLS and a 4 x 4 grid, row by row
+    grid = tokens[:, 1:].reshape(2, 4, 4, 3).numpy()
+    blocks = grid.reshape(2, 2, 2, 2, 2, 3).mean(axis=(2, 4)).reshape(2, 4, 3)  # 2 x 2 blocks, row by row
+    expected = np.concatenate([tokens[:, :1].numpy(), blocks], axis=1).reshape(2, -1)
+    np.testing.assert_allclose(pooled_tokens(tokens, 2).numpy(), expected, rtol=1e-6, atol=1e-6)
+    assert torch.equal(pooled_tokens(tokens, 4), tokens.flatten(1)) and torch.equal(
+        pooled_tokens(tokens, 9), tokens.flatten(1)
+    )
+    with pytest.raises(ValueError, match=r"visual tokens of shape \(2, 16, 3\): expected a CLS token and a square"):
+        pooled_tokens(tokens[:, 1:], 2)
+
+
 def test_probe_command_end_to_end(model, tmp_path, capsys):
     from embodiedgpt.control.record import RecordConfig, record
 

@@ -6,7 +6,9 @@ pulled, a button pressed), read from the privileged environment state. The featu
 
     z_instance + plan     the Embodied-former's queries reading the model's plan (the embodiedgpt variant)
     z_instance, no text   the same queries without text (no-closed-loop)
-    visual tokens         the frozen ViT's tokens the former reads, flattened: what the queries could take
+    visual tokens         the frozen ViT's tokens the former reads, flattened: what the queries could take (the
+                          patch grid average-pooled to at most `token_grid` per side, so that a ViT-g's
+                          257 x 1408 values a frame stay in memory; the demo's 8 x 8 grid is kept whole)
     z_global              the ResNet's pooled features (what every variant also gets; r3m's alone)
     pixels                the frame at `pixels` x `pixels`, as a floor
 
@@ -51,9 +53,10 @@ class ProbeConfig(Config):
     alphas: tuple[float, ...] = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)  # the features have unit total variance
     max_episodes: int | None = None  # per task; None: all
     batch_size: int = 32
+    token_grid: int = 8  # the visual tokens' patch grid pooled to at most this many a side
 
     def problems(self) -> list[str]:
-        problems = at_least(self, 1, "stride", "pixels", "batch_size") + at_least(self, 2, "folds")
+        problems = at_least(self, 1, "stride", "pixels", "batch_size", "token_grid") + at_least(self, 2, "folds")
         problems += rule(bool(self.alphas) and all(a > 0 for a in self.alphas), "alphas must be > 0")
         return problems + (at_least(self, 1, "max_episodes") if self.max_episodes is not None else [])
 
@@ -111,7 +114,7 @@ def collect(
                 extractor.instance(observation.tokens, observation.text_ids, observation.text_mask).numpy()
             )
             rows["z_instance, no text"].append(extractor.instance(observation.tokens, None, None).numpy())
-            rows["visual tokens"].append(observation.tokens.float().flatten(1).numpy())
+            rows["visual tokens"].append(pooled_tokens(observation.tokens.float(), config.token_grid).numpy())
             rows["z_global"].append(observation.global_features.float().numpy())
             rows["pixels"].append(small_pixels(frames[chosen], config.pixels))
         targets.append(targets_of(task, episode.environment_state)[picked])
@@ -122,6 +125,17 @@ def collect(
         np.concatenate(episodes),
         plans,
     )
+
+
+def pooled_tokens(tokens: torch.Tensor, grid: int) -> torch.Tensor:
+    """(B, 1 + P, D) ViT tokens of one frame (CLS first, then a square grid of P patches) -> (B, (1 + g^2) D): the
+    CLS token and the patches average-pooled to g x g, g = min(grid, sqrt(P)), flattened."""
+    side = round((tokens.shape[1] - 1) ** 0.5)
+    if side * side != tokens.shape[1] - 1:
+        raise ValueError(f"visual tokens of shape {tuple(tokens.shape)}: expected a CLS token and a square patch grid")
+    patches = tokens[:, 1:].transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], side, side)
+    pooled = F.adaptive_avg_pool2d(patches, min(grid, side)).flatten(2).transpose(1, 2)  # (B, g^2, D)
+    return torch.cat([tokens[:, :1], pooled], dim=1).flatten(1)
 
 
 def cross_validated_r2(
