@@ -2,7 +2,8 @@
 standard demo's own recordings and world with a share of the questions read by the Embodied-former alone, then
 the demo's probe (flattened and mean-pooled z_instance) and its held-out plans and grounded answers.
 
-    .venv/bin/python results/former-only/experiment.py RUN FORMER_ONLY SEED     e.g.  q50r 0.5 0
+    .venv/bin/python results/former-only/experiment.py RUN FORMER_ONLY SEED [MODEL_OVERRIDES]
+    e.g.  q50r 0.5 0        p7 0 0 '{"vision.patch_size": 7}'   (a ViT of 7-px patches: 16 x 16 tokens)
 
 From the repository root, after `make demo` (runs/demo). The models go to runs/exp/RUN (each ~8 minutes of
 training on 2 cores); the measurements to results/former-only/RUN.json. A rerun reuses a trained model.
@@ -22,9 +23,10 @@ from embodiedgpt.models.policy_networks import NetworkConfig
 STANDARD = Path("runs/demo")
 
 
-def main(run: str, former_only: float, seed: int) -> None:
+def main(run: str, former_only: float, seed: int, model: dict | None = None) -> None:
     saved = json.loads((STANDARD / "demo_config.json").read_text())
     settings = saved | {"variants": ["embodiedgpt"], "precision": "fp32", "former_only": former_only, "seed": seed}
+    settings["model_overrides"] = saved["model_overrides"] | (model or {})
     config = DemoConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()})
     out = Path("runs/exp") / run
     out.mkdir(parents=True, exist_ok=True)
@@ -34,7 +36,7 @@ def main(run: str, former_only: float, seed: int) -> None:
     demo = Demo(config, out, progress=False)
     if not (out / "model").exists():
         demo._train({})
-    row: dict = {"former_only": former_only, "seed": seed}
+    row: dict = {"former_only": former_only, "seed": seed, "model_overrides": settings["model_overrides"]}
     for pooling in ("flatten", "mean"):
         policy = EmbodiedGPTPolicyConfig(
             variant="embodiedgpt", camera=config.control_view, precision="fp32", plan_tokens=config.plan_tokens,
@@ -55,4 +57,4 @@ def main(run: str, former_only: float, seed: int) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], float(sys.argv[2]), int(sys.argv[3]))
+    main(sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), json.loads(sys.argv[4]) if len(sys.argv) > 4 else None)
