@@ -205,6 +205,10 @@ def greater_than(config: Any, low: float, *names: str) -> list[str]:
     return [f"{n} must be > {low}, got {getattr(config, n)!r}" for n in names if not getattr(config, n) > low]
 
 
+def share(config: Any, *names: str) -> list[str]:
+    return [f"{n} must be a share in [0, 1], got {v}" for n in names if not 0 <= (v := getattr(config, n)) <= 1]
+
+
 def one_of(config: Any, name: str, choices: Sequence[Any]) -> list[str]:
     value = getattr(config, name)
     return [] if value in choices else [f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}"]

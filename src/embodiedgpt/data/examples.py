@@ -159,7 +159,7 @@ def encode_example(
     probability `former_only`, drawn from (`seed`, `index`) apart from the augmentation's draws."""
     conversation = conversation_for(record, index)
     former_text = instruction(conversation)
-    asks = bool(record.conversation) and record.conversation[0].role == "human" and bool(former_text)
+    asks = record.conversation[0].role == "human" and bool(former_text)  # a question of the record's own
     hidden = asks and former_only > 0 and np.random.default_rng([seed, index, 3]).random() < former_only
     loaded = load_frames(record, processor.num_frames)
     pixels, modality = None, None

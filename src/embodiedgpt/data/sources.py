@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from embodiedgpt.configuration import Config, rule
+from embodiedgpt.configuration import Config, rule, share
 from embodiedgpt.data.records import (
     Record,
     read_alpaca,
@@ -100,9 +100,8 @@ class DataSource(Config):
         if self.format not in FORMATS:
             return [f"unknown data format {self.format!r}; expected one of {sorted(FORMATS)}"]
         name = f"data source {self.format}:{self.path}"
-        return rule(self.weight > 0, f"{name}: weight must be > 0, got {self.weight}") + rule(
-            0 <= self.former_only <= 1, f"{name}: former_only must be a share in [0, 1], got {self.former_only}"
-        )
+        problems = rule(self.weight > 0, f"weight must be > 0, got {self.weight}") + share(self, "former_only")
+        return [f"{name}: {problem}" for problem in problems]
 
     @classmethod
     def parse(cls, text: str) -> DataSource:

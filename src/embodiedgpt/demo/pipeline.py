@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from embodiedgpt.configs import PRESETS as MODEL_PRESETS
-from embodiedgpt.configuration import Config, at_least, greater_than, one_of, override, rule, seed_range
+from embodiedgpt.configuration import Config, at_least, greater_than, one_of, override, rule, seed_range, share
 from embodiedgpt.control.bc import BCConfig
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
@@ -105,7 +105,7 @@ class DemoConfig(Config):
                   "workers", "narration_moments")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
         problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
-        problems += rule(0 <= self.former_only <= 1, f"former_only must be a share in [0, 1], got {self.former_only}")
+        problems += share(self, "former_only")
         problems += one_of(self, "suite", ("metaworld", "kitchen"))
         if self.horizon is not None:
             problems += at_least(self, 1, "horizon")
