@@ -173,7 +173,7 @@ def test_concurrent_clients_get_no_errors_under_load(served, tmp_path, record_pr
             t.join(timeout=60)
     assert not problems, problems[:3]
     assert len(latencies) >= 8
-    p50, p99 = np.percentile(latencies, [50, 99])
+    p50, p99 = (float(q) for q in np.percentile(latencies, [50, 99]))  # plain floats: xdist sends them
     (tmp_path / "load.json").write_text(json.dumps({"requests": len(latencies), "p50_s": p50, "p99_s": p99}))
     record_property("act_requests", len(latencies))  # in the JUnit report, beside the printed line
     record_property("act_p50_ms", round(1000 * p50, 1))

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from multiprocessing import get_context
 
 import numpy as np
 import pytest
@@ -23,6 +24,20 @@ from embodiedgpt.processing.processor import EmbodiedGPTProcessor, Message
 def folder(model, tmp_path):
     model.save_pretrained(tmp_path / "m")
     return tmp_path / "m"
+
+
+def test_a_spawned_worker_imports_the_package_without_transformers_and_can_register(folder):
+    """Simulator workers and recording jobs unpickle their task from this package (and a worker of the CLI imports
+    the `embodiedgpt` script again): none of that imports torch or transformers, seconds of each worker's start."""
+    heavy = "sorted(m for m in ('torch', 'transformers') if m in __import__('sys').modules)"
+    light = ("embodiedgpt.envs", "embodiedgpt.cli", "embodiedgpt.control.record")
+    registered = (
+        "__import__('embodiedgpt.auto').auto.register() or "
+        f"type(__import__('transformers').AutoConfig.from_pretrained({str(folder)!r})).__name__"
+    )
+    with get_context("spawn").Pool(1) as pool:  # one worker: the second call runs where the first did
+        assert pool.apply(eval, (f"[__import__(m) for m in {light!r}] and {heavy}",)) == []
+        assert pool.apply(eval, (registered,)) == "EmbodiedGPTAutoConfig"
 
 
 def test_the_auto_classes_open_a_folder(model, folder):

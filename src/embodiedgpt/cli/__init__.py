@@ -1,20 +1,21 @@
 """The `embodiedgpt` command. Each command group is a module here with its parsers beside its handlers; a handler
 builds a config and calls the library. Bad input ends in one line `embodiedgpt: error: ...` and exit status 2;
-`--debug` shows the traceback instead."""
+`--debug` shows the traceback instead. The groups are imported when the parser is built, not with this module:
+a worker that multiprocessing spawns from the `embodiedgpt` script imports the script again, and with it this
+module, and needs none of them."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-from embodiedgpt.cli import control, convert, demo, egocot, evaluation, generate, model, serve, sim, train
-from embodiedgpt.cli.common import Handler
-from embodiedgpt.control.record import RecordingError
-from embodiedgpt.processing.plan_format import PlanParseError
+if TYPE_CHECKING:
+    from embodiedgpt.cli.common import Handler
 
-GROUPS = (model, generate, sim, egocot, train, control, evaluation, serve, convert, demo)
-EXPECTED = (FileNotFoundError, FileExistsError, ValueError, ImportError, PlanParseError, RecordingError)
+GROUPS = ("model", "generate", "sim", "egocot", "train", "control", "evaluation", "serve", "convert", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,16 +23,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True)
     for group in GROUPS:
-        group.register(sub)
+        importlib.import_module(f"embodiedgpt.cli.{group}").register(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from embodiedgpt.control.record import RecordingError
+    from embodiedgpt.processing.plan_format import PlanParseError
+
+    expected = (FileNotFoundError, FileExistsError, ValueError, ImportError, PlanParseError, RecordingError)
     args = build_parser().parse_args(argv)
     handler: Handler = args.handler
     try:
         return handler(args)
-    except EXPECTED as error:
+    except expected as error:
         if args.debug:
             raise
         message = str(error).splitlines()[0] if str(error) else type(error).__name__

@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -212,12 +213,10 @@ class Demo:
     # --- phases --------------------------------------------------------------------------------------------------
     def _record(self, results: dict[str, Any]) -> dict[str, Any]:
         c = self.config
-        jobs = [
-            (RecordConfig(c.suite, task, c.episodes, c.views, c.size, seed=c.seed), self.out / "demos" / task)
-            for task in c.tasks
-        ]
-        with ProcessPoolExecutor(min(2, len(jobs)), mp_context=get_context("spawn")) as pool:
-            list(pool.map(_record_job, jobs))
+        configs = [RecordConfig(c.suite, task, c.episodes, c.views, c.size, seed=c.seed) for task in c.tasks]
+        # the job is control.record's own function: a worker imports that light module, not this one (torch)
+        with ProcessPoolExecutor(min(2, len(configs)), mp_context=get_context("spawn")) as pool:
+            list(pool.map(partial(record, progress=False), configs, [self.out / "demos" / t for t in c.tasks]))
         counts = {task: len(EpisodeDataset(self.out / "demos" / task)) for task in c.tasks}
         return {"episodes": counts, "views": list(c.views), "size": c.size}
 
@@ -465,10 +464,6 @@ class Demo:
         from embodiedgpt.demo.demo_report import write_report
 
         return write_report(results, self.config, self.out)
-
-
-def _record_job(job: tuple[RecordConfig, Path]) -> None:
-    record(job[0], job[1], progress=False)
 
 
 def run_demo(
