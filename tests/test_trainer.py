@@ -89,6 +89,17 @@ def test_a_finished_run_is_not_overwritten_and_resume_refuses_changed_settings(w
 
 
 @pytest.mark.slow
+def _train_in_one_thread(args: list[str]) -> None:
+    """`embodiedgpt train` in this process on one thread, as each of torchrun's processes runs (OMP_NUM_THREADS=1):
+    the same sums in the same order, without a process's start (the CLI's imports, seconds)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        assert main(["train", *args]) == 0
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("strategy", ["ddp", "fsdp"])
 def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(world, tmp_path, strategy):
     """Stage 0 trains all of the LLM: under FSDP each LLaMA layer is sharded over the two processes."""
@@ -96,8 +107,7 @@ def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(world, 
     data = ["--data", world["0"], "--data", world["1"], "--set", "tensorboard=false", "--set", "val_fraction=0"]
     common += [*data, "--set", f"strategy={strategy}", "--set", "save_every=2"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    single = [sys.executable, "-m", "embodiedgpt.cli", "train", "--out", str(tmp_path / "one"), *common]
-    subprocess.run(single, check=True, env=env, capture_output=True, timeout=300)
+    _train_in_one_thread(["--out", str(tmp_path / "one"), *common])
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
     double = [*torchrun, "-m", "embodiedgpt.cli", "train", "--out", str(tmp_path / "two"), *common]
     done = subprocess.run(double, env=env, capture_output=True, text=True, timeout=300)
@@ -111,8 +121,7 @@ def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(world, 
     # the two-process checkpoint of step 2 holds whole tensors: one process resumes from it to the same end
     shutil.rmtree(tmp_path / "two/checkpoints/step-00000003")
     shutil.rmtree(tmp_path / "two/final")
-    resumed = subprocess.run([*single[:5], str(tmp_path / "two"), *common, "--resume"], env=env, timeout=300)
-    assert resumed.returncode == 0
+    _train_in_one_thread(["--out", str(tmp_path / "two"), *common, "--resume"])
     _assert_same_weights(load_file(str(tmp_path / "two/final/delta.safetensors")), one)
 
 
