@@ -88,7 +88,6 @@ def test_a_finished_run_is_not_overwritten_and_resume_refuses_changed_settings(w
         Trainer(_config(world, tmp_path / "run", steps=2, batch_size=8), progress=False).run(resume=True)
 
 
-@pytest.mark.slow
 def _train_in_one_thread(args: list[str]) -> None:
     """`embodiedgpt train` in this process on one thread, as each of torchrun's processes runs (OMP_NUM_THREADS=1):
     the same sums in the same order, without a process's start (the CLI's imports, seconds)."""
@@ -100,6 +99,7 @@ def _train_in_one_thread(args: list[str]) -> None:
         torch.set_num_threads(threads)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["ddp", "fsdp"])
 def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(world, tmp_path, strategy):
     """Stage 0 trains all of the LLM: under FSDP each LLaMA layer is sharded over the two processes."""
