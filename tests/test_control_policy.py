@@ -14,7 +14,7 @@ from embodiedgpt.control.bc import BCConfig, Demonstrations, train_policy
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
 from embodiedgpt.inference import plan_prompt
-from embodiedgpt.keys import ACTION, OBS_STATE, TASK, image_key
+from embodiedgpt.keys import ACTION, ACTIVE, OBS_STATE, TASK, image_key
 from embodiedgpt.models.policy_networks import GlobalEncoder, NetworkConfig, PolicyHead
 from embodiedgpt.processing.prompts import COT_PRETRAIN_PROMPT
 
@@ -276,3 +276,17 @@ def test_a_reset_planned_again_reuses_its_greedy_plan(model, monkeypatch):
     assert len(replies) == 3
     assert questions[0] == plan_prompt("open the drawer") and questions[0].startswith(COT_PRETRAIN_PROMPT)
     assert questions[0].endswith("\nTask: open the drawer")  # Listing 1, then the task an image does not show
+
+
+def test_rows_marked_inactive_are_neither_planned_nor_encoded_and_the_others_act_as_alone(model):
+    extractor = CountingExtractor("embodiedgpt", GlobalEncoder(TINY), model)
+    config = EmbodiedGPTPolicyConfig(state_dim=4, action_dim=4, networks=TINY)
+    policy = EmbodiedGPTPolicy(config, extractor=extractor).eval()
+    obs = _obs(batch=3)
+    masked = policy.select_action(obs | {ACTIVE: np.array([True, False, True])})
+    assert extractor.plans == 2 and policy.texts[1] is None  # no plan for the row out of its episode
+    np.testing.assert_array_equal(masked[1], np.zeros(4))
+    alone = policy.act(obs[image_key("left")][[0, 2]], [policy.texts[0], policy.texts[2]], torch.zeros(2, 4))
+    np.testing.assert_allclose(masked[[0, 2]], alone, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match=r"active has shape \(2,\); expected \(3,\), one flag per row"):
+        policy.select_action(obs | {ACTIVE: np.array([True, False])})

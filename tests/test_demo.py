@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from dataclasses import replace
 
 import pytest
@@ -89,7 +90,14 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     assert "## Closed-loop control" in printed and "elapsed" in printed
     assert "The frozen encoders of the probe and the control loop ran in fp32." in report
 
-    twin = Demo(SCALES["smoke"], tmp_path / "twin", progress=False, log=lambda _: None).run()  # same seed
+    twin_out = tmp_path / "twin"  # the same seed on the first run's recordings and corpus (a seed's recording is
+    # tested to repeat in test_record): training, plans and control again
+    for folder in ("demos", "world"):
+        shutil.copytree(out / folder, twin_out / folder)
+    for phase in ("record", "egocot"):
+        (twin_out / "phases").mkdir(exist_ok=True)
+        shutil.copy(out / "phases" / f"{phase}.json", twin_out / "phases")
+    twin = Demo(SCALES["smoke"], twin_out, progress=False, log=lambda _: None).run()
     assert twin["train"]["train_loss"] == summary["train"]["train_loss"]
     assert twin["plans"]["plans"] == plans["plans"]
     assert [c["test_success"] for c in twin["control"]["cells"]] == [c["test_success"] for c in cells]

@@ -160,3 +160,19 @@ def test_terminate_on_success_ends_the_episode():
     terminated = [env.step(np.zeros(9))[2] for _ in range(6)]
     env.close()
     assert terminated == [False] * 5 + [True]
+
+
+def test_an_env_told_not_to_render_repeats_its_last_images_until_told_again(drawer):
+    first, _ = drawer.reset(seed=4)
+    drawer.unwrapped.render_images = False
+    try:
+        for _ in range(8):
+            moved, *_ = drawer.step(np.array([1.0, 0.0, 1.0, 0.0]))
+    finally:
+        drawer.unwrapped.render_images = True
+    assert not np.array_equal(moved[OBS_STATE], first[OBS_STATE])  # the arm moved
+    for camera in ("left", "right"):
+        np.testing.assert_array_equal(moved[image_key(camera)], first[image_key(camera)])
+    again, *_ = drawer.step(np.zeros(4))
+    np.testing.assert_array_equal(again[image_key("left")], drawer.render())  # rendered anew
+    assert not np.array_equal(again[image_key("left")], first[image_key("left")])

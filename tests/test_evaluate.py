@@ -11,6 +11,7 @@ from embodiedgpt.control import evaluate as evaluation
 from embodiedgpt.control.benchmark_report import success_bar_chart, success_table
 from embodiedgpt.control.evaluate import EVAL_INFO, EpisodeResult, EvalResult, RandomPolicy, evaluate
 from embodiedgpt.envs import make_expert
+from embodiedgpt.keys import ACTIVE, image_key
 from embodiedgpt.processing.video import decode_video
 
 
@@ -53,6 +54,50 @@ def test_per_env_policies_are_copies_and_results_match_a_single_env():
     assert policy.steps == 0  # the original was copied, never stepped
     assert [e.steps for e in two.episodes] == [7, 7, 7]
     assert [(e.seed, e.success) for e in two.episodes] == [(e.seed, e.success) for e in one.episodes]
+
+
+class BatchedExperts:
+    """A batched policy of one scripted expert per row, acting on the rows marked active; it keeps every mask and
+    image it is given."""
+
+    batched = True
+
+    def __init__(self, task: str, rows: int) -> None:
+        self.experts = [make_expert("metaworld", task) for _ in range(rows)]
+        self.masks: list[np.ndarray] = []
+        self.images: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        for expert in self.experts:
+            expert.reset()
+
+    def select_action(self, obs):
+        self.masks.append(obs[ACTIVE])
+        self.images.append(obs[image_key("left")].copy())
+        actions = np.zeros((len(self.experts), 4))
+        for i in np.flatnonzero(obs[ACTIVE]):
+            actions[i] = self.experts[i].select_action({key: value[i] for key, value in obs.items() if key != ACTIVE})
+        return actions
+
+
+def test_a_batched_policy_is_told_which_rows_are_done_and_done_envs_stop_rendering():
+    task, settings = "button-press-topdown-v3", {"seed": 0, "size": 16, "horizon": 80, "progress": False}
+    alone = evaluate(make_expert("metaworld", task), "metaworld", task, "left", 3, num_envs=1, **settings)
+    policy = BatchedExperts(task, 2)
+    batched = evaluate(policy, "metaworld", task, "left", 3, num_envs=2, **settings)  # the second round: one env
+    expected = [(e.seed, e.steps, e.success) for e in alone.episodes]
+    assert [(e.seed, e.steps, e.success) for e in batched.episodes] == expected
+    first_round = max(e.steps for e in batched.episodes[:2])
+    masks, images = np.array(policy.masks), np.array(policy.images)
+    repeated = 0
+    for row, episode in enumerate(batched.episodes[:2]):
+        assert masks[:first_round, row].tolist() == [True] * episode.steps + [False] * (first_round - episode.steps)
+        after = images[episode.steps + 1 : first_round, row]  # the observations after its last step's
+        assert (after == images[min(episode.steps, first_round - 1), row]).all()  # that one's images, repeated
+        repeated += len(after)
+    assert repeated >= 2
+    assert masks[first_round:, 1].sum() == 0  # the last round's second env has no episode: idle from the start
+    assert masks[first_round:, 0].sum() == batched.episodes[2].steps
 
 
 def test_kept_envs_are_reused_and_give_the_fresh_envs_results():

@@ -30,6 +30,16 @@ def test_record_keeps_successful_episodes_with_plans(tmp_path):
     assert len(set(seeds)) == 2
 
 
+def test_the_same_seed_records_the_same_episodes(tmp_path):
+    config = RecordConfig("metaworld", "drawer-open-v3", episodes=1, cameras=("left",), size=16, seed=3)
+    for name in "ab":
+        record(config, tmp_path / name, progress=False)
+    a, b = (EpisodeDataset(tmp_path / name).episode(0, ["left"]) for name in "ab")
+    np.testing.assert_array_equal(a.images["left"], b.images["left"])
+    np.testing.assert_array_equal(a.action, b.action)
+    assert a.metadata["plan"] == b.metadata["plan"]
+
+
 class Interrupting:
     """The real expert, with the run killed at a chosen action."""
 

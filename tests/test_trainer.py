@@ -79,6 +79,25 @@ def test_interrupted_and_resumed_run_follows_the_uninterrupted_one(world, tmp_pa
     assert json.loads((tmp_path / "whole/metrics.json").read_text())["train"][-1]["step"] == 6
 
 
+def test_a_run_with_a_trainable_parameter_that_never_had_a_gradient_resumes_exactly(world, tmp_path):
+    # stage 1 on images alone with the vision tower trainable: the video embedding gets no gradient, so AdamW
+    # holds (and the checkpoint saves) no state for it; the demo's stage 1 resumed after a kill was refused so
+    settings = {"stage": 1, "data": [world["1"]], "extra_trainable": ["vision"], "steps": 3, "save_every": 1}
+    whole = Trainer(_config(world, tmp_path / "whole", **settings), progress=False).run()
+
+    def crash_after_step_2(info) -> None:
+        if info.step == 2:
+            raise KeyboardInterrupt
+
+    interrupted = _config(world, tmp_path / "resumed", **settings)
+    with pytest.raises(TrainingInterrupted):
+        Trainer(interrupted, progress=False).run(callbacks=[crash_after_step_2])
+    resumed = Trainer(interrupted, progress=False).run(resume=True)
+    assert _losses(resumed) == pytest.approx(_losses(whole), rel=1e-6, abs=1e-7)
+    again = Trainer(interrupted, progress=False).run(resume=True)  # a finished run, resumed: nothing to do
+    assert _losses(again) == _losses(resumed)
+
+
 def test_a_finished_run_is_not_overwritten_and_resume_refuses_changed_settings(world, tmp_path):
     config = _config(world, tmp_path / "run", steps=2)
     Trainer(config, progress=False).run()

@@ -7,6 +7,7 @@ ACTION = "action"
 TASK = "task"
 SUCCESS = "success"
 NEXT_SUCCESS = "next.success"  # a frame's column in a recorded dataset: did the step reach the goal
+ACTIVE = "active"  # the evaluation harness's batched observation: which rows are still in their episode (bool)
 
 
 def image_key(camera: str) -> str:

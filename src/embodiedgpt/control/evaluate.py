@@ -2,8 +2,10 @@
 
 Episodes run in rounds of `num_envs` (gymnasium's vector API, one worker process per env): every env of a round
 is reset with its own seed (`seed + episode`), stepped until all are done, and the finished ones idle. A policy
-with `batched = True` gets the batched observation; any other policy is copied once per env, so stateful policies
-(the scripted experts, a policy with a history) keep one state per episode.
+with `batched = True` gets the batched observation, with `active` marking the rows still in their episode (the
+others' actions are unused, so a policy may skip them); any other policy is copied once per env, so stateful
+policies (the scripted experts, a policy with a history) keep one state per episode. Envs whose episode is over
+render nothing until the next round (their images repeat), since rendering is most of a step's cost.
 
 By default an episode ends at its first success ("success within the horizon"). R3M reported Meta-World success
 at the last step of a 500-step episode: pass `terminate_on_success=False` and read `success_at_end`.
@@ -24,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from embodiedgpt.envs import make_env
-from embodiedgpt.keys import SUCCESS, TASK, image_key
+from embodiedgpt.keys import ACTIVE, SUCCESS, TASK, image_key
 from embodiedgpt.processing.video import VideoWriter
 from embodiedgpt.runinfo import run_environment
 
@@ -188,19 +190,21 @@ def _run_round(
     n = envs.num_envs
     seeds = [seed + start + i for i in range(n)]
     tasks = np.array(envs.get_attr("task_text"))  # a shared-memory vector env hands back its text blank
+    active = np.arange(n) < count
+    envs.set_attr("render_images", list(active))  # idle and finished envs render nothing (their images repeat)
     obs, _ = envs.reset(seed=seeds)
     obs[TASK] = tasks
     policies = [policy] if batched else [copy.deepcopy(policy) for _ in range(count)]
     for p in policies:
         p.reset()
-    active = np.arange(n) < count
     success, last, steps = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, int)
     recording = [i for i in range(count) if out_dir is not None and start + i < max_videos]
     frames: dict[int, list[np.ndarray]] = {i: [obs[image_key(camera)][i]] for i in recording}
     action_dim = envs.single_action_space.shape[0]
     while active.any():
-        if batched:
-            actions = np.asarray(policies[0].select_action(obs), dtype=np.float32).reshape(n, action_dim)
+        if batched:  # the rows of finished episodes are marked: a policy may skip them (their actions are unused)
+            actions = policies[0].select_action(obs | {ACTIVE: active.copy()})
+            actions = np.asarray(actions, dtype=np.float32).reshape(n, action_dim)
         else:
             actions = np.zeros((n, action_dim), np.float32)
             for i in map(int, np.flatnonzero(active)):
@@ -209,6 +213,7 @@ def _run_round(
         obs, _, terminated, truncated, info = envs.step(actions)
         obs[TASK] = tasks
         step_success = np.asarray(info[SUCCESS], dtype=bool)
+        was_active = active.copy()
         for i in map(int, np.flatnonzero(active)):
             steps[i] += 1
             success[i] |= step_success[i]
@@ -217,6 +222,8 @@ def _run_round(
                 frames[i].append(obs[image_key(camera)][i])
             if terminated[i] or truncated[i]:
                 active[i] = False
+        if active.any() and (active != was_active).any():
+            envs.set_attr("render_images", list(active))
     results = []
     for i in range(count):
         video = None

@@ -32,6 +32,7 @@ from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, O
 from embodiedgpt.fileio import read_json, write_text_atomic
 from embodiedgpt.keys import (
     ACTION,
+    ACTIVE,
     FORMER_ATTENTION_MASK,
     FORMER_INPUT_IDS,
     OBS_FEATURES,
@@ -172,12 +173,19 @@ class EmbodiedGPTPolicy(nn.Module):
         images = np.asarray(batch[image_key(self.config.camera)])
         if images.ndim == 3:  # a single observation
             return self.select_action({k: np.asarray(v)[None] for k, v in batch.items()})[0]
+        active = np.asarray(batch.get(ACTIVE, np.ones(len(images), bool)), dtype=bool)
+        if active.shape != (len(images),):
+            raise ValueError(f"{ACTIVE} has shape {active.shape}; expected ({len(images)},), one flag per row")
         replan = self.config.replan_every is not None and self.steps % self.config.replan_every == 0
         if self.texts is None or replan or len(self.texts) != len(images):
             tasks = self._tasks(batch, len(images))
-            self.texts = [self.text_for(images[i], tasks[i]) for i in range(len(images))]
+            self.texts = [self.text_for(images[i], tasks[i]) if active[i] else None for i in range(len(images))]
         self.steps += 1
-        return self.act(images, self.texts, self._state(batch, len(images)))
+        state, rows = self._state(batch, len(images)), np.flatnonzero(active)
+        actions = np.zeros((len(images), self.config.action_dim), np.float32)  # rows out of their episode: unused
+        if len(rows):
+            actions[rows] = self.act(images[rows], [self.texts[i] for i in rows], state[torch.from_numpy(rows)])
+        return actions
 
     @torch.no_grad()
     def act(self, images: np.ndarray, texts: Sequence[str | None], state: torch.Tensor) -> np.ndarray:

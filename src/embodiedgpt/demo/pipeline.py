@@ -115,14 +115,18 @@ class DemoConfig(Config):
 
 # the demo's scales (named apart from the model presets: a scale picks the world, the steps and a model preset)
 SCALES: dict[str, DemoConfig] = {
-    # 10 minutes on 2 cores: the control view alone (the right one cost 30 s of recording), control on one task
-    # with the three variants that need no captions-only model (- CoT's model and cells cost ~135 s); the `cpu`
-    # protocol of `control benchmark` is the measurement of all four methods on three tasks
+    # 10 minutes on 2 cores: two tasks (the third cost ~35 % of recording, training and probing), the control
+    # view alone (the right one cost 30 s of recording), control on one task with the three variants that need no
+    # captions-only model (- CoT's model and cells cost ~135 s); the `cpu` protocol of `control benchmark` is the
+    # measurement of all four methods on three tasks
     "standard": DemoConfig(
+        tasks=("drawer-open-v3", "hammer-v3"),  # hammer: a task that needs vision (README, the cpu protocol)
         views=("left",),
         control_tasks=("drawer-open-v3",),
         variants=("embodiedgpt", "no-closed-loop", "r3m"),
         narration_moments=3,  # grounded clips: probe 0.60 -> 0.68, held-out "how far" and "state" answers up
+        probe_episodes=10,
+        eval_envs=8,  # the 8 test resets in one round
     ),
     "smoke": DemoConfig(
         tasks=("drawer-open-v3", "button-press-topdown-v3"),

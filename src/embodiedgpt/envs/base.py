@@ -60,6 +60,10 @@ class SimEnv(gym.Env):
         self.metadata = {**type(self).metadata, "render_fps": fps}  # so RecordVideo writes at the sim's rate
         self.render_mode = "rgb_array"
         self._renderer = CameraRenderer(model, size, chosen)
+        # False: observations repeat the last rendered images (rendering is most of a step's cost); for an env whose
+        # episode the caller no longer reads, as the evaluation harness's finished envs of a round
+        self.render_images = True
+        self._images: dict[str, np.ndarray] = {}
         self._t = 0
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.action_dim,), dtype=np.float32)
         self.observation_space = gym.spaces.Dict(
@@ -117,7 +121,9 @@ class SimEnv(gym.Env):
 
     # --- observation ------------------------------------------------------------------------------------------------
     def _observation(self) -> dict[str, Any]:
-        obs: dict[str, Any] = {image_key(c): self._renderer.render(self.data, c) for c in self.cameras}
+        if self.render_images or not self._images:
+            self._images = {image_key(c): self._renderer.render(self.data, c) for c in self.cameras}
+        obs: dict[str, Any] = dict(self._images)
         obs[OBS_STATE] = np.asarray(self._state(), dtype=np.float32)
         obs[OBS_ENV_STATE] = np.asarray(self._environment_state(), dtype=np.float32)
         obs[TASK] = self.task_text

@@ -54,7 +54,9 @@ def load_full_state(
     delta: dict[str, torch.Tensor],
     optimizer_state: dict[str, Any],
 ) -> None:
-    """The inverse of the two above, on every rank (each keeps its own shard)."""
+    """The inverse of the two above, on every rank (each keeps its own shard). Not strict about the optimiser: a
+    trainable parameter that has had no gradient yet (stage 1's video embedding, on images alone) has no state in
+    AdamW, so none was saved, and it gets none back, as in the run that wrote the checkpoint."""
     options = StateDictOptions(full_state_dict=True, strict=False)
     set_model_state_dict(model, dict(delta), options=options)
-    set_optimizer_state_dict(model, optimizer, optimizer_state, options=StateDictOptions(full_state_dict=True))
+    set_optimizer_state_dict(model, optimizer, optimizer_state, options=options)
