@@ -115,12 +115,15 @@ class DemoConfig(Config):
 
 # the demo's scales (named apart from the model presets: a scale picks the world, the steps and a model preset)
 SCALES: dict[str, DemoConfig] = {
-    # 10 minutes on 2 cores: two tasks (the third cost ~35 % of recording, training and probing), the control
-    # view alone (the right one cost 30 s of recording), control on one task with the three variants that need no
-    # captions-only model (- CoT's model and cells cost ~135 s); the `cpu` protocol of `control benchmark` is the
-    # measurement of all four methods on three tasks
+    # 10 minutes on 2 cores: two tasks (the third cost a third of recording and probing), 60 planning steps (90:
+    # ~80 s more, hammer's action sequences right instead of F1 0.8), z_global from 48 px (64: ~30 s more), the
+    # control view alone (the right one cost 30 s of recording), control on one task with the three variants that
+    # need no captions-only model (- CoT's model and cells cost ~135 s); the `cpu` protocol of `control benchmark`
+    # is the measurement of all four methods on three tasks
     "standard": DemoConfig(
         tasks=("drawer-open-v3", "hammer-v3"),  # hammer: a task that needs vision (README, the cpu protocol)
+        plan_steps=60,
+        resnet_size=48,
         views=("left",),
         control_tasks=("drawer-open-v3",),
         variants=("embodiedgpt", "no-closed-loop", "r3m"),
