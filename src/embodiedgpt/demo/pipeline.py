@@ -116,7 +116,7 @@ class DemoConfig(Config):
 # the demo's scales (named apart from the model presets: a scale picks the world, the steps and a model preset)
 SCALES: dict[str, DemoConfig] = {
     # 10 minutes on 2 cores: two tasks (the third cost a third of recording and probing), 60 planning steps (90:
-    # ~80 s more, hammer's action sequences right instead of F1 0.8), z_global from 48 px (64: ~30 s more), the
+    # ~80 s more, hammer's action sequences right to the last step), z_global from 48 px (64: ~30 s more), the
     # control view alone (the right one cost 30 s of recording), control on one task with the three variants that
     # need no captions-only model (- CoT's model and cells cost ~135 s); the `cpu` protocol of `control benchmark`
     # is the measurement of all four methods on three tasks
