@@ -1,8 +1,11 @@
 #!/bin/bash
 # Issue 18's `cpu` protocol as it runs here: resumable cell by cell, and this folder is its --out, so the cells
 # finished in one session (their result.json, committed) are not run again in the next. From the repository root;
-# the models are a standard demo's, with the captions-only model of the no-cot variant too:
-#   embodiedgpt demo --set 'variants=["embodiedgpt","no-closed-loop","no-cot","r3m"]'   (its train phase suffices)
+# the models are the three-task standard demo's of before 2026-12-17, with the captions-only model of the no-cot
+# variant too (its train phase suffices):
+#   embodiedgpt demo --set 'variants=["embodiedgpt","no-closed-loop","no-cot","r3m"]' --set plan_steps=90 \
+#       --set 'tasks=["drawer-open-v3","button-press-topdown-v3","hammer-v3"]'
+# (a model trained on another machine has other digests: its cells start over)
 # weights.json keeps the digest of both models: cells of other weights are refused with an error, never mixed.
 set -eu
 model=${MODEL:-runs/demo/model}
