@@ -14,14 +14,17 @@ ALL_EXTRAS := dev,data,sim,egocot,train,eval,serve
 # Python keep what it compiled (this workplace sets PYTHONDONTWRITEBYTECODE, under which every process would
 # compile its imports again: 23 s instead of 10 s to import the CLI)
 PIP := $(BIN)/python -m pip install -q --no-compile
+UV := $(BIN)/uv pip install -q --python $(BIN)/python
 RUN := env -u PYTHONDONTWRITEBYTECODE
 
-# $(call install,EXTRAS) (comma-separated, from a variable): the venv when missing, torch first from the local CPU build (otherwise pip resolves a
-# multi-GB CUDA build), then the package with EXTRAS, then the target's stamp
+# $(call install,EXTRAS) (comma-separated, from a variable): the venv when missing; torch first, by pip, from the
+# local CPU build (pip finds it through this machine's find-links; otherwise a multi-GB CUDA build), with uv; then
+# the package with EXTRAS by uv, which keeps that torch (the range admits it) and installs the rest in a few seconds
+# where pip took most of a minute (the demo's: 6 s against 54 s, measured on a 2-core machine); then the stamp
 define install
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(PIP) torch==2.13.0
-	$(PIP) -e ".[$(1)]"
+	$(PIP) torch==2.13.0 uv==0.13.15
+	$(UV) -e ".[$(1)]"
 	touch $@
 endef
 

@@ -103,6 +103,16 @@ def test_a_benchmark_belongs_to_its_weights_not_to_their_path(tmp_path, model):
         run_benchmark(config, out, progress=False, report_only=True)
 
 
+def test_the_cli_sets_the_policy_heads_input_norm():
+    from embodiedgpt.cli import build_parser
+    from embodiedgpt.cli.control import benchmark_config
+
+    base = ["control", "benchmark", "--suite", "metaworld", "--protocol", "cpu"]
+    assert benchmark_config(build_parser().parse_args(base)).networks.input_norm == "block"
+    r3ms = benchmark_config(build_parser().parse_args([*base, "--input-norm", "batchnorm"]))
+    assert r3ms.networks.input_norm == "batchnorm" and r3ms.networks.resnet_image_size == 64  # the protocol's stays
+
+
 def test_the_cli_names_bad_protocol_settings(capsys):
     assert main(["control", "benchmark", "--suite", "metaworld", "--demos", "ten"]) == 2
     assert "expected comma-separated integers" in capsys.readouterr().err

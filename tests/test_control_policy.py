@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -44,6 +45,39 @@ def test_gaussian_loss_is_the_negative_log_likelihood_and_actions_are_clipped():
         NetworkConfig(loss="l1")
 
 
+def test_block_input_norm_gives_each_block_a_total_variance_of_one():
+    torch.manual_seed(0)
+    blocks = (12, 5, 0, 3)  # z_instance, z_global, an empty block, proprio
+    inputs = torch.randn(256, 20) * torch.linspace(0.1, 10.0, 20) + 3.0  # widely different scales and offsets
+    head = PolicyHead(20, 2, NetworkConfig(hidden_sizes=(8,)), blocks).train()  # "block": the default
+    normalised = head.net[1](head.net[0](inputs))  # BatchNorm, then the block scale
+    totals = [normalised[:, a:b].var(0, unbiased=False).sum().item() for a, b in ((0, 12), (12, 17), (17, 20))]
+    np.testing.assert_allclose(totals, [1.0, 1.0, 1.0], rtol=1e-3)
+    plain = PolicyHead(20, 2, NetworkConfig(hidden_sizes=(8,), input_norm="batchnorm"), blocks)
+    assert not any(type(m).__name__ == "BlockScale" for m in plain.net)  # R3M's BatchNorm alone
+    assert not any("scale" in key for key in head.state_dict())  # it follows from the config, not the weights
+    with pytest.raises(ValueError, match=r"blocks \(12, 5\) must be widths >= 0 adding up to input_dim 20"):
+        PolicyHead(20, 2, NetworkConfig(input_norm="block"), (12, 5))
+    with pytest.raises(ValueError, match="input_norm must be one of 'batchnorm', 'block', got 'pca'"):
+        NetworkConfig(input_norm="pca")
+
+
+def test_a_policys_head_is_told_its_input_blocks(model):
+    encoder = GlobalEncoder(TINY)
+    instance = model.config.former.num_query_tokens * model.config.former.hidden_size
+    assert FeatureExtractor("embodiedgpt", encoder, model).blocks == (instance, encoder.dim)
+    assert FeatureExtractor("embodiedgpt", encoder, model, pooling="mean").blocks == (
+        model.config.former.hidden_size, encoder.dim)  # fmt: skip
+    assert FeatureExtractor("r3m", encoder).blocks == (encoder.dim,)
+    config = replace(_r3m(), networks=replace(TINY, input_norm="block"))
+    scale = EmbodiedGPTPolicy(config).head.net[1].scale
+    expected = [encoder.dim**-0.5] * encoder.dim + [config.state_dim**-0.5] * config.state_dim
+    torch.testing.assert_close(scale, torch.tensor(expected))
+    identity = NetworkConfig().encoder_identity()  # names the caches of z_global: the head's settings do not
+    assert replace(NetworkConfig(), input_norm="block", hidden_sizes=(64,)).encoder_identity() == identity
+    assert NetworkConfig(resnet_image_size=64).encoder_identity() != identity
+
+
 def test_global_encoder_random_or_from_a_local_folder(tmp_path):
     torch.manual_seed(0)
     encoder = GlobalEncoder(TINY).eval()
@@ -81,7 +115,8 @@ def test_the_plan_changes_z_instance_and_the_open_loop_variant_ignores_it(model)
 
 
 def _r3m(**changes) -> EmbodiedGPTPolicyConfig:
-    return EmbodiedGPTPolicyConfig("r3m", state_dim=3, action_dim=4, networks=replace(TINY, loss="mse"), **changes)
+    changes.setdefault("networks", replace(TINY, loss="mse"))
+    return EmbodiedGPTPolicyConfig("r3m", state_dim=3, action_dim=4, **changes)
 
 
 def _demos(width: int, count: int = 256, seed: int = 0) -> Demonstrations:
@@ -129,7 +164,7 @@ def test_training_starts_from_the_seeds_head_however_the_policy_was_built():
     first = EmbodiedGPTPolicy(_r3m())
     torch.manual_seed(1)
     second = EmbodiedGPTPolicy(_r3m(), extractor=first.extractor)
-    assert not torch.equal(first.head.net[1].weight, second.head.net[1].weight)
+    assert not torch.equal(first.head.net[-1].weight, second.head.net[-1].weight)
     for policy in (first, second):
         train_policy(policy, demos, config, None, progress=False)
     for key, value in first.head.state_dict().items():
@@ -253,6 +288,18 @@ def test_a_policy_on_a_random_global_encoder_reloads_with_that_encoder(tmp_path)
         EmbodiedGPTPolicy.from_pretrained(tmp_path)
     with pytest.raises(ValueError, match="needs an EmbodiedGPT model folder"):
         EmbodiedGPTPolicy(EmbodiedGPTPolicyConfig())
+
+
+def test_a_policy_saved_before_input_norm_existed_loads_with_r3ms_batchnorm(tmp_path):
+    torch.manual_seed(0)
+    policy = EmbodiedGPTPolicy(_r3m(networks=replace(TINY, loss="mse", input_norm="batchnorm"))).eval()
+    policy.save_pretrained(tmp_path / "p")
+    config = json.loads((tmp_path / "p" / "config.json").read_text())
+    del config["networks"]["input_norm"]  # as policies were saved before the setting
+    (tmp_path / "p" / "config.json").write_text(json.dumps(config))
+    loaded = EmbodiedGPTPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.config.networks.input_norm == "batchnorm"
+    np.testing.assert_allclose(loaded.select_action(_obs(state=3)), policy.select_action(_obs(state=3)), rtol=1e-5)
 
 
 def test_a_reset_planned_again_reuses_its_greedy_plan(model, monkeypatch):

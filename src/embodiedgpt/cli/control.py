@@ -24,6 +24,7 @@ def benchmark_config(args: argparse.Namespace) -> Any:
     flags |= {f"bc.{key}": value for key, value in given(args, "steps", "eval_every").items()}
     flags |= {"networks.resnet_path": args.resnet} if args.resnet else {}
     flags |= {"networks.loss": args.loss} if args.loss else {}
+    flags |= {"networks.input_norm": args.input_norm} if args.input_norm else {}
     settings = read_settings(args.config, "benchmark") if args.config else {}
     base = protocol(args.protocol, args.suite).to_dict()
     return resolve(BenchmarkConfig, base, settings, flags, parse_assignments(args.set))
@@ -122,6 +123,9 @@ def register(sub: Any) -> None:
         "--r3m", dest="r3m_path", help="R3M's r3m_50/model.pt (downloaded yourself): the r3m variant's ResNet"
     )
     p.add_argument("--loss", choices=["gaussian", "mse"])
+    p.add_argument("--input-norm", choices=["block", "batchnorm"],
+                   help="the policy's input: BatchNorm per dimension, then (block, the default) each block scaled "
+                        "to a total variance of 1; batchnorm: R3M's, without that")  # fmt: skip
     p.add_argument("--steps", type=int, help="behaviour-cloning steps")
     p.add_argument("--eval-every", type=int)
     p.add_argument("--size", type=int)

@@ -279,7 +279,11 @@ def _demonstrations(config: BenchmarkConfig, task: str, out: Path, progress: boo
 def _run_cell(config: BenchmarkConfig, cell: Cell, extractor: FeatureExtractor, out: Path, progress: bool) -> None:
     tasks = config.tasks if cell.task == MULTITASK else (cell.task,)
     settings = policy_config(config, cell.variant, cell.view)
-    identity = {"model": config.model, "caption_model": config.caption_model, "policy": asdict(settings.networks)}
+    identity = {
+        "model": config.model,
+        "caption_model": config.caption_model,
+        "encoder": settings.networks.encoder_identity(),
+    }
     tune = config.finetune != "none" and extractor.instance is not None
     datasets = {task: EpisodeDataset(_demos_folder(config, out) / task) for task in tasks}
     demos = Demonstrations.concatenate([
@@ -360,7 +364,9 @@ def _shared_parts(
     tokens = None
     if extractor.model is not None and folders.count(settings.model) > 1:
         tokens = root / "tokens" / _digest(precision | {"model": settings.model})
-    return SharedParts(tokens, root / "global" / _digest(precision | {"networks": asdict(settings.networks)}))
+    return SharedParts(
+        tokens, root / "global" / _digest(precision | {"networks": settings.networks.encoder_identity()})
+    )
 
 
 def _digest(key: dict[str, Any]) -> str:

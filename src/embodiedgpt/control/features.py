@@ -157,6 +157,11 @@ class FeatureExtractor:
         width = config.language.hidden_size if self.projected else config.former.hidden_size
         return (config.former.num_query_tokens if self.pooling == "flatten" else 1) * width + self.global_encoder.dim
 
+    @property
+    def blocks(self) -> tuple[int, ...]:
+        """The widths of the features' parts, in order: (z_instance, z_global), or (z_global,) without a former."""
+        return (self.dim - self.global_encoder.dim, self.global_encoder.dim) if self.model is not None else (self.dim,)
+
     @torch.no_grad()
     def plan(self, observation: np.ndarray, task: str) -> str:
         """The model's chain-of-thought plan for `task` from the episode's first observation (H, W, 3): behaviour

@@ -125,7 +125,8 @@ class EmbodiedGPTPolicy(nn.Module):
             if self.extractor.instance is None:
                 raise ValueError(f"variant {config.variant} has no Embodied-former to fine-tune")
             self.instance = self.extractor.instance.trainable_copy(config.finetune)
-        self.head = PolicyHead(self.extractor.dim + config.state_dim, config.action_dim, config.networks)
+        blocks = (*self.extractor.blocks, config.state_dim)
+        self.head = PolicyHead(self.extractor.dim + config.state_dim, config.action_dim, config.networks, blocks)
         self.reset()
         self.eval()  # a policy acts unless it is being trained (train_policy switches the head to train mode)
 
@@ -239,6 +240,9 @@ class EmbodiedGPTPolicy(nn.Module):
         if data.pop("type", None) != cls.name:
             raise ValueError(f"{directory / CONFIG_FILE} is not an {cls.name} policy config")
         data.pop("input_dim", None)
+        networks = data.get("networks")
+        if isinstance(networks, dict) and "input_norm" not in networks:  # saved before the setting: R3M's BatchNorm
+            data["networks"] = networks | {"input_norm": "batchnorm"}
         return build(EmbodiedGPTPolicyConfig, data)
 
     @classmethod

@@ -85,6 +85,7 @@ class DemoConfig(Config):
     control_tasks: tuple[str, ...] | None = ("drawer-open-v3", "button-press-topdown-v3")  # None: all tasks
     resnet_size: int = 64  # z_global's input size (ResNet-50's cost falls with the square of it)
     resnet_layout: str = "resnet50"
+    input_norm: str = "block"  # the policy head's (models/policy_networks.py): "block" or R3M's "batchnorm"
     precision: str = "fp32"  # of the frozen encoders in the probe and the control loop (bf16 loses z_instance:
     # the probe's mean R² fell from 0.71 to 0.59 with the same model, and bf16 is 4x slower without AMX)
     seed: int = 0
@@ -461,7 +462,9 @@ class Demo:
             plan_tokens=c.plan_tokens,
             demos_dir=str(self.out / "demos"),
             bc=BCConfig(steps=c.bc_steps, eval_every=c.bc_eval_every or c.bc_steps, seed=c.seed),
-            networks=NetworkConfig(resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size),
+            networks=NetworkConfig(
+                resnet_layout=c.resnet_layout, resnet_image_size=c.resnet_size, input_norm=c.input_norm
+            ),
             multitask=c.multitask,
         )
         report = run_benchmark(config, self.out / "control", progress=self.progress, workers=c.workers)

@@ -2,8 +2,17 @@
 
     z_global    ResNet-50 (transformers' ResNetModel, ImageNet layout) with global average pooling: (B, 2048)
     z_instance  the Embodied-former's queries read with the plan (control/features.py): (B, N x D) or (B, D)
-    g           BatchNorm over the input, an MLP (256, 256) with ReLU, the last layer scaled by 0.01 (R3M's head);
-                Gaussian (mean and log-std, trained by negative log-likelihood) or deterministic (MSE, R3M)
+    g           BatchNorm over the input, each input block scaled (below), an MLP (256, 256) with ReLU, the last
+                layer scaled by 0.01 (R3M's head, but for the block scale); Gaussian (mean and log-std, trained by
+                negative log-likelihood) or deterministic (MSE, R3M)
+
+The input's normalisation (`input_norm`): "batchnorm" standardises every dimension (R3M's); "block", the default
+for every variant, then divides each block of the input (z_instance, z_global, proprioception) by the square root
+of its width, so that each block has a total variance of 1 whatever its width. Why: Adam moves every weight of a
+block by about the learning rate, so a block of d nearly collinear dimensions (the former's 3072 have an effective
+rank of 2-3 over a task's frames) moves the first layer's output ~d times faster than d independent ones would,
+~sqrt(d) times once the block is scaled. With BatchNorm alone, behaviour cloning on z_instance often did not fit
+its own demonstrations (README, Closed-loop control).
 
 Actions live in [-1, 1] (both suites); the policy acts with the clipped mean.
 """
@@ -22,6 +31,7 @@ from embodiedgpt.configuration import Config, at_least, one_of, rule
 from embodiedgpt.models.r3m import load_r3m_state
 
 LOSSES = ("gaussian", "mse")
+INPUT_NORMS = ("batchnorm", "block")
 RESNET_LAYOUTS: dict[str, dict[str, Any]] = {
     "resnet50": {"layer_type": "bottleneck", "depths": [3, 4, 6, 3], "hidden_sizes": [256, 512, 1024, 2048]},
     # a small stand-in for tests and CPU smoke runs (never for reported numbers)
@@ -41,16 +51,26 @@ class NetworkConfig(Config):
     resnet_seed: int = 0  # a random ResNet's initialisation: the same in every variant, cell and process
     hidden_sizes: tuple[int, ...] = (256, 256)
     loss: str = "gaussian"
+    input_norm: str = "block"  # each input block scaled to a total variance of 1, or R3M's "batchnorm" (docstring)
     log_std_bounds: tuple[float, float] = (-5.0, 1.0)
 
     def problems(self) -> list[str]:
-        problems = one_of(self, "loss", LOSSES) + at_least(self, 8, "resnet_image_size")
+        problems = (
+            one_of(self, "loss", LOSSES)
+            + one_of(self, "input_norm", INPUT_NORMS)
+            + at_least(self, 8, "resnet_image_size")
+        )
         problems += rule(self.resnet_path is None or self.r3m_path is None, "give resnet_path or r3m_path, not both")
         if self.resnet_path is None and self.r3m_path is None:
             problems += one_of(self, "resnet_layout", sorted(RESNET_LAYOUTS))
         problems += rule(all(h >= 1 for h in self.hidden_sizes), f"hidden_sizes must be >= 1, got {self.hidden_sizes}")
         low, high = self.log_std_bounds
         return problems + rule(low < high, f"log_std_bounds must be (low, high) with low < high, got {low, high}")
+
+    def encoder_identity(self) -> dict[str, Any]:
+        """The settings z_global depends on (what names its caches; the head's settings do not change it)."""
+        fields = ("resnet_path", "r3m_path", "resnet_layout", "resnet_image_size", "resnet_seed")
+        return {name: getattr(self, name) for name in fields}
 
 
 class GlobalEncoder(nn.Module):
@@ -100,14 +120,36 @@ class GlobalEncoder(nn.Module):
         return self.resnet(pixels.to(dtype)).pooler_output.flatten(1).float()
 
 
-class PolicyHead(nn.Module):
-    """g: BatchNorm over [features, proprio], the MLP, and a Gaussian or deterministic output."""
+class BlockScale(nn.Module):
+    """Multiplies each block of the input's last dimension by 1 / sqrt(its width)."""
 
-    def __init__(self, input_dim: int, action_dim: int, config: NetworkConfig) -> None:
+    def __init__(self, widths: tuple[int, ...]) -> None:
+        super().__init__()
+        self.widths = widths
+        self.scale: torch.Tensor
+        scale = torch.cat([torch.full((w,), w**-0.5) for w in widths if w > 0])
+        self.register_buffer("scale", scale, persistent=False)  # from the widths, which the config holds
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return inputs * self.scale
+
+
+class PolicyHead(nn.Module):
+    """g: BatchNorm over [features, proprio] (and with input_norm "block" each block scaled), the MLP, and a
+    Gaussian or deterministic output. `blocks`: the input's parts, widths in order (default: one block)."""
+
+    def __init__(
+        self, input_dim: int, action_dim: int, config: NetworkConfig, blocks: tuple[int, ...] | None = None
+    ) -> None:
         super().__init__()
         self.config = config
         self.input_dim, self.action_dim = input_dim, action_dim
+        blocks = blocks or (input_dim,)
+        if sum(blocks) != input_dim or min(blocks) < 0:
+            raise ValueError(f"the input's blocks {blocks} must be widths >= 0 adding up to input_dim {input_dim}")
         layers: list[nn.Module] = [nn.BatchNorm1d(input_dim)]
+        if config.input_norm == "block":
+            layers.append(BlockScale(blocks))
         width = input_dim
         for hidden in config.hidden_sizes:
             layers += [nn.Linear(width, hidden), nn.ReLU()]
