@@ -206,14 +206,14 @@ def test_the_cpu_protocol_is_the_one_issue_18_asks_for():
 def test_a_multitask_kitchen_policy_learns_every_task_and_reads_each_envs_task(tmp_path, model, monkeypatch):
     from embodiedgpt.control.features import FeatureExtractor
 
-    planned: list[str] = []  # the task of every plan made (demonstrations and rollouts)
-    text_for = FeatureExtractor.text_for
+    planned: list[str] = []  # the task of every plan asked for (demonstrations and rollouts)
+    texts_for = FeatureExtractor.texts_for
 
-    def counted(self, observation, task):
-        planned.append(task)
-        return text_for(self, observation, task)
+    def counted(self, observations, tasks):
+        planned.extend(tasks)
+        return texts_for(self, observations, tasks)
 
-    monkeypatch.setattr(FeatureExtractor, "text_for", counted)
+    monkeypatch.setattr(FeatureExtractor, "texts_for", counted)
     model.save_pretrained(tmp_path / "model")
     tasks = ("microwave", "light-switch")
     config = protocol(

@@ -196,11 +196,15 @@ def test_forward_on_raw_observations_equals_forward_on_cached_features(model):
 class CountingExtractor(FeatureExtractor):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.plans = 0
+        self.planned, self.calls = 0, []
 
-    def text_for(self, frames, task):
-        self.plans += 1
-        return f"plan {self.plans} for {task}"
+    def texts_for(self, frames, tasks):
+        self.calls.append(len(tasks))
+        texts = []
+        for task in tasks:
+            self.planned += 1
+            texts.append(f"plan {self.planned} for {task}")
+        return texts
 
 
 def test_the_policy_plans_once_per_episode_or_every_k_steps(model):
@@ -208,17 +212,19 @@ def test_the_policy_plans_once_per_episode_or_every_k_steps(model):
     config = EmbodiedGPTPolicyConfig(state_dim=4, action_dim=4, networks=TINY)
     policy = EmbodiedGPTPolicy(config, extractor=extractor).eval()
     actions = [policy.select_action(_obs()) for _ in range(3)]
-    assert actions[0].shape == (2, 4) and extractor.plans == 2  # one plan per env, at the first step
+    assert (
+        actions[0].shape == (2, 4) and extractor.planned == 2 == extractor.calls[0]
+    )  # one plan per env, at the first step, together
     policy.reset()
     policy.select_action(_obs())
-    assert extractor.plans == 4
+    assert extractor.planned == 4
     single = {key: value[0] for key, value in _obs().items()}
     assert EmbodiedGPTPolicy(config, extractor=extractor).select_action(single).shape == (4,)
-    assert extractor.plans == 5
+    assert extractor.planned == 5
     replanning = EmbodiedGPTPolicy(replace(config, replan_every=2), extractor=extractor)
     for _ in range(5):
         replanning.select_action(_obs())
-    assert extractor.plans == 5 + 2 * 3  # steps 0, 2, 4
+    assert extractor.planned == 5 + 2 * 3  # steps 0, 2, 4
     told = EmbodiedGPTPolicy(replace(config, task="open the drawer"), extractor=extractor)
     told.select_action({k: v for k, v in _obs().items() if k != TASK})
     assert told.texts == ["plan 12 for open the drawer", "plan 13 for open the drawer"]
@@ -304,25 +310,49 @@ def test_a_policy_saved_before_input_norm_existed_loads_with_r3ms_batchnorm(tmp_
 
 def test_a_reset_planned_again_reuses_its_greedy_plan(model, monkeypatch):
     import embodiedgpt.control.features as features
+    from embodiedgpt.inference import Reply
 
     replies: list[str] = []
     questions: list[str] = []
+    batches: list[int] = []
+    prepare = features.prepare_inputs
 
-    def respond(model, conversation, visual, options):
+    def prepare_inputs(processor, conversation, visual):
         questions.append(conversation[-1].content)
-        replies.append(f"plan {len(replies)}")
-        return replies[-1]
+        return prepare(processor, conversation, visual)
 
-    monkeypatch.setattr(features, "respond", respond)
+    def generate_batch(model, prepared, options):
+        batches.append(len(prepared))
+        replies.extend([f"plan {len(replies) + i}" for i in range(len(prepared))])
+        return [Reply(text, 1, 1, False) for text in replies[-len(prepared) :]]
+
+    monkeypatch.setattr(features, "prepare_inputs", prepare_inputs)
+    monkeypatch.setattr(features, "generate_batch", generate_batch)
     extractor = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model)
     frame, other = _obs()[image_key("left")]
     assert extractor.plan(frame, "open the drawer") == "plan 0"
     assert extractor.plan(frame.copy(), "open the drawer") == "plan 0"  # same pixels: remembered
     assert extractor.plan(other, "open the drawer") == "plan 1"
     assert extractor.plan(frame, "press the button") == "plan 2"  # the task is part of the key
-    assert len(replies) == 3
+    assert len(replies) == 3 and batches == [1, 1, 1]
     assert questions[0] == plan_prompt("open the drawer") and questions[0].startswith(COT_PRETRAIN_PROMPT)
     assert questions[0].endswith("\nTask: open the drawer")  # Listing 1, then the task an image does not show
+    frames = [np.full_like(frame, i) for i in range(features.PLAN_BATCH + 2)]
+    plans = extractor.plans([*frames, frames[0], frame], ["open the drawer"] * (len(frames) + 2))
+    assert batches[3:] == [features.PLAN_BATCH, 2]  # the new ones together, each once, PLAN_BATCH at a time
+    assert plans == [f"plan {3 + i}" for i in range(len(frames))] + ["plan 3", "plan 0"]
+    with pytest.raises(ValueError, match="2 observations for 1 tasks"):
+        extractor.plans([frame, other], ["open the drawer"])
+
+
+def test_plans_generated_together_equal_plans_generated_one_at_a_time(model, open_gates):
+    open_gates(model)  # the visual prompts reach the LLM through the adapter too: plans differ by image
+    images = _images(5, seed=3)
+    tasks = ["open the drawer", "open the drawer", "press the button", "open the drawer", "press the button"]
+    together = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model, plan_tokens=12).plans(list(images), tasks)
+    alone = FeatureExtractor("embodiedgpt", GlobalEncoder(TINY), model, plan_tokens=12)
+    assert together == [alone.plan(image, task) for image, task in zip(images, tasks, strict=True)]
+    assert len(set(together)) > 1  # the random model's plans differ by image and task: the rows were not mixed up
 
 
 def test_rows_marked_inactive_are_neither_planned_nor_encoded_and_the_others_act_as_alone(model):
@@ -331,7 +361,7 @@ def test_rows_marked_inactive_are_neither_planned_nor_encoded_and_the_others_act
     policy = EmbodiedGPTPolicy(config, extractor=extractor).eval()
     obs = _obs(batch=3)
     masked = policy.select_action(obs | {ACTIVE: np.array([True, False, True])})
-    assert extractor.plans == 2 and policy.texts[1] is None  # no plan for the row out of its episode
+    assert extractor.planned == 2 and policy.texts[1] is None  # no plan for the row out of its episode
     np.testing.assert_array_equal(masked[1], np.zeros(4))
     alone = policy.act(obs[image_key("left")][[0, 2]], [policy.texts[0], policy.texts[2]], torch.zeros(2, 4))
     np.testing.assert_allclose(masked[[0, 2]], alone, rtol=1e-5, atol=1e-6)

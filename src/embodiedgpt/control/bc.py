@@ -25,7 +25,7 @@ from tqdm import tqdm
 from embodiedgpt.configuration import Config, at_least, greater_than, seed_range
 from embodiedgpt.control.features import FeatureExtractor, Observation
 from embodiedgpt.control.policy import EmbodiedGPTPolicy
-from embodiedgpt.data.lerobot import EpisodeDataset
+from embodiedgpt.data.lerobot import EpisodeDataset, first_frames
 from embodiedgpt.fileio import atomic_write
 from embodiedgpt.keys import (
     ACTION,
@@ -180,10 +180,14 @@ def demonstration_features(
     if parts and extractor.instance is None:
         raise ValueError(f"variant {extractor.variant.name} has no Embodied-former to fine-tune")
     cache.mkdir(parents=True, exist_ok=True)
+    paths = {index: cache / f"episode_{index:06d}{'_parts' if parts else ''}.safetensors" for index in episodes}
+    missing = [index for index in episodes if not paths[index].is_file()]
+    if missing and extractor.variant.text == "plan":  # planned together (the loop below finds them remembered)
+        extractor.plans(*first_frames(dataset, missing, camera))
     loaded: list[dict[str, torch.Tensor]] = []
     texts: list[str | None] = []
     for index in tqdm(episodes, desc=f"features ({camera})", disable=not progress):
-        path = cache / f"episode_{index:06d}{'_parts' if parts else ''}.safetensors"
+        path = paths[index]
         if not path.is_file():
             episode = dataset.episode(index, [camera])
             frames = episode.images[camera]
@@ -236,7 +240,9 @@ def train_policy(
             "a frozen policy needs neither"
         )
     ids, mask = policy.extractor.encode_texts(demos.texts) if demos.tokens is not None else (None, None)
-    optimizer = torch.optim.Adam(list(policy.trainable_parameters()), lr=config.lr)
+    # fused: one kernel over every parameter; the per-tensor default made a step 1.7x as long (the head's first layer
+    # is ~5000 x 256), 40 % of behaviour cloning's time
+    optimizer = torch.optim.Adam(list(policy.trainable_parameters()), lr=config.lr, fused=True)
     modules = policy.trained_modules()
     rng = np.random.default_rng(config.seed)
     result, best_state = BCResult(), None

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from embodiedgpt.inference import GenerationOptions, Visual, plan_prompt, respond
+from embodiedgpt.inference import GenerationOptions, Visual, generate_batch, plan_prompt, prepare_inputs
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.models.policy_networks import GlobalEncoder
 from embodiedgpt.processing.processor import Message
@@ -63,6 +63,7 @@ def variant(name: str) -> Variant:
 
 FINETUNE = ("none", "queries", "queries+projection")
 PLAN_MEMO = 4096  # plans remembered per extractor (a few hundred bytes each)
+PLAN_BATCH = 8  # plans generated together: at the demo's size a step of 8 rows costs about what one row's does
 
 
 def check_former_reads_text(spec: Variant, text_input: bool) -> None:
@@ -162,7 +163,6 @@ class FeatureExtractor:
         """The widths of the features' parts, in order: (z_instance, z_global), or (z_global,) without a former."""
         return (self.dim - self.global_encoder.dim, self.global_encoder.dim) if self.model is not None else (self.dim,)
 
-    @torch.no_grad()
     def plan(self, observation: np.ndarray, task: str) -> str:
         """The model's chain-of-thought plan for `task` from the episode's first observation (H, W, 3): behaviour
         cloning and rollouts plan from the same view, with the same prompt and the same length, so the policy meets
@@ -171,28 +171,52 @@ class FeatureExtractor:
         frame does not show the task the way a clip does. Section 3.4's "How to do the task that ...?", which stage 3
         trains on the others with the clip's grounded caption, made the demo's model name the wrong task on two of
         three Meta-World tasks (README, the cpu protocol)."""
-        assert self.model is not None and self.model.processor is not None
-        if observation.ndim != 3:
-            raise ValueError(f"a plan is made from one observation (H, W, 3), got shape {observation.shape}")
-        key = (hashlib.sha256(np.ascontiguousarray(observation).tobytes()).hexdigest(), task)
-        if key not in self._plans:  # the same reset is planned again at every evaluation of a benchmark cell
-            if len(self._plans) >= PLAN_MEMO:
-                self._plans.clear()
-            self._plans[key] = self._generate_plan(observation, task)
-        return self._plans[key]
+        return self.plans([observation], [task])[0]
 
-    def _generate_plan(self, observation: np.ndarray, task: str) -> str:
+    @torch.no_grad()
+    def plans(self, observations: Sequence[np.ndarray], tasks: Sequence[str]) -> list[str]:
+        """`plan` of each (observation, task), those not remembered generated PLAN_BATCH at a time in shared
+        forward passes (greedy, so each equals its own generation: inference.generate_batch). A reset is planned
+        again at every evaluation of a benchmark cell: its plan is remembered by the pixels and the task."""
         assert self.model is not None and self.model.processor is not None
-        visual = Visual(self.model.processor.preprocess_images(observation), "image")
-        conversation = [Message("human", plan_prompt(task))]
-        reply = respond(self.model, conversation, visual, GenerationOptions(max_new_tokens=self.plan_tokens))
-        return reply or task  # an empty generation falls back to the task itself
+        if len(observations) != len(tasks):
+            raise ValueError(f"{len(observations)} observations for {len(tasks)} tasks: one task per observation")
+        for observation in observations:
+            if observation.ndim != 3:
+                raise ValueError(f"a plan is made from one observation (H, W, 3), got shape {observation.shape}")
+        digests = [hashlib.sha256(np.ascontiguousarray(o).tobytes()).hexdigest() for o in observations]
+        keys = list(zip(digests, tasks, strict=True))
+        if len(self._plans) + len(keys) > PLAN_MEMO:
+            self._plans.clear()
+        seen = dict(zip(keys, observations, strict=True))
+        missing = [key for key in seen if key not in self._plans]
+        for start in range(0, len(missing), PLAN_BATCH):
+            chunk = missing[start : start + PLAN_BATCH]
+            plans = self._generate_plans([seen[key] for key in chunk], [task for _, task in chunk])
+            self._plans.update(zip(chunk, plans, strict=True))
+        return [self._plans[key] for key in keys]
+
+    def _generate_plans(self, observations: list[np.ndarray], tasks: list[str]) -> list[str]:
+        assert self.model is not None and self.model.processor is not None
+        processor = self.model.processor
+        prepared = [
+            prepare_inputs(processor, [Message("human", plan_prompt(task))],
+                           Visual(processor.preprocess_images(observation), "image"))
+            for observation, task in zip(observations, tasks, strict=True)
+        ]  # fmt: skip
+        options = [GenerationOptions(max_new_tokens=self.plan_tokens)] * len(prepared)
+        replies = generate_batch(self.model, prepared, options)
+        return [reply.text or task for reply, task in zip(replies, tasks, strict=True)]  # empty: the task itself
 
     def text_for(self, observation: np.ndarray, task: str) -> str | None:
         """What the former reads for an episode of `task` (observation: its first frame, H x W x 3)."""
+        return self.texts_for([observation], [task])[0]
+
+    def texts_for(self, observations: Sequence[np.ndarray], tasks: Sequence[str]) -> list[str | None]:
+        """`text_for` of each (observation, task); plans are generated together."""
         if self.variant.text == "plan":
-            return self.plan(observation, task)
-        return task if self.variant.text == "task" else None
+            return list(self.plans(observations, tasks))
+        return [task if self.variant.text == "task" else None for task in tasks]
 
     def encode_texts(self, texts: Sequence[str | None]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """The former's text ids and mask for `texts` (None, None when the variant reads no text)."""

@@ -180,7 +180,11 @@ class EmbodiedGPTPolicy(nn.Module):
         replan = self.config.replan_every is not None and self.steps % self.config.replan_every == 0
         if self.texts is None or replan or len(self.texts) != len(images):
             tasks = self._tasks(batch, len(images))
-            self.texts = [self.text_for(images[i], tasks[i]) if active[i] else None for i in range(len(images))]
+            planned = np.flatnonzero(active)
+            texts = self.extractor.texts_for([images[i] for i in planned], [tasks[i] for i in planned])
+            self.texts = [None] * len(images)
+            for i, text in zip(planned, texts, strict=True):
+                self.texts[i] = text
         self.steps += 1
         state, rows = self._state(batch, len(images)), np.flatnonzero(active)
         actions = np.zeros((len(images), self.config.action_dim), np.float32)  # rows out of their episode: unused

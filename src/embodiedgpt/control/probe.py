@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from embodiedgpt.configuration import Config, at_least, rule
 from embodiedgpt.control.features import FeatureExtractor
-from embodiedgpt.data.lerobot import EpisodeDataset
+from embodiedgpt.data.lerobot import EpisodeDataset, first_frames
 from embodiedgpt.envs.grounding import positions
 from embodiedgpt.fileio import write_text_atomic
 
@@ -100,6 +100,7 @@ def collect(
     rows: dict[str, list[np.ndarray]] = {name: [] for name in FEATURE_SETS}
     targets, episodes, plans = [], [], []
     count = len(dataset) if config.max_episodes is None else min(config.max_episodes, len(dataset))
+    extractor.plans(*first_frames(dataset, list(range(count)), view))  # together; the loop finds them remembered
     for index in tqdm(range(count), desc=f"probe {view}", disable=not progress):
         episode = dataset.episode(index, [view])
         frames = episode.images[view]

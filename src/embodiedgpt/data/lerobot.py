@@ -483,6 +483,17 @@ class EpisodeDataset:
         return frames[start : start + int(row["length"])]
 
 
+def first_frames(dataset: Any, episodes: list[int], camera: str) -> tuple[list[np.ndarray], list[str]]:
+    """The first frame of each episode (a copy, not a view that keeps the episode's frames alive) and its task;
+    `dataset`: an EpisodeDataset, or anything with its `episode`."""
+    frames, tasks = [], []
+    for index in episodes:
+        episode = dataset.episode(index, [camera])
+        frames.append(episode.images[camera][0].copy())
+        tasks.append(episode.task)
+    return frames, tasks
+
+
 def pa_equal(table: Any, column: str, value: int) -> Any:
     import pyarrow.compute as pc
 
