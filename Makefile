@@ -31,7 +31,7 @@ endef
 $(STAMP): pyproject.toml
 	$(call install,$(ALL_EXTRAS))
 
-# the demo needs the simulators alone: 70 s of installing instead of 120 s on a fresh machine
+# the demo needs the simulators alone (with pip: 70 s of installing instead of 120 s; with uv both take ~28 s here)
 $(DEMO_STAMP): pyproject.toml
 	$(call install,sim)
 
