@@ -60,10 +60,13 @@ class _Episode:
 
 
 class _Dataset:
-    """One recorded demonstration in memory (EpisodeDataset's `episode` interface)."""
+    """One recorded demonstration in memory (EpisodeDataset's `episode` and `first_frame` interface)."""
 
     def __init__(self, frames: np.ndarray) -> None:
         self.frames = frames
+
+    def first_frame(self, index: int, camera: str) -> tuple[np.ndarray, str]:
+        return self.frames[0], "open the drawer"
 
     def episode(self, index: int, cameras: list[str]) -> _Episode:
         steps = len(self.frames)

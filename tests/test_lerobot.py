@@ -16,6 +16,7 @@ from embodiedgpt.data.lerobot import (
     DatasetWriter,
     EpisodeDataset,
     check_dataset,
+    first_frames,
 )
 from embodiedgpt.keys import OBS_ENV_STATE, OBS_STATE, image_key
 
@@ -58,6 +59,23 @@ def test_write_then_read_back(tmp_path):
     assert torch.equal(tensors[OBS_STATE], torch.from_numpy(episode.state))
     frames = pq.read_table(tmp_path / DATA_PATH.format(chunk_index=0, file_index=1))
     assert frames.column("index").to_pylist() == list(range(5, 13))
+
+
+def test_first_frames_are_the_episodes_own_decoded_only_that_far(tmp_path):
+    writer = DatasetWriter(tmp_path, SPEC)
+    for k, (length, task) in enumerate(((5, "open the drawer"), (8, "press the button"))):
+        buffer, _, _ = synthetic_episode(writer, length, seed=k)
+        buffer.commit(task)
+    dataset = EpisodeDataset(tmp_path)
+    frames, tasks = first_frames(dataset, [1, 0], "left")
+    assert tasks == ["press the button", "open the drawer"]
+    for frame, index in zip(frames, (1, 0), strict=True):
+        np.testing.assert_array_equal(frame, dataset.episode(index).images["left"][0])
+    assert first_frames(dataset, [], "left") == ([], [])
+    with pytest.raises(IndexError, match="episode 2: the dataset has 2 episodes"):
+        dataset.first_frame(2, "left")
+    with pytest.raises(KeyError, match="camera 'right'"):
+        dataset.first_frame(0, "right")
 
 
 def test_stats_are_the_statistics_of_all_frames(tmp_path):

@@ -2,7 +2,7 @@ import av
 import numpy as np
 import pytest
 
-from embodiedgpt.processing.video import keyframe_indices, read_image, read_video
+from embodiedgpt.processing.video import decode_video, keyframe_indices, read_image, read_video
 
 
 def write_mp4(path, frames):
@@ -31,6 +31,15 @@ def test_read_video_decodes_mp4_keyframes(tmp_path):
     brightness = clip.reshape(8, -1).mean(axis=1)
     expected = [8 * i for i in keyframe_indices(24, 8)]
     np.testing.assert_allclose(brightness, expected, atol=6)
+
+
+def test_decode_video_stops_at_its_limit(tmp_path):
+    frames = np.stack([np.full((32, 32, 3), 8 * t, np.uint8) for t in range(24)])
+    write_mp4(tmp_path / "clip.mp4", frames)
+    whole, first = decode_video(tmp_path / "clip.mp4"), decode_video(tmp_path / "clip.mp4", limit=5)
+    assert whole.shape == (24, 32, 32, 3) and first.shape == (5, 32, 32, 3)
+    np.testing.assert_array_equal(first, whole[:5])
+    assert len(decode_video(tmp_path / "clip.mp4", limit=100)) == 24
 
 
 def test_read_released_npy_clip_layout(tmp_path):

@@ -177,16 +177,16 @@ class EmbodiedGPTPolicy(nn.Module):
         active = np.asarray(batch.get(ACTIVE, np.ones(len(images), bool)), dtype=bool)
         if active.shape != (len(images),):
             raise ValueError(f"{ACTIVE} has shape {active.shape}; expected ({len(images)},), one flag per row")
+        rows = np.flatnonzero(active)
         replan = self.config.replan_every is not None and self.steps % self.config.replan_every == 0
         if self.texts is None or replan or len(self.texts) != len(images):
             tasks = self._tasks(batch, len(images))
-            planned = np.flatnonzero(active)
-            texts = self.extractor.texts_for([images[i] for i in planned], [tasks[i] for i in planned])
+            texts = self.extractor.texts_for([images[i] for i in rows], [tasks[i] for i in rows])
             self.texts = [None] * len(images)
-            for i, text in zip(planned, texts, strict=True):
+            for i, text in zip(rows, texts, strict=True):
                 self.texts[i] = text
         self.steps += 1
-        state, rows = self._state(batch, len(images)), np.flatnonzero(active)
+        state = self._state(batch, len(images))
         actions = np.zeros((len(images), self.config.action_dim), np.float32)  # rows out of their episode: unused
         if len(rows):
             actions[rows] = self.act(images[rows], [self.texts[i] for i in rows], state[torch.from_numpy(rows)])

@@ -473,25 +473,29 @@ class EpisodeDataset:
             metadata={k: v for k, v in row.items() if k not in known},
         )
 
-    def _video_frames(self, row: dict[str, Any], camera: str) -> np.ndarray:
+    def first_frame(self, index: int, camera: str) -> tuple[np.ndarray, str]:
+        """An episode's first frame and its task, decoding its video only up to that frame."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"episode {index}: the dataset has {len(self)} episodes")
+        row = self.episodes[index]
+        return self._video_frames(row, camera, count=1)[0], row["tasks"][0]
+
+    def _video_frames(self, row: dict[str, Any], camera: str, count: int | None = None) -> np.ndarray:
+        """The episode's frames of `camera` (with `count`, its first `count`)."""
         key = image_key(camera)
         if camera not in self.spec.cameras:
             raise KeyError(f"camera {camera!r}: the dataset has {list(self.spec.cameras)}")
         location = {"chunk_index": row[f"videos/{key}/chunk_index"], "file_index": row[f"videos/{key}/file_index"]}
-        frames = decode_video(self.root / VIDEO_PATH.format(video_key=key, **location))
         start = round(row[f"videos/{key}/from_timestamp"] * self.spec.fps)
-        return frames[start : start + int(row["length"])]
+        length = int(row["length"]) if count is None else min(count, int(row["length"]))
+        frames = decode_video(self.root / VIDEO_PATH.format(video_key=key, **location), limit=start + length)
+        return frames[start : start + length]
 
 
-def first_frames(dataset: Any, episodes: list[int], camera: str) -> tuple[list[np.ndarray], list[str]]:
-    """The first frame of each episode (a copy, not a view that keeps the episode's frames alive) and its task;
-    `dataset`: an EpisodeDataset, or anything with its `episode`."""
-    frames, tasks = [], []
-    for index in episodes:
-        episode = dataset.episode(index, [camera])
-        frames.append(episode.images[camera][0].copy())
-        tasks.append(episode.task)
-    return frames, tasks
+def first_frames(dataset: EpisodeDataset, episodes: list[int], camera: str) -> tuple[list[np.ndarray], list[str]]:
+    """The first frame of each episode and its task (for planning many episodes together before reading them)."""
+    pairs = [dataset.first_frame(index, camera) for index in episodes]
+    return [frame for frame, _ in pairs], [task for _, task in pairs]
 
 
 def pa_equal(table: Any, column: str, value: int) -> Any:

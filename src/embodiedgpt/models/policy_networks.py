@@ -125,7 +125,6 @@ class BlockScale(nn.Module):
 
     def __init__(self, widths: tuple[int, ...]) -> None:
         super().__init__()
-        self.widths = widths
         self.scale: torch.Tensor
         scale = torch.cat([torch.full((w,), w**-0.5) for w in widths if w > 0])
         self.register_buffer("scale", scale, persistent=False)  # from the widths, which the config holds

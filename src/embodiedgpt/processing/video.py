@@ -6,6 +6,7 @@ Video decoding uses PyAV (extra `data`). Clips may also be `.npy` arrays as in t
 
 from __future__ import annotations
 
+import itertools
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -71,13 +72,15 @@ def _av() -> Any:
     return av
 
 
-def decode_video(path: str | Path) -> np.ndarray:
-    """Every frame of a video file as (T, H, W, 3) uint8."""
+def decode_video(path: str | Path, limit: int | None = None) -> np.ndarray:
+    """Every frame of a video file as (T, H, W, 3) uint8; with `limit`, only the first `limit` (decoding stops
+    there)."""
     av = _av()
     path = Path(path)
     try:
         with av.open(str(path)) as container:
-            frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
+            decoded = itertools.islice(container.decode(video=0), limit)
+            frames = [frame.to_ndarray(format="rgb24") for frame in decoded]
     except (av.error.FFmpegError, ValueError) as error:
         raise ValueError(f"cannot decode video {path}: {error}") from error
     if not frames:
