@@ -14,6 +14,8 @@ from embodiedgpt.cli import main
 from embodiedgpt.demo.pipeline import PHASES, SCALES, Demo
 from embodiedgpt.demo.world import ExpertPlanBackend
 from embodiedgpt.egocot.generation import egocot_request, egovqa_request, parse_cot, parse_qa
+from embodiedgpt.envs.expert_plans import plan_direction
+from embodiedgpt.envs.grounding import Scene
 from embodiedgpt.llm_client import Sampling
 from embodiedgpt.processing.plan_format import Action, Plan
 
@@ -30,10 +32,19 @@ def test_the_expert_backend_answers_the_builders_prompts_in_their_formats():
     with pytest.raises(KeyError, match="no expert plan for the caption 'C fly'"):
         backend.complete(egocot_request("C fly"), Sampling(), 0)
     grounded = "C open the drawer; the drawer handle is near the gripper: to the left; the drawer is closed"
-    scene = [("Where is the drawer handle relative to the gripper?", "to the left")]
+    scene = Scene("drawer handle", "to the left", "near", "the drawer is closed")
+    plan = Plan("open the drawer", "To open the drawer, the robot should move the gripper to the drawer handle and "
+                "then pull the drawer handle.", plan.actions)  # fmt: skip
     backend = ExpertPlanBackend({"open the drawer": [plan]}, {grounded: scene})
-    assert parse_cot(backend.complete(egocot_request(grounded), Sampling(), 0), grounded) == plan
-    assert parse_qa(backend.complete(egovqa_request(grounded), Sampling(), 0))[2] == scene[0]
+    assert parse_cot(backend.complete(egocot_request("C open the drawer"), Sampling(), 0), "C open the drawer") == plan
+    grounded_plan = parse_cot(backend.complete(egocot_request(grounded), Sampling(), 0), grounded)
+    assert grounded_plan.actions == plan.actions and plan_direction(grounded_plan.plan) == "to the left"
+    assert "move the gripper to the drawer handle (to the left) and then pull" in grounded_plan.plan
+    at_hand = {grounded: replace(scene, how_far="at the gripper")}
+    reply = ExpertPlanBackend({"open the drawer": [plan]}, at_hand).complete(egocot_request(grounded), Sampling(), 0)
+    assert plan_direction(reply) == "at the gripper"
+    pairs = parse_qa(backend.complete(egovqa_request(grounded), Sampling(), 0))
+    assert pairs[2:] == scene.questions()
     with pytest.raises(KeyError, match="no expert plan for the caption 'C open the drawer; it is gone'"):
         backend.complete(egovqa_request("C open the drawer; it is gone"), Sampling(), 0)  # a scene it was not told
 
@@ -65,6 +76,11 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     plans = summary["plans"]
     assert f"task accuracy {100 * plans['task_accuracy']:.1f} %" in report
     assert f"action-sequence accuracy {100 * plans['action_accuracy']:.1f} %" in report
+    references = [p["expected"] for p in plans["plans"]]  # the held-out clips' grounded plans name a direction
+    assert plans["directions"] == sum(plan_direction(r) is not None for r in references) > 0
+    right = [p["direction_correct"] for p in plans["plans"] if p["direction_correct"] is not None]
+    assert plans["direction_accuracy"] == sum(right) / len(right)
+    assert f"right in {100 * plans['direction_accuracy']:.1f} % of the {plans['directions']} plans" in report
     grounding = plans["grounding"]
     assert {"Where is", "How far", "What state", "Caption, whole", "Caption, the scene part"} == set(grounding["count"])
     assert grounding["count"]["Caption, whole"] == grounding["count"]["Caption, the scene part"] > 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from embodiedgpt.envs.expert_plans import PARAPHRASES, demonstration_plan, phase_actions
+from embodiedgpt.envs.expert_plans import PARAPHRASES, demonstration_plan, phase_actions, plan_direction, with_direction
 from embodiedgpt.processing.plan_format import format_plan, parse_plan
 
 
@@ -31,6 +31,23 @@ def test_variants_paraphrase_the_same_actions():
     plans = [demonstration_plan("drawer-open-v3", "open the drawer", ["reach", "pull"], v) for v in range(3)]
     assert len({p.plan for p in plans}) == len(PARAPHRASES) == 3
     assert all(p.actions == plans[0].actions for p in plans)
+
+
+@pytest.mark.parametrize("variant", range(len(PARAPHRASES)))
+def test_a_grounded_plan_names_the_direction_in_its_reach_step_and_reads_back(variant):
+    plan = demonstration_plan("drawer-open-v3", "open the drawer", ["reach", "pull"], variant)
+    grounded = with_direction(plan, "to the left, farther out and lower")
+    assert grounded.actions == plan.actions and grounded.task == plan.task
+    assert "move the gripper to the drawer handle (to the left, farther out and lower)" in grounded.plan
+    assert grounded.plan.replace(" (to the left, farther out and lower)", "") == plan.plan
+    parsed = parse_plan(format_plan(grounded))  # the paper's format still parses, actions unchanged
+    assert parsed.actions == plan.actions and plan_direction(parsed.plan) == "to the left, farther out and lower"
+    assert plan_direction(plan.plan) is None and plan_direction(format_plan(grounded)) is not None
+
+
+def test_a_plan_without_a_reach_step_gets_no_direction():
+    plan = demonstration_plan("microwave", "open the microwave", ["grasp", "move"])
+    assert with_direction(plan, "to the left") == plan
 
 
 def test_unknown_phase_and_empty_plan_are_errors():

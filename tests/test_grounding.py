@@ -57,14 +57,14 @@ def test_a_kitchen_recording_gives_grounded_narrations_frames_and_questions(tmp_
 
     record(RecordConfig("kitchen", "light-switch", 1, ("overview",), 16, seed=21), tmp_path / "demos", progress=False)
     dataset = EpisodeDataset(tmp_path / "demos")
-    narrations, questions = grounded_narrations(dataset, "light-switch", 0, 2)
+    narrations, scenes = grounded_narrations(dataset, "light-switch", 0, 2)
     assert [when for when, _ in narrations] == [0.25, 0.75]
     first, last = (caption for _, caption in narrations)
     assert first.startswith("C turn on the light switch; the light switch is ") and first.endswith("the light is off")
     assert "near the gripper" in last  # three quarters in, the gripper is at the switch
     states = dataset.episode(0, []).environment_state
     assert describe("light-switch", states[-1], states[0]).state == "the light is on"  # it ends in the goal
-    assert questions[first][2] == ("What state is the light switch in?", "the light is off")
+    assert scenes[first].questions()[2] == ("What state is the light switch in?", "the light is off")
     captions, asked = grounded_frames(dataset, "light-switch", [0], "overview", 10, tmp_path / "images")
     assert len(asked) == 3 * len(captions) and (tmp_path / "images" / captions[0]["image"]).is_file()
     assert captions[0]["caption"].startswith("a robot arm about to turn on the light switch; the light switch is far")

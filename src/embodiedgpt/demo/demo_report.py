@@ -140,7 +140,13 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
         "",
         f"{plans['count']} videos; parsed {100 * plans['parsed']:.1f} %; task accuracy "
         f"{100 * plans['task_accuracy']:.1f} %; action-sequence accuracy {100 * plans['action_accuracy']:.1f} %"
-        + (f"; (verb, argument) F1 {100 * plans['action_f1']:.1f} %." if "action_f1" in plans else "."),
+        + (f"; (verb, argument) F1 {100 * plans['action_f1']:.1f} %" if "action_f1" in plans else "")
+        + (
+            f"; the reach step's direction (where the object is from the gripper) right in "
+            f"{100 * plans['direction_accuracy']:.1f} % of the {plans['directions']} plans that have one."
+            if plans.get("direction_accuracy") is not None
+            else "."
+        ),
         "",
         *per_task,
         "",

@@ -8,7 +8,8 @@ result in OUT/phases/<phase>.json (a rerun skips finished phases; every phase re
               chain-of-thought planning and VQA on the 8-keyframe clips (stage-3 style), and beside it the same
               stage 3 on the clips' captions alone (the - CoT / BLIP-2 [Ego4D] model); the vision encoder and
               the LLM train too, since no pretrained weights exist here
-    plans     plans for the held-out demonstration videos: task and action-sequence accuracy
+    plans     plans for the held-out demonstration videos: task and action-sequence accuracy, and whether the
+              reach step names the direction the clip's grounded plan names
     control   the plan-queried policy by behaviour cloning on 10 and 25 demonstrations, beside the - closed-loop
               and - CoT ablations and the R3M-style baseline, evaluated on the same fresh resets; at the kitchen
               scale one policy for all five tasks of the one scene, where only the plan says which task
@@ -44,6 +45,7 @@ from embodiedgpt.demo.world import (
     write_episode_videos,
     write_narrations,
 )
+from embodiedgpt.envs.expert_plans import direction_correct
 from embodiedgpt.fileio import write_text_atomic
 
 PHASES = ("record", "egocot", "train", "plans", "probe", "control", "report")
@@ -368,15 +370,19 @@ class Demo:
                 "task_correct": row["model"]["task_correct"],
                 "actions_correct": row["model"]["exact"],
                 "action_f1": row["model"]["f1"],
+                "direction_correct": direction_correct(row["reference"], row["model"]["plan"]),
             }
             for row in rows
         ]
+        directions = [p["direction_correct"] for p in plans if p["direction_correct"] is not None]
         return {
             "count": scores["count"],
             "parsed": scores["parse_rate"],
             "task_accuracy": scores["task_accuracy"],
             "action_accuracy": scores["exact_match"],
             "action_f1": scores["mean_f1"],
+            "direction_accuracy": sum(directions) / len(directions) if directions else None,
+            "directions": len(directions),
             "per_task": per_task,
             "plans": plans,
             "grounding": self._grounding_accuracy(),

@@ -9,7 +9,8 @@ demo's training data comes out of the same builder code path as the real dataset
                                   handle is near the gripper: to the left; the drawer is closed"), whose clips
                                   (the builder's pairing, b = 1 / k) are the k consecutive parts of the episode
     ExpertPlanBackend              the "LLM" of the build: it answers Listing 2 with the expert's own plan of that
-                                  task (a different recorded paraphrase per sample) and Listing 3 with questions
+                                  task (a different recorded paraphrase per sample; for a grounded narration its
+                                  reach step says where the object is then) and Listing 3 with questions
                                   about the task and its object, and for a grounded narration the scene's own
                                   questions (where, how far, what state), so every answer says what was so
     grounded/                      frames from every few steps of each episode, captioned and questioned from the
@@ -28,7 +29,8 @@ import numpy as np
 from PIL import Image
 
 from embodiedgpt.data.lerobot import EpisodeDataset
-from embodiedgpt.envs.grounding import describe
+from embodiedgpt.envs.expert_plans import with_direction
+from embodiedgpt.envs.grounding import Scene, describe
 from embodiedgpt.fileio import write_text_atomic
 from embodiedgpt.llm_client import Messages, Sampling
 from embodiedgpt.processing.plan_format import Plan
@@ -73,20 +75,20 @@ def task_narrations(text: str) -> Narrations:
 
 def grounded_narrations(
     dataset: EpisodeDataset, task: str, index: int, moments: int
-) -> tuple[Narrations, dict[str, list[tuple[str, str]]]]:
+) -> tuple[Narrations, dict[str, Scene]]:
     """`moments` narrations of one episode at (j + 0.5) / moments s, each the task and the scene at that frame, and
-    each caption's scene questions (for the backend's EgoVQA answers)."""
+    each caption's scene (for the backend's grounded plans and EgoVQA answers)."""
     episode = dataset.episode(index, [])
     states = episode.environment_state
     narrations: Narrations = []
-    questions: dict[str, list[tuple[str, str]]] = {}
+    scenes: dict[str, Scene] = {}
     for j in range(moments):
         when = (j + 0.5) / moments
         scene = describe(task, states[min(len(states) - 1, int(when * len(states)))], states[0])
         caption = caption_of(f"{episode.task}; {scene.caption()}")
         narrations.append((when, caption))
-        questions[caption] = scene.questions()
-    return narrations, questions
+        scenes[caption] = scene
+    return narrations, scenes
 
 
 def write_narrations(entries: Sequence[tuple[str, Narrations]], path: Path) -> None:
@@ -109,11 +111,12 @@ def recorded_plans(dataset: EpisodeDataset) -> list[Plan]:
 
 class ExpertPlanBackend:
     """A chat backend for the builders that knows the expert plans of each task instead of asking a model, and the
-    scene questions of each grounded caption."""
+    scene of each grounded caption: its plan's reach step says where the object is (`with_direction`), and its
+    questions ask where, how far and in what state."""
 
-    model = "expert-plans"
+    model = "expert-plans-grounded"  # a cache of the plans before they were grounded is not read again
 
-    def __init__(self, plans: dict[str, list[Plan]], scenes: dict[str, list[tuple[str, str]]] | None = None) -> None:
+    def __init__(self, plans: dict[str, list[Plan]], scenes: dict[str, Scene] | None = None) -> None:
         if not plans or not all(plans.values()):
             raise ValueError("the expert-plan backend needs at least one plan per task")
         self.plans = {caption_of(task): variants for task, variants in plans.items()}
@@ -129,14 +132,17 @@ class ExpertPlanBackend:
             raise KeyError(f"no expert plan for the caption {caption!r}")
         variants = self.plans[task]
         plan = variants[sample_index % len(variants)]
+        scene = self.scenes.get(caption)
         if is_plan:
+            if scene is not None:
+                plan = with_direction(plan, "at the gripper" if scene.how_far == "at the gripper" else scene.where)
             steps = "\n".join(f"{i}. {action}" for i, action in enumerate(plan.actions, start=1))
             return f"Task: {plan.task}\nplans: {plan.plan}\nActions:\n{steps}"
         thing = plan.actions[0].args[0] if plan.actions and plan.actions[0].args else "object"
         pairs = [
             ("What is the robot doing?", f"It is going to {plan.task}."),
             ("Which object does the robot handle first?", f"The {thing}."),
-            *self.scenes.get(caption, []),
+            *(scene.questions() if scene is not None else []),
         ]
         return "\n".join(f"question: {q}\nanswer: {a}" for q, a in pairs)
 

@@ -1,12 +1,17 @@
 """Ground-truth chain-of-thought plans for demonstrations, built from the phases a scripted expert went through.
 
 Each phase maps to one action in the paper's format (`verb(object, ...)`), and the plan sentence is one of a few
-paraphrases, so the text a demonstration carries says what the robot actually did, step by step.
+paraphrases, so the text a demonstration carries says what the robot actually did, step by step. A grounded plan
+(`with_direction`) also says where the object is from the gripper at the moment it is planned from ("move the
+gripper to the drawer handle (to the left and lower)"), so that plans of one task differ from reset to reset as
+the scene does (issue 18: "plans whose steps name the object and the direction to move").
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
+from dataclasses import replace
 
 from embodiedgpt.processing.plan_format import Action, Plan
 
@@ -81,3 +86,30 @@ def demonstration_plan(task: str, task_text: str, phases: Sequence[str], variant
     joined = steps[0] if len(steps) == 1 else ", then ".join(steps[:-1]) + " and then " + steps[-1]
     sentence = PARAPHRASES[variant % len(PARAPHRASES)].format(task=task_text, steps=joined)
     return Plan(task=task_text, plan=sentence[0].upper() + sentence[1:], actions=actions)
+
+
+_DIRECTION = re.compile(r"move the gripper to the [^()]+? \((?P<where>[^()]+)\)")
+
+
+def with_direction(plan: Plan, where: str) -> Plan:
+    """The plan with its reach step saying where its object is from the gripper (`where`: envs.grounding's
+    words, e.g. "to the left and lower", or "at the gripper"); a plan without a reach step is returned as it is."""
+    reach = next((a for a in plan.actions if a.verb == "reach" and a.args), None)
+    phrase = PHRASES["reach"].format(reach.args[0]) if reach else ""
+    if not phrase or phrase.lower() not in plan.plan.lower():
+        return plan
+    start = plan.plan.lower().index(phrase.lower())
+    end = start + len(phrase)
+    return replace(plan, plan=f"{plan.plan[:end]} ({where}){plan.plan[end:]}")
+
+
+def plan_direction(text: str) -> str | None:
+    """The direction a grounded plan's reach step names (`with_direction`), or None when it names none."""
+    match = _DIRECTION.search(text)
+    return match.group("where").strip() if match else None
+
+
+def direction_correct(reference: str, generated: str) -> bool | None:
+    """Whether a generated plan names the direction its reference names (None when the reference names none)."""
+    expected = plan_direction(reference)
+    return None if expected is None else plan_direction(generated) == expected
