@@ -14,10 +14,14 @@ from embodiedgpt.control.probe import (
     TARGETS,
     ProbeConfig,
     cross_validated_r2,
+    expert_plan,
     plan_effect,
     pooled_tokens,
     targets_of,
 )
+from embodiedgpt.data.lerobot import EpisodeDataset
+from embodiedgpt.envs.expert_plans import plan_direction
+from embodiedgpt.envs.grounding import describe
 
 
 def test_targets_are_the_offset_to_the_object_and_its_travel():
@@ -98,3 +102,16 @@ def test_probe_command_end_to_end(model, tmp_path, capsys):
     assert "| drawer-open-v3 | z_instance + plan |" in out and "per-dimension affine R^2: drawer-open-v3 " in out
     assert main(["control", "probe", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "probe")]) == 2
     assert "no recorded task folders" in capsys.readouterr().err
+    # the expert's plans, grounded on each episode's first frame, instead of the model's
+    assert main([*args[:-3], "--plans", "expert", "--out", str(tmp_path / "expert"), "--quiet"]) == 0
+    expert = json.loads((tmp_path / "expert/probe.json").read_text())
+    assert expert["config"]["plans"] == "expert" and report["config"]["plans"] == "model"
+    dataset = EpisodeDataset(tmp_path / "demos/drawer-open-v3")
+    for index, text in enumerate(expert["tasks"]["drawer-open-v3"]["plans"]):
+        first = dataset.episode(index, []).environment_state[0]
+        where = describe("drawer-open-v3", first, first).direction
+        assert text.startswith("Task: open the drawer") and plan_direction(text) == where
+        assert text == expert_plan(dataset, index, "drawer-open-v3", first)
+    dataset.episodes[0].pop("plan_json")
+    with pytest.raises(ValueError, match=r"episode 0 of .* has no recorded expert plan"):
+        expert_plan(dataset, 0, "drawer-open-v3", first)

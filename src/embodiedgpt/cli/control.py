@@ -65,7 +65,7 @@ def cmd_control_probe(args: argparse.Namespace) -> int:
     if not tasks:
         raise ValueError(f"--demos {demos}: no recorded task folders (DIR/<task>/meta/info.json) in it")
     datasets = {task: EpisodeDataset(demos / task) for task in tasks}
-    settings = given(args, "stride", "folds", "pixels", "max_episodes")
+    settings = given(args, "stride", "folds", "pixels", "max_episodes", "plans")
     config = resolve(ProbeConfig, {}, read_settings(args.config, "probe") if args.config else {}, settings,
                      parse_assignments(args.set))  # fmt: skip
     networks = NetworkConfig(resnet_path=args.resnet, resnet_image_size=args.resnet_size)
@@ -99,6 +99,10 @@ def register(sub: Any) -> None:
     probe.add_argument("--resnet-size", type=int, default=64, help="z_global's input size")
     probe.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
     probe.add_argument("--plan-tokens", type=int, default=128)
+    probe.add_argument(
+        "--plans", choices=["model", "expert"],
+        help="what z_instance + plan reads: the model's plans (default) or the recorded expert plans, grounded",
+    )  # fmt: skip
     probe.add_argument("--out", default="runs/probe")
     probe.add_argument("--quiet", action="store_true")
     add_config_file(probe, "probe")

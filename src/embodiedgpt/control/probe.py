@@ -4,7 +4,10 @@ From frames every `stride` steps of every recorded episode, each feature set pre
 offset (x, y, z: where to move) and how far the object has moved since the episode began (its state: a drawer
 pulled, a button pressed), read from the privileged environment state. The feature sets:
 
-    z_instance + plan     the Embodied-former's queries reading the model's plan (the embodiedgpt variant)
+    z_instance + plan     the Embodied-former's queries reading the model's plan (the embodiedgpt variant);
+                          with `plans = "expert"` the episode's recorded expert plan instead, its reach step
+                          grounded on the first frame's state (what a planner that is always right would say:
+                          whether the former can carry a plan's words into its queries at all)
     z_instance, no text   the same queries without text (no-closed-loop)
     visual tokens         the frozen ViT's tokens the former reads, flattened: what the queries could take (the
                           patch grid average-pooled to at most `token_grid` per side, so that a ViT-g's
@@ -34,14 +37,17 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from embodiedgpt.configuration import Config, at_least, rule
+from embodiedgpt.configuration import Config, at_least, one_of, rule
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.data.lerobot import EpisodeDataset, first_frames
-from embodiedgpt.envs.grounding import positions
+from embodiedgpt.envs.expert_plans import with_direction
+from embodiedgpt.envs.grounding import describe, positions
 from embodiedgpt.fileio import write_text_atomic
+from embodiedgpt.processing.plan_format import Plan, format_plan
 
 TARGETS = ("offset x", "offset y", "offset z", "object moved")
 FEATURE_SETS = ("z_instance + plan", "z_instance, no text", "visual tokens", "z_global", "pixels")
+PLAN_SOURCES = ("model", "expert")
 
 
 @dataclass(frozen=True)
@@ -54,9 +60,11 @@ class ProbeConfig(Config):
     max_episodes: int | None = None  # per task; None: all
     batch_size: int = 32
     token_grid: int = 8  # the visual tokens' patch grid pooled to at most this many a side
+    plans: str = "model"  # or "expert": the recorded expert plans, grounded on each episode's first frame
 
     def problems(self) -> list[str]:
         problems = at_least(self, 1, "stride", "pixels", "batch_size", "token_grid") + at_least(self, 2, "folds")
+        problems += one_of(self, "plans", PLAN_SOURCES)
         problems += rule(bool(self.alphas) and all(a > 0 for a in self.alphas), "alphas must be > 0")
         return problems + (at_least(self, 1, "max_episodes") if self.max_episodes is not None else [])
 
@@ -85,6 +93,18 @@ def small_pixels(frames: np.ndarray, side: int) -> np.ndarray:
     return F.adaptive_avg_pool2d(batch, side).flatten(1).numpy()
 
 
+def expert_plan(dataset: EpisodeDataset, index: int, task: str, first_state: np.ndarray) -> str:
+    """Episode `index`'s recorded expert plan, its reach step saying where the object is in the first frame."""
+    recorded = dataset.episodes[index].get("plan_json")
+    if not recorded:
+        raise ValueError(
+            f"episode {index} of {dataset.root} has no recorded expert plan (plan_json): expert plans need "
+            "demonstrations recorded by `embodiedgpt control record`"
+        )
+    plan = Plan.from_dict(json.loads(recorded))
+    return format_plan(with_direction(plan, describe(task, first_state, first_state).direction))
+
+
 @torch.no_grad()
 def collect(
     extractor: FeatureExtractor,
@@ -100,11 +120,15 @@ def collect(
     rows: dict[str, list[np.ndarray]] = {name: [] for name in FEATURE_SETS}
     targets, episodes, plans = [], [], []
     count = len(dataset) if config.max_episodes is None else min(config.max_episodes, len(dataset))
-    extractor.plans(*first_frames(dataset, list(range(count)), view))  # together; the loop finds them remembered
+    if config.plans == "model":  # planned together; the loop finds them remembered
+        extractor.plans(*first_frames(dataset, list(range(count)), view))
     for index in tqdm(range(count), desc=f"probe {view}", disable=not progress):
         episode = dataset.episode(index, [view])
         frames = episode.images[view]
-        plan = extractor.plan(frames[0], episode.task)
+        if config.plans == "model":
+            plan = extractor.plan(frames[0], episode.task)
+        else:
+            plan = expert_plan(dataset, index, task, episode.environment_state[0])
         plans.append(plan)
         picked = np.arange(0, len(frames), config.stride)
         for start in range(0, len(picked), config.batch_size):

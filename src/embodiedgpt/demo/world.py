@@ -135,7 +135,7 @@ class ExpertPlanBackend:
         scene = self.scenes.get(caption)
         if is_plan:
             if scene is not None:
-                plan = with_direction(plan, "at the gripper" if scene.how_far == "at the gripper" else scene.where)
+                plan = with_direction(plan, scene.direction)
             steps = "\n".join(f"{i}. {action}" for i, action in enumerate(plan.actions, start=1))
             return f"Task: {plan.task}\nplans: {plan.plan}\nActions:\n{steps}"
         thing = plan.actions[0].args[0] if plan.actions and plan.actions[0].args else "object"

@@ -50,6 +50,11 @@ class Scene:
     how_far: str
     state: str
 
+    @property
+    def direction(self) -> str:
+        """Where a grounded plan's reach step says the object is: its place from the gripper, or at it."""
+        return "at the gripper" if self.how_far == "at the gripper" else self.where
+
     def caption(self) -> str:
         if self.how_far == "at the gripper":
             return f"the {self.thing} is at the gripper; {self.state}"
