@@ -77,6 +77,8 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
     again = run_benchmark(config, out, progress=False)  # resumes: every cell is done already
     assert again["cells"] == cells
     assert stamps == {c["folder"]: (out / c["folder"] / "result.json").stat().st_mtime_ns for c in cells}
+    wider = run_benchmark(replace(config, num_envs=2), out, progress=False)  # how cells run, not what they measure
+    assert wider["cells"] == cells and json.loads((out / "config.json").read_text())["num_envs"] == 2
     (out / cells[-1]["folder"] / "result.json").unlink()  # a cell still to run (in another process, say)
     partial = run_benchmark(config, out, progress=False, report_only=True)
     assert partial["cells"] == cells[:-1] and not (out / cells[-1]["folder"] / "result.json").exists()

@@ -47,6 +47,9 @@ from embodiedgpt.runinfo import run_environment
 
 # settings that only add cells, so a finished benchmark can be extended in place
 GROWABLE = ("tasks", "variants", "demos", "views", "seeds", "model", "caption_model", "demos_dir")
+# how cells run, not what they measure: an evaluation's resets and their results do not depend on how many envs
+# step at once (tests/test_evaluate.py), so a benchmark resumes with another number
+EXECUTION = ("num_envs",)
 EVAL_SEED = 10_000  # test resets never reuse a recording seed (those count up from 0) ...
 VALIDATION_SEED = 20_000  # ... nor the validation resets on which the checkpoint is chosen
 
@@ -208,7 +211,7 @@ def run_benchmark(
     settings = _jsonable(config)
     if (out / "config.json").is_file():
         before = json.loads((out / "config.json").read_text())
-        changed = sorted(k for k in settings if before.get(k) != settings[k] and k not in GROWABLE)
+        changed = sorted(k for k in settings if before.get(k) != settings[k] and k not in GROWABLE + EXECUTION)
         if changed:
             raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
     weights = _same_weights(out / "weights.json", _weights(config))  # checked before anything is written
