@@ -40,7 +40,7 @@ def build(root: Path) -> tuple[Path, Path]:
     return root / "model", root / "policy"
 
 
-def serve(model: str, policy: str, port: int, max_batch: int) -> None:
+def serve(model: str, policy: str, port: int, max_batch: int, http: str = "auto") -> None:
     import torch
     import uvicorn
 
@@ -51,7 +51,7 @@ def serve(model: str, policy: str, port: int, max_batch: int) -> None:
     torch.set_num_threads(1)  # the clients need the other core
     engine = Engine.from_folder(model, max_batch=max_batch, max_waiting=64)
     app = create_app(engine, actions=ActionServer(engine, policy, max_batch=max_batch, queue_size=256))
-    uvicorn.run(app, host="127.0.0.1", port=port, log_level="error")
+    uvicorn.run(app, host="127.0.0.1", port=port, log_level="error", http=http)
 
 
 def free_port() -> int:
@@ -110,6 +110,10 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=6.0)
     parser.add_argument("--clients", help="concurrent clients, comma-separated (default 1,4,16; chat 1,8)")
     parser.add_argument("--endpoint", choices=["act", "chat"], default="act")
+    parser.add_argument(
+        "--http", choices=["auto", "h11", "httptools"], default="auto",
+        help="uvicorn's HTTP parser (auto: httptools where installed, as `embodiedgpt serve` runs it)",
+    )  # fmt: skip
     args = parser.parse_args()
     counts = [int(c) for c in (args.clients or ("1,8" if args.endpoint == "chat" else "1,4,16")).split(",")]
     batched = 8 if args.endpoint == "chat" else 16
@@ -118,7 +122,8 @@ def main() -> None:
         model, policy = build(Path(tmp))
         for label, max_batch in ((f"batched ({batched})", batched), ("unbatched", 1)):
             port = free_port()
-            process = mp.get_context("spawn").Process(target=serve, args=(str(model), str(policy), port, max_batch))
+            arguments = (str(model), str(policy), port, max_batch, args.http)
+            process = mp.get_context("spawn").Process(target=serve, args=arguments)
             process.start()
             url = f"http://127.0.0.1:{port}"
             try:
@@ -133,7 +138,7 @@ def main() -> None:
             finally:
                 process.terminate()
                 process.join()
-    print(f"{args.endpoint}:")
+    print(f"{args.endpoint}, uvicorn's HTTP parser {args.http}:")
     print("| server | clients | requests/s | p50 (ms) | p99 (ms) |\n|---|---:|---:|---:|---:|")
     for label, clients, rate, p50, p99 in rows:
         print(f"| {label} | {clients} | {rate:.1f} | {p50:.1f} | {p99:.1f} |")
