@@ -446,10 +446,13 @@ class EpisodeDataset:
         table = pq.read_table(self.root / DATA_PATH.format(**location))
         return table.filter(pa_equal(table, "episode_index", row["episode_index"]))
 
-    def episode(self, index: int, cameras: Sequence[str] | None = None) -> Episode:
+    def _row(self, index: int) -> dict[str, Any]:
         if not 0 <= index < len(self):
             raise IndexError(f"episode {index}: the dataset has {len(self)} episodes")
-        row = self.episodes[index]
+        return self.episodes[index]
+
+    def episode(self, index: int, cameras: Sequence[str] | None = None) -> Episode:
+        row = self._row(index)
         table = self.frames(index)
 
         def vectors(key: str, width: int) -> np.ndarray:
@@ -475,9 +478,7 @@ class EpisodeDataset:
 
     def first_frame(self, index: int, camera: str) -> tuple[np.ndarray, str]:
         """An episode's first frame and its task, decoding its video only up to that frame."""
-        if not 0 <= index < len(self):
-            raise IndexError(f"episode {index}: the dataset has {len(self)} episodes")
-        row = self.episodes[index]
+        row = self._row(index)
         return self._video_frames(row, camera, count=1)[0], row["tasks"][0]
 
     def _video_frames(self, row: dict[str, Any], camera: str, count: int | None = None) -> np.ndarray:

@@ -95,10 +95,10 @@ def with_direction(plan: Plan, where: str) -> Plan:
     """The plan with its reach step saying where its object is from the gripper (`where`: envs.grounding's
     words, e.g. "to the left and lower", or "at the gripper"); a plan without a reach step is returned as it is."""
     reach = next((a for a in plan.actions if a.verb == "reach" and a.args), None)
-    phrase = PHRASES["reach"].format(reach.args[0]) if reach else ""
-    if not phrase or phrase.lower() not in plan.plan.lower():
+    phrase = PHRASES["reach"].format(reach.args[0]).lower() if reach else ""
+    start = plan.plan.lower().find(phrase) if phrase else -1
+    if start < 0:
         return plan
-    start = plan.plan.lower().index(phrase.lower())
     end = start + len(phrase)
     return replace(plan, plan=f"{plan.plan[:end]} ({where}){plan.plan[end:]}")
 
