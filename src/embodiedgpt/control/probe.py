@@ -40,10 +40,10 @@ from tqdm import tqdm
 from embodiedgpt.configuration import Config, at_least, one_of, rule
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.data.lerobot import EpisodeDataset, first_frames
-from embodiedgpt.envs.expert_plans import with_direction
-from embodiedgpt.envs.grounding import describe, positions
+from embodiedgpt.envs.expert_plans import grounded_on
+from embodiedgpt.envs.grounding import positions
 from embodiedgpt.fileio import write_text_atomic
-from embodiedgpt.processing.plan_format import Plan, format_plan
+from embodiedgpt.processing.plan_format import format_plan
 
 TARGETS = ("offset x", "offset y", "offset z", "object moved")
 FEATURE_SETS = ("z_instance + plan", "z_instance, no text", "visual tokens", "z_global", "pixels")
@@ -95,14 +95,7 @@ def small_pixels(frames: np.ndarray, side: int) -> np.ndarray:
 
 def expert_plan(dataset: EpisodeDataset, index: int, task: str, first_state: np.ndarray) -> str:
     """Episode `index`'s recorded expert plan, its reach step saying where the object is in the first frame."""
-    recorded = dataset.episodes[index].get("plan_json")
-    if not recorded:
-        raise ValueError(
-            f"episode {index} of {dataset.root} has no recorded expert plan (plan_json): expert plans need "
-            "demonstrations recorded by `embodiedgpt control record`"
-        )
-    plan = Plan.from_dict(json.loads(recorded))
-    return format_plan(with_direction(plan, describe(task, first_state, first_state).direction))
+    return format_plan(grounded_on(dataset.recorded_plan(index), task, first_state))
 
 
 @torch.no_grad()

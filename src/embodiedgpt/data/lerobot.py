@@ -30,6 +30,7 @@ import numpy as np
 from embodiedgpt.data.episode_stats import aggregate, flatten, image_stats, to_json, unflatten, vector_stats
 from embodiedgpt.fileio import atomic_write, temporary_sibling, write_text_atomic
 from embodiedgpt.keys import ACTION, NEXT_SUCCESS, OBS_ENV_STATE, OBS_STATE, image_key
+from embodiedgpt.processing.plan_format import Plan
 from embodiedgpt.processing.video import VideoWriter, decode_video
 
 CODEBASE_VERSION = "v3.0"
@@ -480,6 +481,16 @@ class EpisodeDataset:
         """An episode's first frame and its task, decoding its video only up to that frame."""
         row = self._row(index)
         return self._video_frames(row, camera, count=1)[0], row["tasks"][0]
+
+    def recorded_plan(self, index: int) -> Plan:
+        """The expert plan `embodiedgpt control record` stored with the episode (`plan_json`)."""
+        recorded = self._row(index).get("plan_json")
+        if not recorded:
+            raise ValueError(
+                f"episode {index} of {self.root} has no recorded expert plan (plan_json): expert plans come with "
+                "demonstrations recorded by `embodiedgpt control record`"
+            )
+        return Plan.from_dict(json.loads(recorded))
 
     def _video_frames(self, row: dict[str, Any], camera: str, count: int | None = None) -> np.ndarray:
         """The episode's frames of `camera` (with `count`, its first `count`)."""

@@ -36,6 +36,7 @@ from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.demo.world import (
     ExpertPlanBackend,
+    GroundedRows,
     Narrations,
     grounded_frames,
     grounded_narrations,
@@ -68,6 +69,7 @@ class DemoConfig(Config):
     narration_moments: int = 1  # > 1: that many grounded narrations (and clips) per video, through the builders
     grounding_questions: int = 60  # held-out grounded questions asked after training
     former_only: float = 0.0  # the share of grounded and EgoVQA questions only the former reads (`DataSource`)
+    plan_queries: bool = False  # train on grounded frames whose question is the episode's plan (`grounded_frames`)
     probe_stride: int = 8
     probe_episodes: int = 15  # per task
     workers: int = 1  # control cells at once (spawned processes; on 2 cores 2 workers were no faster)
@@ -138,7 +140,8 @@ SCALES: dict[str, DemoConfig] = {
         tasks=("drawer-open-v3", "button-press-topdown-v3"),
         episodes=3,
         narration_moments=2,
-        former_only=0.5,  # the CI test's scale runs that path too
+        former_only=0.5,  # the CI test's scale runs that path too, and the plan queries'
+        plan_queries=True,
         held_out=1,
         size=32,
         model_preset="tiny",
@@ -273,18 +276,17 @@ class Demo:
             ("train", range(c.episodes - c.held_out)),
             ("heldout", range(c.episodes - c.held_out, c.episodes)),
         ):
-            captions, questions = [], []
+            rows = GroundedRows()
             for task in c.tasks:
                 for view in c.views:  # grounded frames from every recorded view
-                    rows = grounded_frames(EpisodeDataset(self.out / "demos" / task), task, episodes, view,
-                                           c.grounding_stride, world / "grounded" / "images")  # fmt: skip
-                    captions += rows[0]
-                    questions += rows[1]
-            write_text_atomic(
-                world / "grounded" / f"captions_{split}.jsonl", "".join(json.dumps(r) + "\n" for r in captions)
-            )
-            write_text_atomic(world / "grounded" / f"questions_{split}.json", json.dumps(questions) + "\n")
-            counts[split] = {"frames": len(captions), "questions": len(questions)}
+                    rows.extend(grounded_frames(EpisodeDataset(self.out / "demos" / task), task, episodes, view,
+                                                c.grounding_stride, world / "grounded" / "images"))  # fmt: skip
+            grounded = world / "grounded"
+            lines = "".join(json.dumps(row) + "\n" for row in rows.captions)
+            write_text_atomic(grounded / f"captions_{split}.jsonl", lines)
+            write_text_atomic(grounded / f"questions_{split}.json", json.dumps(rows.questions) + "\n")
+            write_text_atomic(grounded / f"plan_queries_{split}.json", json.dumps(rows.plan_queries) + "\n")
+            counts[split] = {"frames": len(rows.captions), "questions": len(rows.questions)}
         return {"builds": manifests, "grounded": counts}
 
     def _train(self, results: dict[str, Any]) -> dict[str, Any]:
@@ -295,6 +297,9 @@ class Demo:
         images, former_only = f"root={world / 'grounded' / 'images'}", f"former_only={c.former_only:g}"
         questions = f"llava:{world / 'grounded' / 'questions_train.json'},{images},{former_only}"
         captions = f"image-text:{world / 'grounded' / 'captions_train.jsonl'},{images}"
+        # the plan queries only the former reads (former_only=1): the LLM must find the scene in its queries
+        plan_queries = [f"llava:{world / 'grounded' / 'plan_queries_train.json'},{images},former_only=1"]
+        plan_queries = plan_queries if c.plan_queries else []
         common: dict[str, Any] = {
             "batch_size": c.batch_size,
             "micro_batch_size": c.batch_size,
@@ -311,7 +316,7 @@ class Demo:
             out=str(train_dir / "captions"),
             preset=c.model_preset,
             model=dict(c.model_overrides),
-            data=[captions, questions],
+            data=[captions, questions, *plan_queries],
             steps=c.caption_steps,
             extra_trainable=["vision", "language_model"],
             **common,
@@ -326,6 +331,7 @@ class Demo:
                 f"egocot-shards:{world / 'egovqa_train'},weight=0.5,{former_only}",
                 f"{questions},weight=0.15",
                 f"{captions},weight=0.15",
+                *(f"{source},weight=0.15" for source in plan_queries),
             ],
             steps=c.plan_steps,
             extra_trainable=["vision", "language_model"],  # the former keeps its stage-1 reading, as in the paper

@@ -15,7 +15,8 @@ demo's training data comes out of the same builder code path as the real dataset
                                   questions (where, how far, what state), so every answer says what was so
     grounded/                      frames from every few steps of each episode, captioned and questioned from the
                                   simulator's state (envs/grounding.py): where the object is relative to the
-                                  gripper, how far, and its state; the image-text and LLaVA formats of stage 1
+                                  gripper, how far, and its state; the image-text and LLaVA formats of stage 1;
+                                  and plan queries: the episode's grounded expert plan, answered with the scene
 """
 
 from __future__ import annotations
@@ -23,17 +24,18 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
 from embodiedgpt.data.lerobot import EpisodeDataset
-from embodiedgpt.envs.expert_plans import with_direction
+from embodiedgpt.envs.expert_plans import grounded_on, with_direction
 from embodiedgpt.envs.grounding import Scene, describe
 from embodiedgpt.fileio import write_text_atomic
 from embodiedgpt.llm_client import Messages, Sampling
-from embodiedgpt.processing.plan_format import Plan
+from embodiedgpt.processing.plan_format import Plan, format_plan
 from embodiedgpt.processing.prompts import EGOCOT_PROMPT
 from embodiedgpt.processing.video import VideoWriter
 
@@ -106,7 +108,7 @@ def write_narrations(entries: Sequence[tuple[str, Narrations]], path: Path) -> N
 
 def recorded_plans(dataset: EpisodeDataset) -> list[Plan]:
     """The expert plan of every episode, as the recorder stored it."""
-    return [Plan.from_dict(json.loads(row["plan_json"])) for row in dataset.episodes]
+    return [dataset.recorded_plan(i) for i in range(len(dataset))]
 
 
 class ExpertPlanBackend:
@@ -147,24 +149,45 @@ class ExpertPlanBackend:
         return "\n".join(f"question: {q}\nanswer: {a}" for q, a in pairs)
 
 
+@dataclass
+class GroundedRows:
+    """The grounded frames of some episodes, in stage 1's formats."""
+
+    captions: list[dict[str, str]] = field(default_factory=list)  # image-text rows
+    questions: list[dict[str, object]] = field(default_factory=list)  # LLaVA rows: one question each
+    plan_queries: list[dict[str, object]] = field(default_factory=list)  # LLaVA rows: the plan, then the scene
+
+    def extend(self, other: GroundedRows) -> None:
+        self.captions += other.captions
+        self.questions += other.questions
+        self.plan_queries += other.plan_queries
+
+
 def grounded_frames(
     dataset: EpisodeDataset, task: str, episodes: Sequence[int], camera: str, stride: int, out: Path
-) -> tuple[list[dict[str, str]], list[dict[str, object]]]:
-    """Every `stride`-th frame of `episodes` as a PNG in `out`, with (image-text rows: a caption that says where
-    the object is and in what state) and (LLaVA rows: one question-answer turn about it)."""
+) -> GroundedRows:
+    """Every `stride`-th frame of `episodes` as a PNG in `out`, with a caption that says where the object is and
+    in what state, one question-answer turn per question of its scene, and a plan query: the episode's expert
+    plan grounded on its first frame (the text the former reads in the control loop) answered with the frame's
+    scene, so that the former learns to read a plan as a question about the scene."""
     out.mkdir(parents=True, exist_ok=True)
-    captions: list[dict[str, str]] = []
-    questions: list[dict[str, object]] = []
+    rows = GroundedRows()
     for index in episodes:
         episode = dataset.episode(index, [camera])
         frames, states = episode.images[camera], episode.environment_state
+        plan = format_plan(grounded_on(dataset.recorded_plan(index), task, states[0]))
         for t in range(0, len(frames), stride):
             name = f"{video_uid(task, index)}_{camera}_{t:04d}.png"
             if not (out / name).is_file():
                 Image.fromarray(frames[t]).save(out / name)
             scene = describe(task, states[t], states[0])
-            captions.append({"image": name, "caption": f"a robot arm about to {episode.task}; {scene.caption()}"})
+            caption = scene.caption()
+            rows.captions.append({"image": name, "caption": f"a robot arm about to {episode.task}; {caption}"})
             for k, (question, answer) in enumerate(scene.questions()):
-                turns = [{"from": "human", "value": f"<image>\n{question}"}, {"from": "gpt", "value": answer}]
-                questions.append({"id": f"{name}#{k}", "image": name, "conversations": turns})
-    return captions, questions
+                rows.questions.append({"id": f"{name}#{k}", "image": name, "conversations": _turn(question, answer)})
+            rows.plan_queries.append({"id": f"{name}#plan", "image": name, "conversations": _turn(plan, caption)})
+    return rows
+
+
+def _turn(question: str, answer: str) -> list[dict[str, str]]:
+    return [{"from": "human", "value": f"<image>\n{question}"}, {"from": "gpt", "value": answer}]

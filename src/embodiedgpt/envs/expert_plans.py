@@ -13,6 +13,9 @@ import re
 from collections.abc import Sequence
 from dataclasses import replace
 
+import numpy as np
+
+from embodiedgpt.envs.grounding import describe
 from embodiedgpt.processing.plan_format import Action, Plan
 
 # The objects each task's actions are about: (the thing handled, where it goes or what it acts on).
@@ -101,6 +104,12 @@ def with_direction(plan: Plan, where: str) -> Plan:
         return plan
     end = start + len(phrase)
     return replace(plan, plan=f"{plan.plan[:end]} ({where}){plan.plan[end:]}")
+
+
+def grounded_on(plan: Plan, task: str, state: np.ndarray) -> Plan:
+    """The plan with its reach step saying where `task`'s object is from the gripper in environment `state`
+    (what a planner that is never wrong would say of that moment)."""
+    return with_direction(plan, describe(task, state, state).direction)
 
 
 def plan_direction(text: str) -> str | None:
