@@ -91,6 +91,10 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     whole = grounding["accuracy"]["Caption, whole"]
     assert whole <= grounding["accuracy"]["Caption, the scene part"] or whole == 0  # a whole match has its scene
     assert f"| Caption, whole | {grounding['count']['Caption, whole']} | {100 * whole:.1f} % |" in report
+    pooled = summary["probe"]["all tasks, one probe"]  # both tasks' frames in one probe
+    assert pooled["episodes"] == sum(summary["probe"]["tasks"][t]["episodes"] for t in summary["probe"]["tasks"])
+    x_axis = pooled["z_instance + plan"]["r2"]["offset x"]
+    assert f"| all tasks, one probe | z_instance + plan | {x_axis:.2f} |" in report
     kept = [json.loads(line) for kind in ("vqa", "captions") for line in (out / f"plans/grounding_{kind}.jsonl").open()]
     assert len(kept) == sum(
         grounding["count"][kind] for kind in ("Where is", "How far", "What state", "Caption, whole")

@@ -13,6 +13,7 @@ from embodiedgpt.control.probe import (
     FEATURE_SETS,
     TARGETS,
     ProbeConfig,
+    ProbeData,
     cross_validated_r2,
     expert_plan,
     plan_effect,
@@ -64,6 +65,29 @@ def test_the_plan_effect_tells_a_shift_and_scale_from_new_information():
     assert plan_effect(constant, without[:, :2] * 2)["affine_r2"] == pytest.approx(1.0)
 
 
+def test_the_pooled_probe_keeps_every_tasks_episodes_apart_and_rewards_what_names_the_task():
+    rng = np.random.default_rng(0)
+
+    def task(offset: float, episodes: int, named: int) -> ProbeData:
+        index = np.repeat(np.arange(episodes), 6)
+        scene = rng.normal(size=(len(index), 2))  # what every task's frames show alike
+        target = scene[:, :1] + offset  # the object of this task: the same scene, its own place
+        text = np.zeros((len(index), 2))
+        text[:, named] = 1.0  # a plan names the task
+        features = {"with text": np.concatenate([scene, text], 1), "scene": scene}
+        return ProbeData(features, target, index, [f"plan {named}"] * episodes)
+
+    first, second = task(-2.0, 6, 0), task(2.0, 5, 1)
+    pooled = ProbeData.pooled([first, second])
+    np.testing.assert_array_equal(pooled.episodes, np.concatenate([first.episodes, second.episodes + 6]))
+    np.testing.assert_array_equal(pooled.targets, np.concatenate([first.targets, second.targets]))
+    assert pooled.features["scene"].shape == (66, 2) and pooled.plans == ["plan 0"] * 6 + ["plan 1"] * 5
+    config = ProbeConfig(folds=5, alphas=(1e-4,))
+    with_text, _ = cross_validated_r2(pooled.features["with text"], pooled.targets, pooled.episodes, config)
+    scene_only, _ = cross_validated_r2(pooled.features["scene"], pooled.targets, pooled.episodes, config)
+    assert with_text[0] > 0.99 and scene_only[0] < 0.3  # without the task's name the offset is a guess
+
+
 @pytest.mark.slow
 def test_visual_tokens_keep_cls_and_pool_the_patch_grid():
     import torch
@@ -96,6 +120,7 @@ def test_probe_command_end_to_end(model, tmp_path, capsys):
     for name in FEATURE_SETS:
         assert set(result[name]["r2"]) == set(TARGETS) and all(np.isfinite(list(result[name]["r2"].values())))
     assert result["pixels"]["dim"] == 8 * 8 * 3
+    assert "all tasks, one probe" not in report  # one task: nothing to pool
     assert 0.0 <= result["plan_effect"]["affine_r2"] <= 1.0 + 1e-9
     assert (tmp_path / "probe/probe.png").stat().st_size > 1000
     out = capsys.readouterr().out

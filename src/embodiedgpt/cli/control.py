@@ -56,7 +56,7 @@ def cmd_control_probe(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from embodiedgpt.control.policy import EmbodiedGPTPolicyConfig, build_extractor
-    from embodiedgpt.control.probe import ProbeConfig, probe_table, run_probe
+    from embodiedgpt.control.probe import ProbeConfig, report_table, run_probe
     from embodiedgpt.data.lerobot import EpisodeDataset
     from embodiedgpt.models.policy_networks import NetworkConfig
 
@@ -74,7 +74,7 @@ def cmd_control_probe(args: argparse.Namespace) -> int:
         plan_tokens=args.plan_tokens, model=args.model,
     )  # fmt: skip
     report = run_probe(build_extractor(policy), datasets, args.view, config, args.out, progress=not args.quiet)
-    print(probe_table(report["tasks"]))
+    print(report_table(report))
     print(f"results {args.out}/probe.json; table {args.out}/probe.md; chart {args.out}/probe.png")
     return 0
 

@@ -48,6 +48,9 @@ from embodiedgpt.processing.plan_format import format_plan
 TARGETS = ("offset x", "offset y", "offset z", "object moved")
 FEATURE_SETS = ("z_instance + plan", "z_instance, no text", "visual tokens", "z_global", "pixels")
 PLAN_SOURCES = ("model", "expert")
+# one probe for the frames of every task, each row's target its own task's object: in one scene with several
+# tasks (the kitchen's five) only the plan says which object the row is about
+POOLED = "all tasks, one probe"
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,18 @@ class ProbeData:
     targets: np.ndarray  # (N, len(TARGETS))
     episodes: np.ndarray  # (N,)
     plans: list[str] = field(default_factory=list)
+
+    @staticmethod
+    def pooled(tasks: Sequence[ProbeData]) -> ProbeData:
+        """Every task's rows as one probe's: each row's target is its own task's object, and its episodes keep
+        their folds apart (numbered anew across tasks)."""
+        offsets = np.cumsum([0] + [int(d.episodes.max()) + 1 for d in tasks[:-1]])
+        return ProbeData(
+            {name: np.concatenate([d.features[name] for d in tasks]) for name in tasks[0].features},
+            np.concatenate([d.targets for d in tasks]),
+            np.concatenate([d.episodes + offset for d, offset in zip(tasks, offsets, strict=True)]),
+            [plan for d in tasks for plan in d.plans],
+        )
 
 
 def targets_of(task: str, environment_state: np.ndarray) -> np.ndarray:
@@ -244,7 +259,8 @@ def plot_probe(results: dict[str, dict[str, Any]], path: Path) -> None:
             values = [max(results[t][name]["r2"][target], -0.2) for t in tasks]
             ax.bar(np.arange(len(tasks)) + k * width, values, width, label=name)
         ax.set_title(target)
-        ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, [t.removesuffix("-v3") for t in tasks], fontsize=7)
+        labels = [t.removesuffix("-v3") for t in tasks]
+        ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, labels, fontsize=7, rotation=30, ha="right")
         ax.axhline(0, color="black", linewidth=0.5)
     axes[0, 0].set_ylabel("held-out R^2")
     axes[0, -1].legend(fontsize=7)
@@ -264,15 +280,27 @@ def run_probe(
     """The probe on every task; writes probe.json, probe.md and probe.png to `out`."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results = {}
+    results, collected = {}, []
     for task, dataset in datasets.items():
         data = collect(extractor, task, dataset, view, config, progress)
         results[task] = probe_task(data, config) | {"plans": data.plans[:3]}
+        collected.append(data)
     report = {"view": view, "config": config.to_dict(), "targets": list(TARGETS), "tasks": results}
+    if len(collected) > 1:
+        report[POOLED] = probe_task(ProbeData.pooled(collected), config)
     write_text_atomic(out / "probe.json", json.dumps(report, indent=2) + "\n")
-    write_text_atomic(out / "probe.md", probe_table(results) + "\n")
-    plot_probe(results, out / "probe.png")
+    write_text_atomic(out / "probe.md", report_table(report) + "\n")
+    plot_probe(with_pooled(report), out / "probe.png")
     return report
+
+
+def with_pooled(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The report's tasks and, where there were several, the one probe over all of them."""
+    return report["tasks"] | ({POOLED: report[POOLED]} if POOLED in report else {})
+
+
+def report_table(report: dict[str, Any]) -> str:
+    return probe_table(with_pooled(report))
 
 
 def summary(results: dict[str, dict[str, Any]], names: Sequence[str] = FEATURE_SETS) -> dict[str, float]:

@@ -108,10 +108,10 @@ def write_report(results: dict[str, Any], config: Any, out: Path) -> dict[str, A
     ]
     probe_lines = []
     if "probe" in results:
-        from embodiedgpt.control.probe import probe_table
+        from embodiedgpt.control.probe import report_table
 
         means = ", ".join(f"{name} {value:.2f}" for name, value in results["probe"]["summary"].items())
-        probe_lines = [probe_table(results["probe"]["tasks"]), "", f"Mean R^2 over tasks and targets: {means}."]
+        probe_lines = [report_table(results["probe"]), "", f"Mean R^2 over tasks and targets: {means}."]
     lines = [
         "# EmbodiedGPT demo report",
         "",

@@ -438,7 +438,7 @@ class Demo:
 
     def _probe(self, results: dict[str, Any]) -> dict[str, Any]:
         from embodiedgpt.control.policy import EmbodiedGPTPolicyConfig, build_extractor
-        from embodiedgpt.control.probe import ProbeConfig, run_probe, summary
+        from embodiedgpt.control.probe import POOLED, ProbeConfig, run_probe, summary
         from embodiedgpt.models.policy_networks import NetworkConfig
 
         c = self.config
@@ -450,7 +450,8 @@ class Demo:
         datasets = {task: EpisodeDataset(self.out / "demos" / task) for task in c.tasks}
         config = ProbeConfig(stride=c.probe_stride, max_episodes=min(c.probe_episodes, c.episodes))
         report = run_probe(build_extractor(policy), datasets, c.control_view, config, self.out / "probe", self.progress)
-        return {"tasks": report["tasks"], "summary": summary(report["tasks"])}
+        pooled = {POOLED: report[POOLED]} if POOLED in report else {}
+        return {"tasks": report["tasks"], "summary": summary(report["tasks"]), **pooled}
 
     def _control(self, results: dict[str, Any]) -> dict[str, Any]:
         from embodiedgpt.control.benchmark import BenchmarkConfig, run_benchmark
