@@ -72,7 +72,7 @@ def test_tiny_demo_runs_every_phase_and_reports_its_own_numbers(tmp_path, capsys
     assert any("relative to the gripper" in json.dumps(row) for row in questions)  # the scene's own questions
     assert (out / "model/config.json").is_file() and list((out / "world/egocot_train/clips").glob("*.npy"))
     sources = json.loads((out / "train/captions/run.json").read_text())["data"]
-    plan_queries = next(s for s in sources if "plan_queries_train.json" in s["source"])
+    plan_queries = next(s for s in sources if "plan_queries_grounded_train.json" in s["source"])
     assert "former_only=1" in plan_queries["source"]  # the LLM reads no plan: the former must carry the scene
     assert plan_queries["records"] == summary["egocot"]["grounded"]["train"]["frames"]  # one per grounded frame
     assert all(len(losses) > 1 for losses in summary["train"]["train_loss"].values())

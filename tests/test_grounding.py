@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from embodiedgpt.envs import make_env, make_expert
-from embodiedgpt.envs.expert_plans import with_direction
+from embodiedgpt.envs.expert_plans import plan_direction, with_direction
 from embodiedgpt.envs.grounding import KITCHEN_STATES, describe, positions
 from embodiedgpt.envs.kitchen import GRIPPER_SITE, kitchen_task
 from embodiedgpt.keys import OBS_ENV_STATE
@@ -72,14 +72,16 @@ def test_a_kitchen_recording_gives_grounded_narrations_frames_and_questions(tmp_
     assert len(rows.questions) == 3 * len(captions) and (tmp_path / "images" / captions[0]["image"]).is_file()
     assert captions[0]["caption"].startswith("a robot arm about to turn on the light switch; the light switch is far")
     # a plan query per frame: the episode's plan grounded on its first frame, answered with the frame's scene
-    assert [row["image"] for row in rows.plan_queries] == [row["image"] for row in captions]
     first_scene = describe("light-switch", states[0], states[0])
-    plan = format_plan(with_direction(dataset.recorded_plan(0), first_scene.direction))
-    for row, caption in zip(rows.plan_queries, captions, strict=True):
-        question, answer = row["conversations"]
-        assert question == {"from": "human", "value": f"<image>\n{plan}"}
-        assert answer["from"] == "gpt" and caption["caption"].endswith("; " + answer["value"])
-    assert f"({first_scene.direction})" in plan
+    plans = {"grounded": format_plan(with_direction(dataset.recorded_plan(0), first_scene.direction)),
+             "plain": format_plan(dataset.recorded_plan(0))}  # fmt: skip
+    assert f"({first_scene.direction})" in plans["grounded"] and plan_direction(plans["plain"]) is None
+    for kind, plan in plans.items():
+        assert [row["image"] for row in rows.plan_queries[kind]] == [row["image"] for row in captions]
+        for row, caption in zip(rows.plan_queries[kind], captions, strict=True):
+            question, answer = row["conversations"]
+            assert question == {"from": "human", "value": f"<image>\n{plan}"}
+            assert answer["from"] == "gpt" and caption["caption"].endswith("; " + answer["value"])
 
 
 def test_the_kitchen_demo_is_one_policy_for_the_five_tasks_seen_from_one_view():

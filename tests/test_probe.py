@@ -23,6 +23,7 @@ from embodiedgpt.control.probe import (
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.envs.expert_plans import plan_direction
 from embodiedgpt.envs.grounding import describe
+from embodiedgpt.processing.plan_format import format_plan
 
 
 def test_targets_are_the_offset_to_the_object_and_its_travel():
@@ -137,6 +138,10 @@ def test_probe_command_end_to_end(model, tmp_path, capsys):
         where = describe("drawer-open-v3", first, first).direction
         assert text.startswith("Task: open the drawer") and plan_direction(text) == where
         assert text == expert_plan(dataset, index, "drawer-open-v3", first)
+    assert main([*args[:-3], "--plans", "recorded", "--out", str(tmp_path / "recorded"), "--quiet"]) == 0
+    recorded = json.loads((tmp_path / "recorded/probe.json").read_text())["tasks"]["drawer-open-v3"]["plans"]
+    assert recorded == [format_plan(dataset.recorded_plan(i)) for i in range(len(recorded))]
+    assert all(plan_direction(text) is None for text in recorded)  # the plans as recorded name no direction
     dataset.episodes[0].pop("plan_json")
     with pytest.raises(ValueError, match=r"episode 0 of .* has no recorded expert plan"):
         expert_plan(dataset, 0, "drawer-open-v3", first)

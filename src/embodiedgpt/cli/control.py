@@ -100,8 +100,9 @@ def register(sub: Any) -> None:
     probe.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
     probe.add_argument("--plan-tokens", type=int, default=128)
     probe.add_argument(
-        "--plans", choices=["model", "expert"],
-        help="what z_instance + plan reads: the model's plans (default) or the recorded expert plans, grounded",
+        "--plans", choices=["model", "expert", "recorded"],
+        help="what z_instance + plan reads: the model's plans (default), the recorded expert plans grounded on each "
+        "first frame (expert), or as recorded (recorded)",
     )  # fmt: skip
     probe.add_argument("--out", default="runs/probe")
     probe.add_argument("--quiet", action="store_true")

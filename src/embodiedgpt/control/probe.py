@@ -7,7 +7,8 @@ pulled, a button pressed), read from the privileged environment state. The featu
     z_instance + plan     the Embodied-former's queries reading the model's plan (the embodiedgpt variant);
                           with `plans = "expert"` the episode's recorded expert plan instead, its reach step
                           grounded on the first frame's state (what a planner that is always right would say:
-                          whether the former can carry a plan's words into its queries at all)
+                          whether the former can carry a plan's words into its queries at all); with
+                          `plans = "recorded"` that plan as recorded, without the direction
     z_instance, no text   the same queries without text (no-closed-loop)
     visual tokens         the frozen ViT's tokens the former reads, flattened: what the queries could take (the
                           patch grid average-pooled to at most `token_grid` per side, so that a ViT-g's
@@ -47,7 +48,7 @@ from embodiedgpt.processing.plan_format import format_plan
 
 TARGETS = ("offset x", "offset y", "offset z", "object moved")
 FEATURE_SETS = ("z_instance + plan", "z_instance, no text", "visual tokens", "z_global", "pixels")
-PLAN_SOURCES = ("model", "expert")
+PLAN_SOURCES = ("model", "expert", "recorded")
 # one probe for the frames of every task, each row's target its own task's object: in one scene with several
 # tasks (the kitchen's five) only the plan says which object the row is about
 POOLED = "all tasks, one probe"
@@ -63,7 +64,7 @@ class ProbeConfig(Config):
     max_episodes: int | None = None  # per task; None: all
     batch_size: int = 32
     token_grid: int = 8  # the visual tokens' patch grid pooled to at most this many a side
-    plans: str = "model"  # or "expert": the recorded expert plans, grounded on each episode's first frame
+    plans: str = "model"  # "expert": the recorded expert plans grounded on each episode's first frame; "recorded"
 
     def problems(self) -> list[str]:
         problems = at_least(self, 1, "stride", "pixels", "batch_size", "token_grid") + at_least(self, 2, "folds")
@@ -135,8 +136,10 @@ def collect(
         frames = episode.images[view]
         if config.plans == "model":
             plan = extractor.plan(frames[0], episode.task)
-        else:
+        elif config.plans == "expert":
             plan = expert_plan(dataset, index, task, episode.environment_state[0])
+        else:
+            plan = format_plan(dataset.recorded_plan(index))
         plans.append(plan)
         picked = np.arange(0, len(frames), config.stride)
         for start in range(0, len(picked), config.batch_size):

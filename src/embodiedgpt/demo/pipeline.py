@@ -35,6 +35,7 @@ from embodiedgpt.control.bc import BCConfig
 from embodiedgpt.control.record import RecordConfig, record
 from embodiedgpt.data.lerobot import EpisodeDataset
 from embodiedgpt.demo.world import (
+    PLAN_QUERIES,
     ExpertPlanBackend,
     GroundedRows,
     Narrations,
@@ -69,7 +70,7 @@ class DemoConfig(Config):
     narration_moments: int = 1  # > 1: that many grounded narrations (and clips) per video, through the builders
     grounding_questions: int = 60  # held-out grounded questions asked after training
     former_only: float = 0.0  # the share of grounded and EgoVQA questions only the former reads (`DataSource`)
-    plan_queries: bool = False  # train on grounded frames whose question is the episode's plan (`grounded_frames`)
+    plan_queries: str = "off"  # or a PLAN_QUERIES kind: train on grounded frames asked with the episode's plan
     probe_stride: int = 8
     probe_episodes: int = 15  # per task
     workers: int = 1  # control cells at once (spawned processes; on 2 cores 2 workers were no faster)
@@ -111,7 +112,7 @@ class DemoConfig(Config):
                   "workers", "narration_moments")  # fmt: skip
         problems += at_least(self, 1, *counts) + at_least(self, 8, "size", "resnet_size") + greater_than(self, 0, "lr")
         problems += one_of(self, "precision", ("fp32", "bf16")) + seed_range(self)
-        problems += share(self, "former_only")
+        problems += share(self, "former_only") + one_of(self, "plan_queries", ("off", *PLAN_QUERIES))
         problems += one_of(self, "suite", ("metaworld", "kitchen"))
         if self.horizon is not None:
             problems += at_least(self, 1, "horizon")
@@ -141,7 +142,7 @@ SCALES: dict[str, DemoConfig] = {
         episodes=3,
         narration_moments=2,
         former_only=0.5,  # the CI test's scale runs that path too, and the plan queries'
-        plan_queries=True,
+        plan_queries="grounded",
         held_out=1,
         size=32,
         model_preset="tiny",
@@ -285,7 +286,8 @@ class Demo:
             lines = "".join(json.dumps(row) + "\n" for row in rows.captions)
             write_text_atomic(grounded / f"captions_{split}.jsonl", lines)
             write_text_atomic(grounded / f"questions_{split}.json", json.dumps(rows.questions) + "\n")
-            write_text_atomic(grounded / f"plan_queries_{split}.json", json.dumps(rows.plan_queries) + "\n")
+            for which, queries in rows.plan_queries.items():
+                write_text_atomic(grounded / f"plan_queries_{which}_{split}.json", json.dumps(queries) + "\n")
             counts[split] = {"frames": len(rows.captions), "questions": len(rows.questions)}
         return {"builds": manifests, "grounded": counts}
 
@@ -298,8 +300,8 @@ class Demo:
         questions = f"llava:{world / 'grounded' / 'questions_train.json'},{images},{former_only}"
         captions = f"image-text:{world / 'grounded' / 'captions_train.jsonl'},{images}"
         # the plan queries only the former reads (former_only=1): the LLM must find the scene in its queries
-        plan_queries = [f"llava:{world / 'grounded' / 'plan_queries_train.json'},{images},former_only=1"]
-        plan_queries = plan_queries if c.plan_queries else []
+        plan_file = world / "grounded" / f"plan_queries_{c.plan_queries}_train.json"
+        plan_queries = [f"llava:{plan_file},{images},former_only=1"] if c.plan_queries != "off" else []
         common: dict[str, Any] = {
             "batch_size": c.batch_size,
             "micro_batch_size": c.batch_size,

@@ -149,33 +149,41 @@ class ExpertPlanBackend:
         return "\n".join(f"question: {q}\nanswer: {a}" for q, a in pairs)
 
 
+# the plan queries' plans: the episode's plan with its reach step grounded on the first frame ("(to the left)"),
+# or as recorded (no direction: the former cannot copy the answer from the words)
+PLAN_QUERIES = ("grounded", "plain")
+
+
 @dataclass
 class GroundedRows:
     """The grounded frames of some episodes, in stage 1's formats."""
 
     captions: list[dict[str, str]] = field(default_factory=list)  # image-text rows
     questions: list[dict[str, object]] = field(default_factory=list)  # LLaVA rows: one question each
-    plan_queries: list[dict[str, object]] = field(default_factory=list)  # LLaVA rows: the plan, then the scene
+    # LLaVA rows: the episode's plan, answered with the frame's scene; per PLAN_QUERIES kind
+    plan_queries: dict[str, list[dict[str, object]]] = field(default_factory=lambda: {k: [] for k in PLAN_QUERIES})
 
     def extend(self, other: GroundedRows) -> None:
         self.captions += other.captions
         self.questions += other.questions
-        self.plan_queries += other.plan_queries
+        for kind, rows in other.plan_queries.items():
+            self.plan_queries[kind] += rows
 
 
 def grounded_frames(
     dataset: EpisodeDataset, task: str, episodes: Sequence[int], camera: str, stride: int, out: Path
 ) -> GroundedRows:
     """Every `stride`-th frame of `episodes` as a PNG in `out`, with a caption that says where the object is and
-    in what state, one question-answer turn per question of its scene, and a plan query: the episode's expert
-    plan grounded on its first frame (the text the former reads in the control loop) answered with the frame's
-    scene, so that the former learns to read a plan as a question about the scene."""
+    in what state, one question-answer turn per question of its scene, and plan queries: the episode's expert
+    plan (the text the former reads in the control loop), grounded on its first frame or as recorded, answered
+    with the frame's scene, so that the former learns to read a plan as a question about the scene."""
     out.mkdir(parents=True, exist_ok=True)
     rows = GroundedRows()
     for index in episodes:
         episode = dataset.episode(index, [camera])
         frames, states = episode.images[camera], episode.environment_state
-        plan = format_plan(grounded_on(dataset.recorded_plan(index), task, states[0]))
+        recorded = dataset.recorded_plan(index)
+        plans = {"grounded": format_plan(grounded_on(recorded, task, states[0])), "plain": format_plan(recorded)}
         for t in range(0, len(frames), stride):
             name = f"{video_uid(task, index)}_{camera}_{t:04d}.png"
             if not (out / name).is_file():
@@ -185,7 +193,9 @@ def grounded_frames(
             rows.captions.append({"image": name, "caption": f"a robot arm about to {episode.task}; {caption}"})
             for k, (question, answer) in enumerate(scene.questions()):
                 rows.questions.append({"id": f"{name}#{k}", "image": name, "conversations": _turn(question, answer)})
-            rows.plan_queries.append({"id": f"{name}#plan", "image": name, "conversations": _turn(plan, caption)})
+            for kind, plan in plans.items():
+                turns = _turn(plan, caption)
+                rows.plan_queries[kind].append({"id": f"{name}#plan-{kind}", "image": name, "conversations": turns})
     return rows
 
 
