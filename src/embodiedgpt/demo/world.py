@@ -16,7 +16,8 @@ demo's training data comes out of the same builder code path as the real dataset
     grounded/                      frames from every few steps of each episode, captioned and questioned from the
                                   simulator's state (envs/grounding.py): where the object is relative to the
                                   gripper, how far, and its state; the image-text and LLaVA formats of stage 1;
-                                  and plan queries: the episode's grounded expert plan, answered with the scene
+                                  and plan queries: the episode's expert plan (grounded on its first frame, or
+                                  as recorded), answered with the frame's scene
 """
 
 from __future__ import annotations
