@@ -67,7 +67,7 @@ def test_a_kitchen_recording_gives_grounded_narrations_frames_and_questions(tmp_
     states = dataset.episode(0, []).environment_state
     assert describe("light-switch", states[-1], states[0]).state == "the light is on"  # it ends in the goal
     assert scenes[first].questions()[2] == ("What state is the light switch in?", "the light is off")
-    rows = grounded_frames(dataset, "light-switch", [0], "overview", 10, tmp_path / "images")
+    rows = grounded_frames(dataset, "light-switch", [0], "overview", 10, tmp_path / "images", ("grounded", "plain"))
     captions = rows.captions
     assert len(rows.questions) == 3 * len(captions) and (tmp_path / "images" / captions[0]["image"]).is_file()
     assert captions[0]["caption"].startswith("a robot arm about to turn on the light switch; the light switch is far")
@@ -82,6 +82,9 @@ def test_a_kitchen_recording_gives_grounded_narrations_frames_and_questions(tmp_
             question, answer = row["conversations"]
             assert question == {"from": "human", "value": f"<image>\n{plan}"}
             assert answer["from"] == "gpt" and caption["caption"].endswith("; " + answer["value"])
+    assert grounded_frames(dataset, "light-switch", [0], "overview", 10, tmp_path / "images").plan_queries == {}
+    with pytest.raises(ValueError, match=r"plan queries \['aloud'\]: expected some of"):
+        grounded_frames(dataset, "light-switch", [0], "overview", 10, tmp_path / "images", ("aloud",))
 
 
 def test_the_kitchen_demo_is_one_policy_for_the_five_tasks_seen_from_one_view():

@@ -273,6 +273,7 @@ class Demo:
             )
             manifests[f"{kind}_{split}"] = Builder(build, sampler).run(progress=self.progress).counts
         counts = {}
+        plan_queries = () if c.plan_queries == "off" else (c.plan_queries,)
         for split, episodes in (
             ("train", range(c.episodes - c.held_out)),
             ("heldout", range(c.episodes - c.held_out, c.episodes)),
@@ -281,7 +282,8 @@ class Demo:
             for task in c.tasks:
                 for view in c.views:  # grounded frames from every recorded view
                     rows.extend(grounded_frames(EpisodeDataset(self.out / "demos" / task), task, episodes, view,
-                                                c.grounding_stride, world / "grounded" / "images"))  # fmt: skip
+                                                c.grounding_stride, world / "grounded" / "images",
+                                                plan_queries))  # fmt: skip
             grounded = world / "grounded"
             lines = "".join(json.dumps(row) + "\n" for row in rows.captions)
             write_text_atomic(grounded / f"captions_{split}.jsonl", lines)

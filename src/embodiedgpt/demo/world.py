@@ -161,30 +161,43 @@ class GroundedRows:
 
     captions: list[dict[str, str]] = field(default_factory=list)  # image-text rows
     questions: list[dict[str, object]] = field(default_factory=list)  # LLaVA rows: one question each
-    # LLaVA rows: the episode's plan, answered with the frame's scene; per PLAN_QUERIES kind
-    plan_queries: dict[str, list[dict[str, object]]] = field(default_factory=lambda: {k: [] for k in PLAN_QUERIES})
+    # LLaVA rows: the episode's plan, answered with the frame's scene; per PLAN_QUERIES kind asked for
+    plan_queries: dict[str, list[dict[str, object]]] = field(default_factory=dict)
 
     def extend(self, other: GroundedRows) -> None:
         self.captions += other.captions
         self.questions += other.questions
         for kind, rows in other.plan_queries.items():
-            self.plan_queries[kind] += rows
+            self.plan_queries.setdefault(kind, []).extend(rows)
 
 
 def grounded_frames(
-    dataset: EpisodeDataset, task: str, episodes: Sequence[int], camera: str, stride: int, out: Path
+    dataset: EpisodeDataset,
+    task: str,
+    episodes: Sequence[int],
+    camera: str,
+    stride: int,
+    out: Path,
+    plan_queries: Sequence[str] = (),
 ) -> GroundedRows:
     """Every `stride`-th frame of `episodes` as a PNG in `out`, with a caption that says where the object is and
-    in what state, one question-answer turn per question of its scene, and plan queries: the episode's expert
-    plan (the text the former reads in the control loop), grounded on its first frame or as recorded, answered
-    with the frame's scene, so that the former learns to read a plan as a question about the scene."""
+    in what state, one question-answer turn per question of its scene, and the `plan_queries` kinds asked for
+    (PLAN_QUERIES): the episode's expert plan (the text the former reads in the control loop), grounded on its
+    first frame or as recorded, answered with the frame's scene, so that the former learns to read a plan as a
+    question about the scene."""
+    unknown = sorted(set(plan_queries) - set(PLAN_QUERIES))
+    if unknown:
+        raise ValueError(f"plan queries {unknown}: expected some of {PLAN_QUERIES}")
     out.mkdir(parents=True, exist_ok=True)
-    rows = GroundedRows()
+    rows = GroundedRows(plan_queries={kind: [] for kind in plan_queries})
     for index in episodes:
         episode = dataset.episode(index, [camera])
         frames, states = episode.images[camera], episode.environment_state
-        recorded = dataset.recorded_plan(index)
-        plans = {"grounded": format_plan(grounded_on(recorded, task, states[0])), "plain": format_plan(recorded)}
+        plans: dict[str, str] = {}
+        if plan_queries:  # only plan queries need the episode's recorded plan
+            recorded = dataset.recorded_plan(index)
+            grounded = grounded_on(recorded, task, states[0])
+            plans = {kind: format_plan(grounded if kind == "grounded" else recorded) for kind in plan_queries}
         for t in range(0, len(frames), stride):
             name = f"{video_uid(task, index)}_{camera}_{t:04d}.png"
             if not (out / name).is_file():
