@@ -18,14 +18,19 @@ import time
 from collections.abc import Callable
 
 import torch
-from transformers import InstructBlipConfig, InstructBlipForConditionalGeneration
+from transformers import InstructBlipConfig, InstructBlipForConditionalGeneration, LogitsProcessorList
+from transformers.generation.logits_process import MinNewTokensLengthLogitsProcessor
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
+from embodiedgpt.models.decoding_loop import decode
 from embodiedgpt.models.embodied_former import hf_former_config
+from embodiedgpt.models.embodiedgpt import FiniteLogits
 from embodiedgpt.models.language import hf_language_config
 from embodiedgpt.models.lean_llama import lean_inference
 from embodiedgpt.models.vision import hf_vision_config
+
+EOS = 2  # the LLaMA config's end token (models/language.py)
 
 
 def reference_model(config: EmbodiedGPTConfig) -> InstructBlipForConditionalGeneration:
@@ -76,14 +81,21 @@ def main() -> None:
     }
     gen = {"max_new_tokens": args.new_tokens, "min_new_tokens": args.new_tokens, "do_sample": False}
     rows = []
+    compile_seconds: dict[torch.dtype, float] = {}
     assert ours.adapter is not None
-    paths = {"prompts recomputed": (False, False), "transformers' passes": (True, False), "lean passes": (True, True)}
+    paths = {
+        "prompts recomputed": (False, False, False),
+        "transformers' passes": (True, False, False),
+        "lean passes": (True, True, False),
+        "lean passes, own loop": (True, True, False),
+        "lean passes, own loop, compiled steps": (True, True, True),
+    }
 
     def in_path(path: str, fn: Callable[[], object]) -> Callable[[], object]:
         def run() -> object:
-            ours.adapter.cache_prompts, ours.lean_inference = paths[path]  # type: ignore[union-attr]
-            lean = ours.lean_inference
-            with lean_inference(ours.language_model, ours.adapter, enabled=lean):  # as ours.generate() runs it
+            ours.adapter.cache_prompts, ours.lean_inference, ours.compiled_decoding = paths[path]  # type: ignore[union-attr]
+            lean = lean_inference(ours.language_model, ours.adapter, ours.lean_inference, ours.compiled_decoding)
+            with lean:  # as ours.generate() runs it
                 return fn()
 
         return run
@@ -105,15 +117,30 @@ def main() -> None:
                 inputs_embeds=embeds, attention_mask=inputs["attention_mask"], pad_token_id=0, **gen
             )
 
+        def decode_ours(pixels: torch.Tensor = pixels) -> object:
+            """What ours.generate() runs (models/decoding_loop.py), with `gen`'s end token and minimum length."""
+            embeds = ours._prepare(inputs["input_ids"], pixels, inputs["former_input_ids"], None)
+            at_least = MinNewTokensLengthLogitsProcessor(0, args.new_tokens, EOS)
+            processors = LogitsProcessorList([at_least, FiniteLogits()])
+            return decode(
+                ours.language_model, embeds, inputs["attention_mask"], max_new_tokens=args.new_tokens,
+                processors=processors, eos_token_id=EOS,
+            )  # fmt: skip
+
         def generate_theirs(pixels: torch.Tensor = pixels) -> object:
             return theirs.generate(**{**hf_inputs, "pixel_values": pixels}, pad_token_id=0, **gen)
 
         with torch.inference_mode():
+            start = time.perf_counter()
+            in_path("lean passes, own loop, compiled steps", decode_ours)()
+            compile_seconds[dtype] = time.perf_counter() - start
             forward = interleaved_medians(
                 {"theirs": forward_theirs} | {path: in_path(path, forward_ours) for path in paths}, args.repeats
             )
             generate = interleaved_medians(
-                {"theirs": generate_theirs} | {path: in_path(path, generate_ours) for path in paths}, args.repeats
+                {"theirs": generate_theirs}
+                | {path: in_path(path, decode_ours if "own loop" in path else generate_ours) for path in paths},
+                args.repeats,
             )
         for path in paths:
             name = f"{str(dtype).removeprefix('torch.')}, {path}"
@@ -137,6 +164,10 @@ def main() -> None:
             f"{g_o / g_t:.2f}x |"
         )
     print("\nratio > 1 means ours is faster (forward: their time / ours; generate: our tokens/s / theirs).")
+    print(
+        "the first generation with compiled steps (compiling them; inductor's cache on disk shortens it in a later "
+        "process): " + ", ".join(f"{str(d).removeprefix('torch.')} {s:.1f} s" for d, s in compile_seconds.items())
+    )
 
 
 if __name__ == "__main__":

@@ -12,15 +12,12 @@ from transformers import DynamicCache
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
 from embodiedgpt.models import lean_llama
+from gated_models import open_gates
 
 
 def _model(kv_heads: int = 1, seed: int = 0):
     config = EmbodiedGPTConfig.from_preset("tiny", language={"num_key_value_heads": kv_heads})
-    model = new_model(config, seed=seed).eval()
-    assert model.adapter is not None
-    with torch.no_grad():  # open gates: the adapter's prompts change the logits
-        model.adapter.gates.copy_(torch.randn(model.adapter.gates.shape, generator=torch.Generator().manual_seed(1)))
-    return model
+    return open_gates(new_model(config, seed=seed))
 
 
 def _prompt(model, batch: int, length: int, padded: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -226,14 +223,15 @@ def test_the_lean_cache_appends_in_place_and_follows_what_transformers_does_to_i
         assert lean.get_seq_length() == reference.get_seq_length()
 
     both(5)  # a prompt (the layer made by DynamicCache.update: this cache was built without a config)
-    both(1)  # buffers with room for 70 tokens
+    both(1)  # buffers with room for 128 tokens: 6 + 64 rounded up to a power of two
+    assert lean.layers[0].lean_buffers[0].shape[-2] == 128
     pointer = lean.layers[0].keys.data_ptr()
-    for _ in range(59):
+    for _ in range(122):
         both(1)
-    assert lean.layers[0].keys.data_ptr() == pointer  # 59 steps, no copy of the past
-    for _ in range(10):
-        both(1)  # past the room: new buffers, twice as large
+    assert lean.layers[0].keys.data_ptr() == pointer  # 122 steps, no copy of the past
+    both(1)  # past the room: new buffers, twice as large
     assert lean.layers[0].keys.data_ptr() != pointer
+    assert lean.layers[0].lean_buffers[0].shape[-2] == 512  # 2 x 129, rounded up
     lean.crop(-3), reference.crop(-3)  # assisted decoding's rollback
     both(1)
     indices = torch.tensor([1, 0])

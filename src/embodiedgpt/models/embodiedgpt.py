@@ -26,6 +26,7 @@ from transformers.models.llama.modeling_llama import LlamaDecoderLayer
 
 from embodiedgpt.configs import HUB_OPTIONS, EmbodiedGPTConfig
 from embodiedgpt.models.cls_prompts import LevelTokens
+from embodiedgpt.models.decoding_loop import decode, plain_generation_config, sampling_warpers
 from embodiedgpt.models.embodied_former import EmbodiedFormer
 from embodiedgpt.models.language import PrefixAdapter, build_language_model
 from embodiedgpt.models.lean_llama import lean_inference
@@ -86,6 +87,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         if self.adapter is not None:
             self.adapter.attach(self.language_model)
         self.lean_inference = True  # no-grad LLaMA passes through models/lean_llama.py (False: transformers')
+        self.compiled_decoding = False  # True: single-row decoding steps compiled (models/static_decoding.py)
         self.vision.to(dtype=_dtype(config.vision.dtype))
         nn.Module.to(self.language_model, dtype=_dtype(config.language.dtype))  # PreTrainedModel.to is typed oddly
         self.vision.requires_grad_(not config.vision.frozen)
@@ -310,6 +312,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             "do_sample": do_sample,
             "use_cache": use_cache,
             "pad_token_id": 0,
+            "eos_token_id": self.language_model.generation_config.eos_token_id,
             "logits_processor": LogitsProcessorList([FiniteLogits()]),
         }
         if do_sample:
@@ -321,10 +324,29 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             kwargs.update(stop_strings=list(stop_strings), tokenizer=self._require_processor("stop_strings").tokenizer)
         if streamer is not None:
             kwargs["streamer"] = streamer
-        with torch.random.fork_rng(devices=[]), lean_inference(self.language_model, self.adapter, self.lean_inference):
+        lean = lean_inference(self.language_model, self.adapter, self.lean_inference, self.compiled_decoding)
+        with torch.random.fork_rng(devices=[]), lean:
             if seed is not None:
                 torch.manual_seed(seed)
+            if self._own_decoding_loop(kwargs):
+                warpers = sampling_warpers(temperature, top_p, top_k) if do_sample else []
+                kwargs["processors"] = LogitsProcessorList([*kwargs.pop("logits_processor"), *warpers])
+                for name in ("use_cache", "temperature", "top_p", "top_k"):
+                    kwargs.pop(name, None)
+                return decode(self.language_model, embeds, attention_mask, **kwargs)
             return self.language_model.generate(inputs_embeds=embeds, attention_mask=attention_mask, **kwargs)
+
+    def _own_decoding_loop(self, kwargs: dict[str, Any]) -> bool:
+        """Whether `generate` runs models/decoding_loop.py (tokens equal to transformers' generate, less time a
+        step): with the lean passes (`lean_inference = False` restores transformers' generate too), a KV cache, a
+        pad token, and a LLaMA whose generation config asks for nothing beyond what the loop does."""
+        config = self.language_model.generation_config
+        return (
+            self.lean_inference
+            and kwargs["use_cache"]
+            and kwargs["pad_token_id"] is not None
+            and (plain_generation_config(config))
+        )
 
     # --- adapters and parameters ---------------------------------------------------------------------------------
     @contextmanager

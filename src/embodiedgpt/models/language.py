@@ -123,7 +123,7 @@ class PrefixAdapter(nn.Module):
 
         return hook
 
-    def _prompt_keys_values(
+    def prompt_keys_values(
         self, attention: Any, index: int, dtype: torch.dtype, heads: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Keys and values (H, n, d) of this layer's prompts. They do not depend on the input, so without autograd
@@ -157,10 +157,13 @@ class PrefixAdapter(nn.Module):
         out = self.prompt_attention(attention, index, _rotate(q, cos, sin)).transpose(1, 2).reshape(batch, length, -1)
         return F.linear(out, attention.o_proj.weight)  # o_proj's bias, if any, is already in the base output
 
-    def prompt_attention(self, attention: Any, index: int, q: torch.Tensor) -> torch.Tensor:
+    def prompt_attention(
+        self, attention: Any, index: int, q: torch.Tensor, keys_values: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> torch.Tensor:
         """tanh(gate) * softmax(Q K_p^T / sqrt(d)) V_p for the rotated queries (B, H, S, d) -> (B, H, S, d), before
-        `o_proj` (models/lean_llama.py adds it to the attention's output there)."""
-        k, v = self._prompt_keys_values(attention, index, q.dtype, q.shape[1])  # (H, n, d) each
+        `o_proj` (models/lean_llama.py adds it to the attention's output there); `keys_values`: the layer's
+        `prompt_keys_values`, when the caller has them."""
+        k, v = keys_values or self.prompt_keys_values(attention, index, q.dtype, q.shape[1])  # (H, n, d) each
         scores = torch.matmul(q, k.transpose(-1, -2)) * attention.scaling  # (B, H, S, n)
         probs = torch.softmax(scores.float(), dim=-1).to(q.dtype)
         gate = torch.tanh(self.gates[index]).to(q.dtype).view(1, -1, 1, 1)

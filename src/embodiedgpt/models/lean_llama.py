@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import functools
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
@@ -46,6 +46,7 @@ _LEAN_ARGUMENTS = frozenset(
 )  # fmt: skip
 _LOCK = threading.Lock()
 _ACTIVE: dict[int, int] = {}  # id(model) -> calls running with the lean forward installed
+_COMPILED: dict[int, int] = {}  # id(model) -> those of them that asked for compiled decoding steps
 
 
 def supports_lean_inference(model: nn.Module) -> bool:
@@ -69,9 +70,12 @@ def supports_lean_inference(model: nn.Module) -> bool:
 
 
 @contextmanager
-def lean_inference(model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabled: bool = True) -> Iterator[None]:
+def lean_inference(
+    model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabled: bool = True, compiled_steps: bool = False
+) -> Iterator[None]:
     """Within: `model`'s prompts and decoding steps without gradients run through `lean_forward` (a no-op
-    when not `enabled` or when the model is not a plain LLaMA)."""
+    when not `enabled` or when the model is not a plain LLaMA); with `compiled_steps`, single-row decoding steps
+    run compiled (models/static_decoding.py), for every call on the model while one such call is within."""
     if not enabled or not supports_lean_inference(model):
         yield
         return
@@ -84,18 +88,20 @@ def lean_inference(model: LlamaForCausalLM, adapter: PrefixAdapter | None, enabl
             def forward(*args: Any, **kwargs: Any) -> Any:
                 dropout = model.training and bool(model.config.attention_dropout)  # the lean pass has none
                 if not args and not dropout and _lean_applies(kwargs):
-                    return lean_forward(model, adapter, **kwargs)
+                    return lean_forward(model, adapter, compiled_steps=_COMPILED.get(key, 0) > 0, **kwargs)
                 return original(*args, **kwargs)
 
             model.forward = forward
         _ACTIVE[key] = _ACTIVE.get(key, 0) + 1
+        _COMPILED[key] = _COMPILED.get(key, 0) + int(compiled_steps)
     try:
         yield
     finally:
         with _LOCK:
             _ACTIVE[key] -= 1
+            _COMPILED[key] -= int(compiled_steps)
             if _ACTIVE[key] == 0:
-                del _ACTIVE[key]
+                del _ACTIVE[key], _COMPILED[key]
                 del model.forward  # the class's own again
 
 
@@ -161,28 +167,52 @@ KV_ROOM = 64  # tokens: the least room a layer's key / value buffers gain when t
 def _append(cache: DynamicCache, index: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """`cache.update(k, v, index)` without copying the past at every step. DynamicLayer.update concatenates, so a
     step copied the whole cache (a cost that grows with batch x length: 1.23x a batch-8 step after a 400-token
-    prompt, 1.05x after 74, README); here the layer's keys and
-    values are views of buffers with room to grow, and a step writes its own tokens alone. Whatever replaced the
-    views (a crop, a reorder, another cache's tensors) makes new buffers from what the layer holds."""
+    prompt, 1.05x after 74, README); here the layer's keys and values are views of buffers with room to grow, and
+    a step writes its own tokens alone."""
     layer = cache.layers[index] if index < len(cache.layers) else None
-    if not isinstance(layer, DynamicLayer) or type(layer) is not DynamicLayer:  # a sliding window keeps its own
+    if not _growable(layer):  # a sliding window keeps its own
         return cache.update(k, v, index)
+    assert isinstance(layer, DynamicLayer)
     length = layer.get_seq_length()
     end = length + k.shape[-2]
-    buffers: tuple[torch.Tensor, torch.Tensor] | None = getattr(layer, "lean_buffers", None)
-    if buffers is None or not _prefix_views(layer, buffers, k) or end > buffers[0].shape[-2]:
-        capacity = max(2 * end, end + KV_ROOM)
-        buffers = (k.new_empty(*k.shape[:2], capacity, k.shape[-1]), v.new_empty(*v.shape[:2], capacity, v.shape[-1]))
-        if length:
-            assert layer.keys is not None and layer.values is not None
-            buffers[0][..., :length, :].copy_(layer.keys)
-            buffers[1][..., :length, :].copy_(layer.values)
-        setattr(layer, "lean_buffers", buffers)  # noqa: B010  # not an attribute transformers declares
+    buffers = buffers_with_room(layer, k, end)
     buffers[0][..., length:end, :].copy_(k)
     buffers[1][..., length:end, :].copy_(v)
+    return hold(layer, buffers, end)
+
+
+def _growable(layer: object) -> bool:
+    return type(layer) is DynamicLayer
+
+
+def buffers_with_room(layer: DynamicLayer, like: torch.Tensor, end: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The layer's key / value buffers (B, Hkv, capacity, d), with the layer's tokens at their start and room for
+    `end` tokens. Whatever replaced the layer's views (a crop, a reorder, another cache's tensors) or a buffer
+    too short makes new ones from what the layer holds: zeros past it, so that a masked position never reads NaN,
+    and a capacity that is a power of two, so that static-shape decoding steps (models/static_decoding.py) see
+    few shapes."""
+    buffers: tuple[torch.Tensor, torch.Tensor] | None = getattr(layer, "lean_buffers", None)
+    if buffers is not None and _prefix_views(layer, buffers, like) and end <= buffers[0].shape[-2]:
+        return buffers
+    length = layer.get_seq_length()
+    capacity = 1 << (max(2 * end, end + KV_ROOM) - 1).bit_length()
+    shape = (*like.shape[:2], capacity, like.shape[-1])
+    buffers = (like.new_zeros(shape), like.new_zeros(shape))
+    if length:
+        assert layer.keys is not None and layer.values is not None
+        buffers[0][..., :length, :].copy_(layer.keys)
+        buffers[1][..., :length, :].copy_(layer.values)
+    setattr(layer, "lean_buffers", buffers)  # noqa: B010  # not an attribute transformers declares
+    return buffers
+
+
+def hold(
+    layer: DynamicLayer, buffers: tuple[torch.Tensor, torch.Tensor], end: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Make the layer's keys and values the first `end` tokens of `buffers`."""
     keys, values = buffers[0][..., :end, :], buffers[1][..., :end, :]
     layer.keys, layer.values = keys, values
-    layer.device, layer.is_initialized = k.device, True  # what DynamicLayer.lazy_initialization sets
+    layer.device, layer.is_initialized = keys.device, True  # what DynamicLayer.lazy_initialization sets
     return keys, values
 
 
@@ -224,23 +254,61 @@ def lean_forward(
     attention_mask: torch.Tensor | None = None,
     use_cache: bool | None = None,
     logits_to_keep: int = 0,
+    compiled_steps: bool = False,
     **_: Any,
 ) -> CausalLMOutputWithPast:
     """LlamaForCausalLM.forward for what `_lean_applies` admits: tokens (B, S) or embeddings (B, S, D) -> logits
     (B, S or logits_to_keep, V), and the cache extended by them (made, as transformers does, when none is given and
-    the model uses one)."""
+    the model uses one); with `compiled_steps`, a single-row decoding step runs compiled."""
     cache = cache if cache is not None else past_key_values
     if cache is None and (use_cache if use_cache is not None else model.config.use_cache):
         cache = DynamicCache(config=model.config)
     hidden = model.model.embed_tokens(input_ids) if inputs_embeds is None else inputs_embeds
     batch, length = hidden.shape[:2]
     past = cache.get_seq_length() if cache is not None else 0
+    if compiled_steps and cache is not None and length == 1 and past > 0:
+        from embodiedgpt.models.static_decoding import static_step  # it imports this module
+
+        logits = static_step(model, adapter, hidden, cache, position_ids, attention_mask)
+        if logits is not None:
+            return CausalLMOutputWithPast(logits=logits, cache=cache)
     if position_ids is None:
         position_ids = torch.arange(past, past + length, device=hidden.device).expand(batch, -1)
     cos, sin = (t.unsqueeze(1) for t in model.model.rotary_emb(hidden, position_ids))  # (B, 1, S, d)
     mask, causal = _attention_mask(attention_mask, length)
-    adapted = adapter is not None and adapter.enabled
     mv = _single_row_mv(hidden)
+
+    def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
+        if cache is not None:
+            k, v = _append(cache, index, k, v)
+        gqa = q.shape[1] != k.shape[1]
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, scale=scale, enable_gqa=gqa)
+
+    hidden = decoder_layers(model, adapter, hidden, (cos, sin), attend, mv)
+    hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm)
+    return CausalLMOutputWithPast(logits=_linear(hidden, model.lm_head, mv), cache=cache)
+
+
+Attend = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, float], torch.Tensor]
+
+
+def decoder_layers(
+    model: LlamaForCausalLM,
+    adapter: PrefixAdapter | None,
+    hidden: torch.Tensor,
+    rotary: tuple[torch.Tensor, torch.Tensor],
+    attend: Attend,
+    mv: bool,
+    prompt_keys_values: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
+) -> torch.Tensor:
+    """The LLaMA's decoder layers over `hidden` (B, S, D) with the adapter's prompt attention joined before
+    `o_proj`; `attend(layer index, q, k, v, scale)` (rotated (B, H, S, d) queries, (B, Hkv, S, d) keys and values)
+    gives the attention's output and keeps the keys and values where the caller's cache wants them; `mv`: single
+    rows through torch.mv (`_single_row_mv`). `prompt_keys_values`, one pair per adapted layer, saves the
+    adapter's cache lookup (a compiled step cannot trace it)."""
+    batch, length = hidden.shape[:2]
+    cos, sin = rotary  # (B, 1, S, d)
+    adapted = adapter is not None and adapter.enabled
     for index, layer in enumerate(model.model.layers):
         attention = layer.self_attn
         d = attention.head_dim
@@ -249,17 +317,14 @@ def lean_forward(
         k = _linear(normed, attention.k_proj, mv).view(batch, length, -1, d).transpose(1, 2)  # (B, Hkv, S, d)
         v = _linear(normed, attention.v_proj, mv).view(batch, length, -1, d).transpose(1, 2)
         q, k = q * cos + rotate_half(q) * sin, k * cos + rotate_half(k) * sin
-        if cache is not None:
-            k, v = _append(cache, index, k, v)
-        out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, is_causal=causal, scale=attention.scaling, enable_gqa=q.shape[1] != k.shape[1]
-        )
+        out = attend(index, q, k, v, attention.scaling)
         if adapted and index >= adapter.first_layer:  # type: ignore[union-attr]
-            out = out + adapter.prompt_attention(attention, index - adapter.first_layer, q)  # type: ignore[union-attr]
+            prompt = index - adapter.first_layer  # type: ignore[union-attr]
+            given = prompt_keys_values[prompt] if prompt_keys_values is not None else None
+            out = out + adapter.prompt_attention(attention, prompt, q, given)  # type: ignore[union-attr]
         hidden = hidden + _linear(out.transpose(1, 2).reshape(batch, length, -1), attention.o_proj, mv)
         normed = _rms(hidden, layer.post_attention_layernorm)
         mlp = layer.mlp
         gated = mlp.act_fn(_linear(normed, mlp.gate_proj, mv)) * _linear(normed, mlp.up_proj, mv)
         hidden = hidden + _linear(gated, mlp.down_proj, mv)
-    hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm)
-    return CausalLMOutputWithPast(logits=_linear(hidden, model.lm_head, mv), cache=cache)
+    return hidden
