@@ -3,11 +3,15 @@ the same sizes, in the same process, fp32 and bf16, on this CPU. Prints a Markdo
 
     python benchmarks/bench_generate.py [--preset demo] [--new-tokens 32] [--repeats 5]
 
-Our model runs three ways in the same run: "lean passes" is the default (the LLM's prompt passes and decoding
-steps without gradients through models/lean_llama.py); "transformers' passes" runs transformers'
+Our model runs five ways in the same run: "lean passes" runs transformers' `generate` over the LLM's prompt
+passes and decoding steps without gradients through models/lean_llama.py; "own loop" replaces `generate` by
+models/decoding_loop.py (what `EmbodiedGPT.generate` runs by default); "compiled steps" adds the opt-in compiled
+single-row steps of models/static_decoding.py (`model.compiled_decoding = True`; their compilation is timed apart
+and printed, not in the table); "transformers' passes" runs transformers' `generate` and
 LlamaForCausalLM.forward with the adapter's hooks (`model.lean_inference = False`); "prompts recomputed" is that
 path with the adapter also recomputing its prompts' keys and values at every step (`adapter.cache_prompts =
-False`), the path before issue 21.
+False`), the path before issue 21. Every candidate makes exactly `--new-tokens` tokens (InstructBLIP and the
+`generate` rows by `min_new_tokens`, the loop with the same logits processor).
 """
 
 from __future__ import annotations

@@ -10,7 +10,10 @@ from transformers import DynamicCache
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
+from embodiedgpt.inference import GenerationOptions
 from embodiedgpt.models import lean_llama, static_decoding
+from embodiedgpt.processing.processor import Message
+from embodiedgpt.serving.engine import Engine
 from gated_models import open_gates
 
 
@@ -87,3 +90,19 @@ def test_a_batch_takes_the_lean_steps(model, compiled_steps):
             model.compiled_decoding = False
     assert torch.equal(same, lean)
     assert compiled_steps == {"compiled": 0, "declined": same.shape[1] - 1}
+
+
+def test_the_server_replies_the_same_with_compiled_decoding(model, compiled_steps, tmp_path):
+    """`serve --compiled-decoding` (Engine.from_folder(..., compiled_decoding=True)): the same reply, a lone one
+    through compiled steps."""
+    model.save_pretrained(tmp_path / "model")
+    options = GenerationOptions(max_new_tokens=8)
+    conversation = [Message("human", "What is on the table?")]
+    replies = {}
+    for compiled in (False, True):
+        engine = Engine.from_folder(tmp_path / "model", max_batch=1, compiled_decoding=compiled)
+        assert engine.model.compiled_decoding is compiled
+        replies[compiled] = engine.reply(conversation, None, options)
+        engine.close()
+    assert replies[True].text == replies[False].text
+    assert compiled_steps["compiled"] > 0

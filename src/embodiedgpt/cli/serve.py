@@ -22,7 +22,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     token = server_token(args.host, args.no_auth)
     replies = 1 if args.no_batching else args.max_replies
-    engine = Engine.from_folder(args.model, device=args.device, max_waiting=args.queue, max_batch=replies)
+    engine = Engine.from_folder(
+        args.model, device=args.device, max_waiting=args.queue, max_batch=replies,
+        compiled_decoding=args.compiled_decoding,
+    )  # fmt: skip
     actions = None
     if args.policy:
         batch = 1 if args.no_batching else args.max_batch
@@ -61,6 +64,11 @@ def register(sub: Any) -> None:
         "--max-replies", type=int, default=8, help="greedy chat / plan replies generated together (padded batch)"
     )
     p.add_argument("--no-batching", action="store_true", help="one act call and one reply at a time")
+    p.add_argument(
+        "--compiled-decoding",
+        action="store_true",
+        help="decode lone replies through compiled steps (faster; the first reply of each length compiles, seconds)",
+    )
     p.add_argument("--queue", type=int, default=8, help="generation requests waiting at most (then 503)")
     p.add_argument("--no-auth", action="store_true", help=f"serve beyond loopback without {TOKEN_VARIABLE}")
     p.set_defaults(handler=cmd_serve)

@@ -75,9 +75,18 @@ class Engine:
 
     @classmethod
     def from_folder(
-        cls, directory: str | Path, *, device: str = "cpu", max_waiting: int = 8, max_batch: int = 8
+        cls,
+        directory: str | Path,
+        *,
+        device: str = "cpu",
+        max_waiting: int = 8,
+        max_batch: int = 8,
+        compiled_decoding: bool = False,
     ) -> Engine:
+        """`compiled_decoding`: lone replies decode through compiled steps (models/static_decoding.py): faster
+        steps, and some seconds of compiling at the first reply of each prompt length class."""
         model = EmbodiedGPTForConditionalGeneration.from_pretrained(directory).to(device)
+        model.compiled_decoding = compiled_decoding
         return cls(model, Path(directory).name, max_waiting=max_waiting, max_batch=max_batch)
 
     @property
