@@ -10,8 +10,10 @@ single-row steps of models/static_decoding.py (`model.compiled_decoding = True`;
 and printed, not in the table); "transformers' passes" runs transformers' `generate` and
 LlamaForCausalLM.forward with the adapter's hooks (`model.lean_inference = False`); "prompts recomputed" is that
 path with the adapter also recomputing its prompts' keys and values at every step (`adapter.cache_prompts =
-False`), the path before issue 21. Every candidate makes exactly `--new-tokens` tokens (InstructBLIP and the
-`generate` rows by `min_new_tokens`, the loop with the same logits processor).
+False`), the path before issue 21; these two also keep bf16's own kernels for products of many rows
+(`model.fp32_products = False`; models/bf16_products.py, which changes nothing on a CPU with bf16 units).
+Every candidate makes exactly `--new-tokens` tokens (InstructBLIP and the `generate` rows by `min_new_tokens`,
+the loop with the same logits processor).
 """
 
 from __future__ import annotations
@@ -98,6 +100,7 @@ def main() -> None:
     def in_path(path: str, fn: Callable[[], object]) -> Callable[[], object]:
         def run() -> object:
             ours.adapter.cache_prompts, ours.lean_inference, ours.compiled_decoding = paths[path]  # type: ignore[union-attr]
+            ours.fp32_products = ours.lean_inference  # the visual prompts' bf16 products (the lean passes' always)
             lean = lean_inference(ours.language_model, ours.adapter, ours.lean_inference, ours.compiled_decoding)
             with lean:  # as ours.generate() runs it
                 return fn()

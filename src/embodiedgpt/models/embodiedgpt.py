@@ -25,6 +25,7 @@ from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer
 
 from embodiedgpt.configs import HUB_OPTIONS, EmbodiedGPTConfig
+from embodiedgpt.models.bf16_products import bf16_products_in_fp32
 from embodiedgpt.models.cls_prompts import LevelTokens
 from embodiedgpt.models.decoding_loop import decode, plain_generation_config, sampling_warpers
 from embodiedgpt.models.embodied_former import EmbodiedFormer
@@ -88,6 +89,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
             self.adapter.attach(self.language_model)
         self.lean_inference = True  # no-grad LLaMA passes through models/lean_llama.py (False: transformers')
         self.compiled_decoding = False  # True: single-row decoding steps compiled (models/static_decoding.py)
+        self.fp32_products = True  # bf16 visual prompts' products through fp32 on CPUs without bf16 units
         self.vision.to(dtype=_dtype(config.vision.dtype))
         nn.Module.to(self.language_model, dtype=_dtype(config.language.dtype))  # PreTrainedModel.to is typed oddly
         self.vision.requires_grad_(not config.vision.frozen)
@@ -203,8 +205,14 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         if pixel_values is not None:
             if pixel_values.shape[0] != input_ids.shape[0]:
                 raise ValueError(f"{pixel_values.shape[0]} visual inputs for a batch of {input_ids.shape[0]} prompts")
-            prompts = self.visual_prompts(pixel_values, former_input_ids, former_attention_mask)
+            with bf16_products_in_fp32(self.fp32_products and self._bf16_on_cpu()):
+                prompts = self.visual_prompts(pixel_values, former_input_ids, former_attention_mask)
         return self.embed_inputs(input_ids, prompts)
+
+    def _bf16_on_cpu(self) -> bool:
+        """Whether the visual path holds bf16 weights on the CPU (where bf16_products_in_fp32 may act)."""
+        query = self.former.query_tokens
+        return query.device.type == "cpu" and torch.bfloat16 in (self.vision.dtype, query.dtype)
 
     def forward(
         self,

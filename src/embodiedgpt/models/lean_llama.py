@@ -31,6 +31,7 @@ from transformers.cache_utils import DynamicLayer
 from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm, rotate_half
 
+from embodiedgpt.models.bf16_products import MIN_ROWS, bf16_products_in_fp32
 from embodiedgpt.runinfo import cpu_bf16_in_hardware
 
 if TYPE_CHECKING:
@@ -284,9 +285,12 @@ def lean_forward(
         gqa = q.shape[1] != k.shape[1]
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, scale=scale, enable_gqa=gqa)
 
-    hidden = decoder_layers(model, adapter, hidden, (cos, sin), attend, mv)
-    hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm)
-    return CausalLMOutputWithPast(logits=_linear(hidden, model.lm_head, mv), cache=cache)
+    many_bf16_rows = hidden.dtype == torch.bfloat16 and hidden.device.type == "cpu" and batch * length >= MIN_ROWS
+    with bf16_products_in_fp32(many_bf16_rows):  # a no-op but on CPUs without bf16 units
+        hidden = decoder_layers(model, adapter, hidden, (cos, sin), attend, mv)
+        hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm)
+        logits = _linear(hidden, model.lm_head, mv)
+    return CausalLMOutputWithPast(logits=logits, cache=cache)
 
 
 Attend = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, float], torch.Tensor]
