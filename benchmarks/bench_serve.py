@@ -2,8 +2,10 @@
 `POST /v1/chat/completions` about an image), with and without request batching, at 1, 4 and 16 concurrent clients
 (chat: 1, 8), on the `demo` preset (a random model and policy head: speed does not depend on training).
 
-The server runs in its own process on loopback (uvicorn); each client is a thread with its own HTTP connection
-(and session), sending json-numpy images (chat: a PNG data URL) at the demo's 112 px for `--seconds`.
+The server runs in its own process on loopback (uvicorn); each client is a process of its own (`--client-threads`:
+a thread of this process) with its own HTTP connection (and session) and image, sending json-numpy images (chat: a
+PNG data URL) at the demo's 112 px for `--seconds`; requests per second count the requests completed over the time
+from the start to the last completion.
 Run: python benchmarks/bench_serve.py [--endpoint chat]
 """
 
@@ -13,11 +15,13 @@ import argparse
 import base64
 import io
 import multiprocessing as mp
+import queue
 import socket
 import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -68,41 +72,55 @@ def _png_url(image: np.ndarray) -> str:
     return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
 
 
-def measure(url: str, clients: int, seconds: float, endpoint: str = "act") -> tuple[float, float, float]:
-    from embodiedgpt.serving.inputs import array_to_json
+def _client(url: str, index: int, endpoint: str, seconds: float, ready: Any, results: Any) -> None:
+    """One client: its own connection (and session) and image, sending for `seconds` once every client and the
+    parent are `ready` (a barrier); puts the list of (latency, monotonic completion time) of its requests on
+    `results`."""
+    image = np.random.default_rng(index).integers(0, 255, (112, 112, 3), dtype=np.uint8)
+    done: list[tuple[float, float]] = []
+    with httpx.Client(base_url=url, timeout=120) as client:
+        if endpoint == "chat":
+            content = [{"type": "text", "text": "What should the robot do next?"},
+                       {"type": "image_url", "image_url": {"url": _png_url(image)}}]  # fmt: skip
+            path = "/v1/chat/completions"
+            body: dict = {"model": "model", "messages": [{"role": "user", "content": content}], "max_tokens": 24}
+        else:
+            from embodiedgpt.serving.inputs import array_to_json  # torch with it: seconds a process
 
-    rng = np.random.default_rng(0)
-    latencies: list[float] = []
-    lock = threading.Lock()
+            path = "/v1/act"
+            body = {"session_id": f"c{index}", "observation": {"image": array_to_json(image),
+                    "state": [0.0] * STATE_DIM}}  # fmt: skip
+            client.post(path, json={**body, "task": "open the drawer", "plan": PLAN}).raise_for_status()
+        ready.wait()
+        until = time.monotonic() + seconds
+        while time.monotonic() < until:
+            sent = time.perf_counter()
+            client.post(path, json=body).raise_for_status()
+            done.append((time.perf_counter() - sent, time.monotonic()))
+    results.put(done)
 
-    def run(index: int, until: float) -> None:
-        image = rng.integers(0, 255, (112, 112, 3), dtype=np.uint8)
-        with httpx.Client(base_url=url, timeout=120) as client:
-            if endpoint == "chat":
-                content = [{"type": "text", "text": "What should the robot do next?"},
-                           {"type": "image_url", "image_url": {"url": _png_url(image)}}]  # fmt: skip
-                path = "/v1/chat/completions"
-                body: dict = {"model": "model", "messages": [{"role": "user", "content": content}], "max_tokens": 24}
-            else:
-                path = "/v1/act"
-                body = {"session_id": f"c{index}", "observation": {"image": array_to_json(image),
-                        "state": [0.0] * STATE_DIM}}  # fmt: skip
-                first = client.post(path, json={**body, "task": "open the drawer", "plan": PLAN})
-                first.raise_for_status()
-            while time.monotonic() < until:
-                start = time.perf_counter()
-                client.post(path, json=body).raise_for_status()
-                with lock:
-                    latencies.append(time.perf_counter() - start)
 
-    until = time.monotonic() + seconds
-    threads = [threading.Thread(target=run, args=(i, until)) for i in range(clients)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
+def measure(
+    url: str, clients: int, seconds: float, endpoint: str = "act", processes: bool = True
+) -> tuple[float, float, float]:
+    """(requests/s, p50 ms, p99 ms): requests completed over the time from the start to the last completion (a
+    request in flight at the end counts, and so does the time it took). Each client is a process of its own, as
+    clients are in use (`processes=False`: threads of this process, which share its interpreter lock)."""
+    spawn = mp.get_context("spawn")
+    results: Any = spawn.Queue() if processes else queue.Queue()
+    ready: Any = spawn.Barrier(clients + 1) if processes else threading.Barrier(clients + 1)
+    kind: Any = spawn.Process if processes else threading.Thread
+    workers = [kind(target=_client, args=(url, i, endpoint, seconds, ready, results)) for i in range(clients)]
+    for worker in workers:
+        worker.start()
+    ready.wait()  # every client has its connection (and session): the clock starts
+    start = time.monotonic()
+    done = [item for _ in workers for item in results.get()]
+    for worker in workers:
+        worker.join()
+    latencies = [latency for latency, _ in done]
     p50, p99 = np.percentile(latencies, [50, 99])
-    return len(latencies) / seconds, 1000 * p50, 1000 * p99
+    return len(done) / (max(t for _, t in done) - start), 1000 * p50, 1000 * p99
 
 
 def main() -> None:
@@ -114,6 +132,7 @@ def main() -> None:
         "--http", choices=["auto", "h11", "httptools"], default="auto",
         help="uvicorn's HTTP parser (auto: httptools where installed, as `embodiedgpt serve` runs it)",
     )  # fmt: skip
+    parser.add_argument("--client-threads", action="store_true", help="clients as threads of one process")
     args = parser.parse_args()
     counts = [int(c) for c in (args.clients or ("1,8" if args.endpoint == "chat" else "1,4,16")).split(",")]
     batched = 8 if args.endpoint == "chat" else 16
@@ -134,11 +153,14 @@ def main() -> None:
                     except httpx.TransportError:
                         time.sleep(0.1)
                 for clients in counts:
-                    rows.append((label, clients, *measure(url, clients, args.seconds, args.endpoint)))
+                    rows.append(
+                        (label, clients, *measure(url, clients, args.seconds, args.endpoint, not args.client_threads))
+                    )
             finally:
                 process.terminate()
                 process.join()
-    print(f"{args.endpoint}, uvicorn's HTTP parser {args.http}:")
+    clients_as = "threads of one process" if args.client_threads else "processes"
+    print(f"{args.endpoint}, uvicorn's HTTP parser {args.http}, clients as {clients_as}:")
     print("| server | clients | requests/s | p50 (ms) | p99 (ms) |\n|---|---:|---:|---:|---:|")
     for label, clients, rate, p50, p99 in rows:
         print(f"| {label} | {clients} | {rate:.1f} | {p50:.1f} | {p99:.1f} |")
