@@ -6,10 +6,13 @@ second time). Inside `lean_inference(model, adapter)` the model's forward takes 
 gradients, a prompt on an empty DynamicCache (or none) and a one-token decoding step on a filled one, padded or not,
 with the same arithmetic in a few tensor operations per layer, reading the model's own weights (nothing is copied:
 loading, training and saving see the model as it is); every other call (labels, gradients, attention outputs,
-chunked prompts) goes to transformers. `generate()` around it is unchanged, so sampling, stop strings,
-streamers and end tokens behave as before; the logits equal transformers' up to float rounding at every position
-that is not padding (the adapter's output joins the attention's before `o_proj` instead of after it) and the
-tokens are the same (tests/test_lean_llama.py: greedy and seeded sampling, padded batches).
+chunked prompts) goes to transformers. The decoding loop around it (transformers' `generate()` or
+models/decoding_loop.py) does not change, so sampling, stop strings, streamers and end tokens behave as before; the
+logits equal transformers' up to float rounding at every position that is not padding (the adapter's output joins
+the attention's before `o_proj` instead of after it) and the tokens are the same (tests/test_lean_llama.py: greedy
+and seeded sampling, padded batches). On a CPU without bf16 units a bf16 prompt's products go through fp32
+kernels (models/bf16_products.py); with `compiled_steps`, single-row steps run compiled
+(models/static_decoding.py).
 
 The forward is replaced only while a pass or a generation runs (counted per model, so concurrent ones share it),
 so a model copied, pickled or traced at any other time is transformers' own.
