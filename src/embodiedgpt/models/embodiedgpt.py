@@ -52,6 +52,10 @@ class FiniteLogits(LogitsProcessor):
 
 
 WEIGHTS_NAME = "model.safetensors"
+# generate()'s arguments that models/decoding_loop.decode takes as they are
+_DECODE_ARGUMENTS = (
+    "max_new_tokens", "do_sample", "eos_token_id", "pad_token_id", "stop_strings", "tokenizer", "streamer"
+)  # fmt: skip
 
 
 def _dtype(name: str) -> torch.dtype:
@@ -338,10 +342,9 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
                 torch.manual_seed(seed)
             if self._own_decoding_loop(kwargs):
                 warpers = sampling_warpers(temperature, top_p, top_k) if do_sample else []
-                kwargs["processors"] = LogitsProcessorList([*kwargs.pop("logits_processor"), *warpers])
-                for name in ("use_cache", "temperature", "top_p", "top_k"):
-                    kwargs.pop(name, None)
-                return decode(self.language_model, embeds, attention_mask, **kwargs)
+                processors = LogitsProcessorList([*kwargs["logits_processor"], *warpers])
+                same = {name: kwargs[name] for name in _DECODE_ARGUMENTS if name in kwargs}
+                return decode(self.language_model, embeds, attention_mask, processors=processors, **same)
             return self.language_model.generate(inputs_embeds=embeds, attention_mask=attention_mask, **kwargs)
 
     def _own_decoding_loop(self, kwargs: dict[str, Any]) -> bool:
@@ -349,12 +352,8 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         step): with the lean passes (`lean_inference = False` restores transformers' generate too), a KV cache, a
         pad token, and a LLaMA whose generation config asks for nothing beyond what the loop does."""
         config = self.language_model.generation_config
-        return (
-            self.lean_inference
-            and kwargs["use_cache"]
-            and kwargs["pad_token_id"] is not None
-            and (plain_generation_config(config))
-        )
+        plain = plain_generation_config(config)
+        return self.lean_inference and kwargs["use_cache"] and kwargs["pad_token_id"] is not None and plain
 
     # --- adapters and parameters ---------------------------------------------------------------------------------
     @contextmanager
