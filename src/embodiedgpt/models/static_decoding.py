@@ -10,7 +10,9 @@ logits agree up to float rounding and `generate` gives the same tokens (tests/te
 The price is compilation: about 20 s on a 2-core CPU for each new (capacity, dtype, model) the first time it is met,
 so this is off by default (`EmbodiedGPTForConditionalGeneration.compiled_decoding = True`, or `lean_inference(...,
 compiled_steps=True)`). Only single-row steps take this path: at batch 8 the compiled step was no faster than the
-lean one (benchmarks/bench_generate.py, README: Performance), and every batch size would compile anew.
+lean one (benchmarks/bench_generate.py, README: Performance), and every batch size would compile anew. Past
+torch._dynamo's recompile limit (8 graphs of the step a process, by default: models, dtypes, capacities), further
+ones run the same step uncompiled, with dynamo's warning: slower, not wrong.
 """
 
 from __future__ import annotations
