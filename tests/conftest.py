@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+import gated_models
 from embodiedgpt import EmbodiedGPTConfig, EmbodiedGPTForConditionalGeneration, EmbodiedGPTProcessor
 from embodiedgpt.from_scratch import new_processor
 
@@ -44,12 +45,6 @@ def model(make_model) -> EmbodiedGPTForConditionalGeneration:
 
 @pytest.fixture
 def open_gates():
-    """Opens the zero-initialised adapter gates of a model so that the adapter changes the output."""
-
-    def open_(model: EmbodiedGPTForConditionalGeneration, seed: int = 1) -> None:
-        generator = torch.Generator().manual_seed(seed)
-        assert model.adapter is not None
-        with torch.no_grad():
-            model.adapter.gates.copy_(torch.randn(model.adapter.gates.shape, generator=generator))
-
-    return open_
+    """Opens the zero-initialised adapter gates of a model so that the adapter changes the output (a fixture for
+    the tests that take one; gated_models.open_gates for module-wide models)."""
+    return gated_models.open_gates

@@ -8,9 +8,10 @@ import torch
 from embodiedgpt import EmbodiedGPTForConditionalGeneration
 
 
-def open_gates(model: EmbodiedGPTForConditionalGeneration) -> EmbodiedGPTForConditionalGeneration:
+def open_gates(model: EmbodiedGPTForConditionalGeneration, seed: int = 1) -> EmbodiedGPTForConditionalGeneration:
     """`model` with its adapter's gates opened (seeded): its prompts then change the logits."""
     assert model.adapter is not None
     with torch.no_grad():
-        model.adapter.gates.copy_(torch.randn(model.adapter.gates.shape, generator=torch.Generator().manual_seed(1)))
+        gates = torch.randn(model.adapter.gates.shape, generator=torch.Generator().manual_seed(seed))
+        model.adapter.gates.copy_(gates)
     return model

@@ -6,6 +6,7 @@ import torch
 from transformers import LlamaForCausalLM
 
 from embodiedgpt import EmbodiedGPTConfig
+from embodiedgpt.from_scratch import new_model
 from embodiedgpt.models.language import PrefixAdapter, build_language_model, hf_language_config
 
 
@@ -98,6 +99,17 @@ def test_prompt_keys_and_values_are_computed_once_per_set_of_weights(model, open
     finally:
         for hook in hooks:
             hook.remove()
+
+
+def test_a_model_made_under_inference_mode_generates_as_any_other(open_gates):
+    """Its weights keep no version counter: its prompts' keys and values are computed at every call instead."""
+    config, ids = EmbodiedGPTConfig.from_preset("tiny"), torch.tensor([[3, 6, 7, 8, 9, 11]])
+    made = open_gates(new_model(config, seed=0))
+    with torch.inference_mode():
+        inside = open_gates(new_model(config, seed=0))
+        assert inside.adapter.prompts.is_inference()
+        assert torch.equal(inside.generate(ids, max_new_tokens=6), made.generate(ids, max_new_tokens=6))
+        assert inside.adapter._prompt_cache == {}
 
 
 def test_adapter_only_trains_prompts_and_gates(model, open_gates):

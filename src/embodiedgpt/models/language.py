@@ -128,10 +128,12 @@ class PrefixAdapter(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Keys and values (H, n, d) of this layer's prompts. They do not depend on the input, so without autograd
         they are computed once per set of weights: the cache key holds each weight's identity and in-place version
-        counter, which every optimiser step and load_state_dict bumps."""
+        counter, which every optimiser step and load_state_dict bumps. Weights made under inference_mode keep no
+        version counter, so theirs are computed at every call."""
         weights = (self.prompts, attention.k_proj.weight, attention.v_proj.weight)
-        key = (dtype, heads, *((id(w), w.data_ptr(), w._version) for w in weights))
-        use_cache = self.cache_prompts and not (torch.is_grad_enabled() and any(w.requires_grad for w in weights))
+        training = torch.is_grad_enabled() and any(w.requires_grad for w in weights)
+        use_cache = self.cache_prompts and not training and not any(w.is_inference() for w in weights)
+        key = (dtype, heads, *((id(w), w.data_ptr(), w._version) for w in weights)) if use_cache else None
         if use_cache and self._prompt_cache.get(index, (None,))[0] == key:
             return self._prompt_cache[index][1]
         head_dim: int = attention.head_dim
