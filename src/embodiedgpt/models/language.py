@@ -133,7 +133,7 @@ class PrefixAdapter(nn.Module):
         weights = (self.prompts, attention.k_proj.weight, attention.v_proj.weight)
         training = torch.is_grad_enabled() and any(w.requires_grad for w in weights)
         use_cache = self.cache_prompts and not training and not any(w.is_inference() for w in weights)
-        key = (dtype, heads, *((id(w), w.data_ptr(), w._version) for w in weights)) if use_cache else None
+        key = (dtype, heads, *((id(w), w.data_ptr(), w._version) for w in weights)) if use_cache else ()
         if use_cache and self._prompt_cache.get(index, (None,))[0] == key:
             return self._prompt_cache[index][1]
         head_dim: int = attention.head_dim
