@@ -11,7 +11,7 @@ from transformers import DynamicCache
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
-from embodiedgpt.models import lean_llama
+from embodiedgpt.models import bf16_products, lean_llama
 from gated_models import open_gates
 
 
@@ -191,7 +191,7 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
     """On a CPU without bf16 units a single bf16 row meets large matrices through torch.mv (faster there); forced
     here on every matrix of a tiny model, the logits are F.linear's up to bf16 rounding."""
     monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
-    monkeypatch.setattr(lean_llama, "_cpu_without_bf16_units", lambda: True)
+    monkeypatch.setattr(bf16_products, "cpu_without_bf16_units", lambda: True)
     model = _model().to(torch.bfloat16)
     lm = model.language_model
     embeds, _ = _prompt(model, 1, 6, False)
@@ -202,7 +202,7 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
             cache = DynamicCache(config=lm.config)
             lm(inputs_embeds=embeds.bfloat16(), cache=cache, use_cache=True)
             if path == "linear":
-                monkeypatch.setattr(lean_llama, "_cpu_without_bf16_units", lambda: False)
+                monkeypatch.setattr(bf16_products, "cpu_without_bf16_units", lambda: False)
             logits[path] = lean_llama.lean_forward(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache).logits
     torch.testing.assert_close(logits["mv"].float(), logits["linear"].float(), rtol=2e-2, atol=2e-2)
 

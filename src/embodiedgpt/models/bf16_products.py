@@ -33,15 +33,17 @@ _CONVOLUTIONS = frozenset({F.conv2d, F.conv3d})
 
 @functools.cache
 def cpu_without_bf16_units() -> bool:
+    """No AMX and no AVX512-BF16 (models/lean_llama.py's single rows ask too)."""
     return not cpu_bf16_in_hardware()
 
 
-def _bf16_on_cpu(value: Any) -> bool:
+def bf16_on_cpu(value: Any) -> bool:
+    """Whether `value` is a bf16 tensor on the CPU."""
     return isinstance(value, torch.Tensor) and value.dtype == torch.bfloat16 and value.device.type == "cpu"
 
 
 def _widened(value: Any) -> Any:
-    return value.float() if _bf16_on_cpu(value) else value
+    return value.float() if bf16_on_cpu(value) else value
 
 
 class _Fp32Products(TorchFunctionMode):
@@ -58,11 +60,11 @@ _ADDED_TO = frozenset({torch.addmm, torch.baddbmm})  # their first argument is w
 
 def _through_fp32(func: Any, args: tuple) -> bool:
     if func in _CONVOLUTIONS:
-        return bool(args) and _bf16_on_cpu(args[0])
+        return bool(args) and bf16_on_cpu(args[0])
     if func not in _PRODUCTS:
         return False
     left: Any = args[1] if func in _ADDED_TO and len(args) > 1 else (args[0] if args else None)
-    return _bf16_on_cpu(left) and left.dim() >= 2 and left.numel() // left.shape[-1] >= MIN_ROWS
+    return bf16_on_cpu(left) and left.dim() >= 2 and left.numel() // left.shape[-1] >= MIN_ROWS
 
 
 @contextmanager

@@ -34,8 +34,8 @@ from transformers.cache_utils import DynamicLayer
 from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm, rotate_half
 
-from embodiedgpt.models.bf16_products import MIN_ROWS, bf16_products_in_fp32
-from embodiedgpt.runinfo import cpu_bf16_in_hardware
+from embodiedgpt.models import bf16_products
+from embodiedgpt.models.bf16_products import MIN_ROWS, bf16_on_cpu, bf16_products_in_fp32
 
 if TYPE_CHECKING:
     from embodiedgpt.models.language import PrefixAdapter
@@ -147,15 +147,10 @@ def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
 MV_MIN_WEIGHTS = 1 << 20
 
 
-@functools.cache
-def _cpu_without_bf16_units() -> bool:
-    return not cpu_bf16_in_hardware()
-
-
 def _single_row_mv(hidden: torch.Tensor) -> bool:
     """Whether this step's one row of bf16 activations goes through torch.mv for large matrices."""
     single = hidden.shape[0] * hidden.shape[1] == 1
-    return single and hidden.dtype == torch.bfloat16 and hidden.device.type == "cpu" and _cpu_without_bf16_units()
+    return single and bf16_on_cpu(hidden) and bf16_products.cpu_without_bf16_units()
 
 
 def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:
@@ -288,8 +283,7 @@ def lean_forward(
         gqa = q.shape[1] != k.shape[1]
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, scale=scale, enable_gqa=gqa)
 
-    many_bf16_rows = hidden.dtype == torch.bfloat16 and hidden.device.type == "cpu" and batch * length >= MIN_ROWS
-    with bf16_products_in_fp32(many_bf16_rows):  # a no-op but on CPUs without bf16 units
+    with bf16_products_in_fp32(bf16_on_cpu(hidden) and batch * length >= MIN_ROWS):  # acts only without bf16 units
         hidden = decoder_layers(model, adapter, hidden, (cos, sin), attend, mv)
         hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm)
         logits = _linear(hidden, model.lm_head, mv)
