@@ -1,10 +1,13 @@
 """Training throughput of one stage of the `demo` preset on this CPU, fp32 against bf16 autocast, and the model
 FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak measured in the same run.
 
-    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32] [--width 768]
+    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32] [--width 768] [--rounds 3]
 
 `--width N` widens every tower of the preset to hidden size N (feed-forward 4N, heads of 64), the layer counts
 kept: matrices large enough for the matrix units to matter, unlike the demo's 192-256.
+
+Then the fp32 step against the step before issue 21 (`lean_loss=false`: the loss from transformers' full logits),
+whole iterations, `--rounds` runs of each in turns.
 
 FLOPs per step are counted by torch's FlopCounterMode on a real training step (forward and backward of the frozen
 and the trained parts, as they run), not estimated from the parameter count.
@@ -93,6 +96,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=8)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--width", type=int, default=None, help="widen every tower to this hidden size")
+    parser.add_argument("--rounds", type=int, default=3, help="runs of the old and the new step, in turns")
     args = parser.parse_args()
     wide = widened(args.width)
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
@@ -115,6 +119,13 @@ def main() -> None:
             tokens = statistics.median(r["tokens_per_s"] for r in history)
             achieved = flops * samples / args.batch
             rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
+        old_step = {"lean_loss": False}  # transformers' full logits, the loss before issue 21 (README, Training)
+        runs: dict[str, list[float]] = {"before": [], "now": []}
+        for round_ in range(args.rounds):  # in turns: this machine's speed drifts by more than the gain
+            for name, switches in (("before", old_step), ("now", {})):
+                config = TrainConfig(**base | switches, out=str(Path(tmp) / f"{name}-{round_}"))
+                history = Trainer(config, progress=False).run().history["train"][2:]
+                runs[name] += [r["samples_per_s"] for r in history]
     width = f", every tower {args.width} wide" if args.width else ""
     print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(
@@ -130,6 +141,16 @@ def main() -> None:
             f"| {precision} | {samples:.2f} | {samples / rows[0][1]:.2f}x | {tokens:.0f} | {achieved / 1e12:.3f} | "
             f"{100 * mfu_bf16:.1f} % | {100 * mfu_own:.1f} % |"
         )
+    print_against_before(runs, args.rounds)
+
+
+def print_against_before(runs: dict[str, list[float]], rounds: int) -> None:
+    before, now = (statistics.median(runs[name]) for name in ("before", "now"))
+    print(f"\nfp32, whole iterations, {rounds} runs of each in turns (median of their steps after two warm-ups):\n")
+    print("| step | samples/s | vs before |")
+    print("|---|---|---|")
+    print(f"| before issue 21 (`lean_loss=false`: transformers' full logits) | {before:.2f} | 1.00x |")
+    print(f"| now (the defaults) | {now:.2f} | {now / before:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,15 @@
-"""The training loss with the LM head only where a label follows (`answer_loss_only`) equals the summed
-cross-entropy of the full logits, in value and in every trained parameter's gradient."""
+"""The training loss (`answer_loss_only`: the lean training pass, models/lean_training.py) equals the summed
+cross-entropy of transformers' full logits, in value and in every trained parameter's gradient."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
+from embodiedgpt.models import embodiedgpt as embodiedgpt_module
 from embodiedgpt.models.embodiedgpt import SHARED_PREFIX_MIN
+from embodiedgpt.models.lean_llama import decoder_layer
+from embodiedgpt.models.lean_training import _attend, _mask, summed_answer_loss, supports_lean_training
 from embodiedgpt.processing.processor import Message
 from embodiedgpt.training.stages import apply_stage
 
@@ -45,6 +48,7 @@ def test_the_answer_loss_equals_the_full_logits_loss_and_its_gradients(model, op
     assert batch["attention_mask"].min() == 0  # right padding in the batch
     assert model._shared_prefix(batch["input_ids"], batch["attention_mask"], batch["labels"]) >= SHARED_PREFIX_MIN
     trained = apply_stage(model, stage, extra)
+    assert supports_lean_training(model.language_model)
     parameters = [p for p in model.parameters() if p.requires_grad]
     expected = _full_logits_loss(model, batch)
     expected_grads = torch.autograd.grad(expected, parameters, allow_unused=True)  # e.g. the video patches
@@ -79,3 +83,90 @@ def test_the_answer_loss_needs_labels(model):
     batch = {k: v for k, v in _batch(model).items() if k != "labels"}
     with pytest.raises(ValueError, match="answer_loss_only needs labels"):
         model(**batch, answer_loss_only=True)
+
+
+def _loss_and_grads(loss: torch.Tensor, parameters: list) -> tuple[torch.Tensor, tuple]:
+    return loss, torch.autograd.grad(loss, parameters, allow_unused=True)
+
+
+def _assert_same(got: tuple, want: tuple) -> None:
+    torch.testing.assert_close(got[0], want[0], rtol=1e-5, atol=1e-5)
+    for grad, expected in zip(got[1], want[1], strict=True):
+        assert (grad is None) == (expected is None)
+        if expected is not None:
+            torch.testing.assert_close(grad, expected, rtol=1e-4, atol=1e-6)
+
+
+def _refuse(*args, **kwargs):
+    raise AssertionError("this path must not run")
+
+
+def test_zero_gates_that_nothing_trains_are_left_out_and_change_nothing(model, monkeypatch):
+    """Stage 1 trains neither gates nor prompts, and tanh(0) = 0: the prompt attention adds exactly nothing."""
+    batch = _batch(model)
+    apply_stage(model, 1)
+    assert model.adapter.adds_nothing() and supports_lean_training(model.language_model)
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    expected = _loss_and_grads(_full_logits_loss(model, batch), parameters)  # transformers' hooks run it
+    monkeypatch.setattr(model.adapter, "prompt_attention", _refuse)
+    _assert_same(_loss_and_grads(model(**batch, answer_loss_only=True).loss, parameters), expected)
+
+
+def test_zero_gates_that_train_keep_the_prompt_attention_and_get_its_gradient(model):
+    batch = _batch(model)
+    apply_stage(model, 2)  # the adapter trains: a zero gate's gradient needs the prompt attention
+    assert not model.adapter.adds_nothing()
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    expected = _loss_and_grads(_full_logits_loss(model, batch), parameters)
+    got = _loss_and_grads(model(**batch, answer_loss_only=True).loss, parameters)
+    _assert_same(got, expected)
+    gates = [g for p, g in zip(parameters, got[1], strict=True) if p is model.adapter.gates]
+    assert gates[0].abs().sum() > 0
+
+
+def test_the_last_layer_at_some_positions_gives_the_whole_layers_rows_there(model, open_gates):
+    open_gates(model)
+    llm = model.language_model
+    layer, index = llm.model.layers[-1], len(llm.model.layers) - 1
+    hidden = torch.randn(2, 9, llm.config.hidden_size, generator=torch.Generator().manual_seed(0))
+    valid = torch.ones(2, 9, dtype=torch.bool)
+    valid[1, 7:] = False  # right padding
+    cos, sin = (t.unsqueeze(1) for t in llm.model.rotary_emb(hidden, torch.arange(9)[None]))
+    at = torch.tensor([[2, 5, 8], [0, 3, 6]])
+    masks = {9: _mask(torch.arange(9).expand(2, -1), valid), 3: _mask(at, valid)}
+
+    def attend(index, q, k, v, scale):
+        return _attend(q, k, v, masks[q.shape[2]], scale)
+
+    with torch.no_grad():
+        whole = decoder_layer(layer, index, model.adapter, hidden, (cos, sin), attend, False)
+        some = decoder_layer(layer, index, model.adapter, hidden, (cos, sin), attend, False, at=at)
+    torch.testing.assert_close(some, torch.stack([whole[row, at[row]] for row in range(2)]), rtol=1e-5, atol=1e-6)
+
+
+def test_lean_training_off_is_transformers_full_logits(model, open_gates, monkeypatch):
+    open_gates(model)
+    batch = _batch(model)
+    model.lean_training = False
+    monkeypatch.setattr(embodiedgpt_module, "summed_answer_loss", _refuse)
+    torch.testing.assert_close(model(**batch, answer_loss_only=True).loss, _full_logits_loss(model, batch))
+
+
+def test_attention_dropout_in_training_takes_transformers_pass(model, monkeypatch):
+    batch = _batch(model)
+    model.language_model.config.attention_dropout = 0.5
+    model.train()
+    assert not supports_lean_training(model.language_model)  # the lean pass has no dropout
+    monkeypatch.setattr(embodiedgpt_module, "summed_answer_loss", _refuse)
+    assert torch.isfinite(model(**batch, answer_loss_only=True).loss)
+    model.eval()
+    assert supports_lean_training(model.language_model)
+
+
+def test_a_label_inside_the_shared_tokens_is_refused(model):
+    batch = _batch(model)
+    embeds = model.language_model.get_input_embeddings()(batch["input_ids"])
+    labels = batch["labels"].clone()
+    labels[:, 5] = batch["input_ids"][:, 5]
+    with pytest.raises(ValueError, match="predicted inside the 10 shared tokens"):
+        summed_answer_loss(model.language_model, None, embeds, batch["attention_mask"], labels, 10)

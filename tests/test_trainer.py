@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 
 from embodiedgpt.cli import main
 from embodiedgpt.data.examples import ExampleError
+from embodiedgpt.models import embodiedgpt as embodiedgpt_module
 from embodiedgpt.training.checkpoint import completed_checkpoints
 from embodiedgpt.training.config import TrainConfig, resolve
 from embodiedgpt.training.trainer import Trainer, TrainingInterrupted
@@ -222,3 +223,12 @@ def test_half_precision_frozen_towers_train_under_autocast_only(world, tmp_path)
     assert all(torch.isfinite(torch.tensor(r["loss"])) for r in result.history["train"])
     delta = load_file(str(result.final / "delta.safetensors"))
     assert {t.dtype for t in delta.values()} == {torch.float32}  # fp32 master weights of the trained parts
+
+
+def test_the_loss_before_issue_21_is_a_switch_away_and_trains_the_same(world, tmp_path, monkeypatch):
+    """transformers' full logits (`lean_loss=false`) give the lean pass's losses up to float rounding."""
+    settings = {"stage": 1, "data": [world["1"]], "steps": 3, "eval_every": 10}
+    now = Trainer(_config(world, tmp_path / "now", **settings), progress=False).run()
+    monkeypatch.setattr(embodiedgpt_module, "summed_answer_loss", None)  # the lean pass must not run
+    before = Trainer(_config(world, tmp_path / "before", lean_loss=False, **settings), progress=False).run()
+    assert _losses(before) == pytest.approx(_losses(now), rel=1e-5)

@@ -22,7 +22,6 @@ from safetensors.torch import save_file, save_model
 from torch import nn
 from transformers import LogitsProcessor, LogitsProcessorList
 from transformers.modeling_outputs import CausalLMOutputWithPast
-from transformers.models.llama.modeling_llama import LlamaDecoderLayer
 
 from embodiedgpt.configs import HUB_OPTIONS, EmbodiedGPTConfig
 from embodiedgpt.models.bf16_products import bf16_products_in_fp32
@@ -31,6 +30,7 @@ from embodiedgpt.models.decoding_loop import decode, plain_generation_config, sa
 from embodiedgpt.models.embodied_former import EmbodiedFormer
 from embodiedgpt.models.language import PrefixAdapter, build_language_model
 from embodiedgpt.models.lean_llama import lean_inference
+from embodiedgpt.models.lean_training import summed_answer_loss, supports_lean_training
 from embodiedgpt.models.meta_init import meta_parameters, parameters_on_meta, resolve_dtype
 from embodiedgpt.models.vision import VisionEncoder
 
@@ -94,6 +94,8 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         self.lean_inference = True  # no-grad LLaMA passes through models/lean_llama.py (False: transformers')
         self.compiled_decoding = False  # True: single-row decoding steps compiled (models/static_decoding.py)
         self.fp32_products = True  # bf16 visual prompts' products through fp32 on CPUs without bf16 units
+        # the answer loss through models/lean_training.py (False: transformers' full logits, the path before issue 21)
+        self.lean_training = True
         self.vision.to(dtype=_dtype(config.vision.dtype))
         nn.Module.to(self.language_model, dtype=_dtype(config.language.dtype))  # PreTrainedModel.to is typed oddly
         self.vision.requires_grad_(not config.vision.frozen)
@@ -252,33 +254,28 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
     def _summed_answer_loss(
         self, input_ids: torch.Tensor, embeds: torch.Tensor, attention_mask: torch.Tensor | None, labels: torch.Tensor
     ) -> torch.Tensor:
-        """The summed next-token cross-entropy over the tokens with a label, in fp32: the LM's hidden states
-        everywhere, its head only at the positions that predict a labelled token. The leading tokens every row
-        shares (the system prompt: 37 of a demo caption's 83) run once, for one row, and the rows read their keys
-        and values from a cache; autograd sums the rows' gradients through the repeat, so loss and gradients are
-        those of the whole batch."""
-        lm, shared = self.language_model.model, self._shared_prefix(input_ids, attention_mask, labels)
-        if shared:
-            cache = lm(inputs_embeds=embeds[:1, :shared], use_cache=True).cache
-            cache.batch_repeat_interleave(embeds.shape[0])
-            suffix = embeds[:, shared:]
-            hidden = lm(inputs_embeds=suffix, attention_mask=attention_mask, cache=cache).last_hidden_state
-            labels = labels[:, shared:]
-        else:
-            hidden = lm(inputs_embeds=embeds, attention_mask=attention_mask).last_hidden_state
+        """The summed next-token cross-entropy over the tokens with a label, in fp32: through the lean training
+        pass where it applies (the system prompt once, the adapter's work only where it adds any, the last layer
+        and the LM head only where a label follows), else transformers' pass with the head at those positions
+        alone; with `lean_training` off, transformers' full logits (the old path, for benchmarks)."""
+        llm = self.language_model
+        if self.lean_training and supports_lean_training(llm):
+            shared = self._shared_prefix(input_ids, attention_mask, labels)
+            return summed_answer_loss(llm, self.adapter, embeds, attention_mask, labels, shared)
         targets = labels[:, 1:]
+        if not self.lean_training:
+            logits = llm(inputs_embeds=embeds, attention_mask=attention_mask).logits[:, :-1]
+            return nn.functional.cross_entropy(logits.flatten(0, 1).float(), targets.flatten(), reduction="sum")
+        hidden = llm.model(inputs_embeds=embeds, attention_mask=attention_mask).last_hidden_state
         predicting = targets != -100
-        logits = self.language_model.lm_head(hidden[:, :-1][predicting])
+        logits = llm.lm_head(hidden[:, :-1][predicting])
         return nn.functional.cross_entropy(logits.float(), targets[predicting], reduction="sum")
 
     def _shared_prefix(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None, labels: torch.Tensor) -> int:
         """How many leading tokens the loss may run once for the whole batch: the same text in every row, before
-        any visual prompt, padding or labelled token (0 when that is under SHARED_PREFIX_MIN tokens, for one row,
-        under FSDP, whose layers gather their shards per call, or with attention dropout, which differs by row)."""
-        layers = self.language_model.model.layers
-        if input_ids.shape[0] < 2 or any(type(layer) is not LlamaDecoderLayer for layer in layers):
-            return 0
-        if self.training and self.language_model.config.attention_dropout:
+        any visual prompt, padding or labelled token (0 when that is under SHARED_PREFIX_MIN tokens or for one
+        row)."""
+        if input_ids.shape[0] < 2:
             return 0
         plain = (input_ids == input_ids[:1]).all(0) & ~self._placeholder_mask(input_ids).any(0)
         if attention_mask is not None:

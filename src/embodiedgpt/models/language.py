@@ -112,6 +112,13 @@ class PrefixAdapter(nn.Module):
         finally:
             self.enabled = previous
 
+    def adds_nothing(self) -> bool:
+        """Whether the prompt attention adds exactly nothing: disabled, or gates at zero (tanh(0) = 0) that nothing
+        trains (the gates' and the prompts' gradients would need it)."""
+        if not self.enabled:
+            return True
+        return not (self.gates.requires_grad or self.prompts.requires_grad or bool(self.gates.any()))
+
     def _hook(self, index: int) -> Callable[[nn.Module, tuple, dict, tuple], tuple]:
         def hook(module: nn.Module, args: tuple, kwargs: dict, output: tuple) -> tuple:
             if not self.enabled:

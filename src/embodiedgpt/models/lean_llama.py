@@ -302,30 +302,59 @@ def decoder_layers(
     mv: bool,
     prompt_keys_values: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
 ) -> torch.Tensor:
-    """The LLaMA's decoder layers over `hidden` (B, S, D) with the adapter's prompt attention joined before
-    `o_proj`; `attend(layer index, q, k, v, scale)` (rotated (B, H, S, d) queries, (B, Hkv, S, d) keys and values)
-    gives the attention's output and keeps the keys and values where the caller's cache wants them; `mv`: single
-    rows through torch.mv (`_single_row_mv`). `prompt_keys_values`, one pair per adapted layer, saves the
-    adapter's cache lookup (a compiled step cannot trace it)."""
-    batch, length = hidden.shape[:2]
-    cos, sin = rotary  # (B, 1, S, d)
-    adapted = adapter is not None and adapter.enabled
+    """The LLaMA's decoder layers over `hidden` (B, S, D), each a `decoder_layer`."""
     for index, layer in enumerate(model.model.layers):
-        attention = layer.self_attn
-        d = attention.head_dim
-        normed = _rms(hidden, layer.input_layernorm)
-        q = _linear(normed, attention.q_proj, mv).view(batch, length, -1, d).transpose(1, 2)  # (B, H, S, d)
-        k = _linear(normed, attention.k_proj, mv).view(batch, length, -1, d).transpose(1, 2)  # (B, Hkv, S, d)
-        v = _linear(normed, attention.v_proj, mv).view(batch, length, -1, d).transpose(1, 2)
-        q, k = q * cos + rotate_half(q) * sin, k * cos + rotate_half(k) * sin
-        out = attend(index, q, k, v, attention.scaling)
-        if adapted and index >= adapter.first_layer:  # type: ignore[union-attr]
-            prompt = index - adapter.first_layer  # type: ignore[union-attr]
-            given = prompt_keys_values[prompt] if prompt_keys_values is not None else None
-            out = out + adapter.prompt_attention(attention, prompt, q, given)  # type: ignore[union-attr]
-        hidden = hidden + _linear(out.transpose(1, 2).reshape(batch, length, -1), attention.o_proj, mv)
-        normed = _rms(hidden, layer.post_attention_layernorm)
-        mlp = layer.mlp
-        gated = mlp.act_fn(_linear(normed, mlp.gate_proj, mv)) * _linear(normed, mlp.up_proj, mv)
-        hidden = hidden + _linear(gated, mlp.down_proj, mv)
+        hidden = decoder_layer(layer, index, adapter, hidden, rotary, attend, mv, prompt_keys_values)
     return hidden
+
+
+def decoder_layer(
+    layer: LlamaDecoderLayer,
+    index: int,
+    adapter: PrefixAdapter | None,
+    hidden: torch.Tensor,
+    rotary: tuple[torch.Tensor, torch.Tensor],
+    attend: Attend,
+    mv: bool,
+    prompt_keys_values: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    at: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Decoder layer `index` over `hidden` (B, S, D) with the adapter's prompt attention joined before `o_proj`;
+    `attend(layer index, q, k, v, scale)` (rotated (B, H, Q, d) queries, (B, Hkv, S, d) keys and values) gives the
+    attention's output and keeps the keys and values where the caller's cache wants them; `mv`: single rows
+    through torch.mv (`_single_row_mv`). `prompt_keys_values`, one pair per adapted layer, saves the adapter's
+    cache lookup (a compiled step cannot trace it). With `at` (B, Q) positions, the queries, `o_proj` and the MLP
+    run there alone (the keys and values everywhere) and the layer gives (B, Q, D): the last layer of a loss that
+    reads a few positions."""
+    attention, mlp = layer.self_attn, layer.mlp
+    d = attention.head_dim
+    cos, sin = rotary  # (B or 1, 1, S, d)
+    normed = _rms(hidden, layer.input_layernorm)
+    k = _heads(_linear(normed, attention.k_proj, mv), d)  # (B, Hkv, S, d)
+    v = _heads(_linear(normed, attention.v_proj, mv), d)
+    k = k * cos + rotate_half(k) * sin
+    if at is not None:
+        hidden, normed = (_take(t, at, dim=1) for t in (hidden, normed))
+        cos, sin = (_take(t.expand(len(at), -1, -1, -1), at, dim=2) for t in (cos, sin))
+    q = _heads(_linear(normed, attention.q_proj, mv), d)  # (B, H, Q, d)
+    q = q * cos + rotate_half(q) * sin
+    out = attend(index, q, k, v, attention.scaling)
+    if adapter is not None and adapter.enabled and index >= adapter.first_layer:
+        prompt = index - adapter.first_layer
+        given = prompt_keys_values[prompt] if prompt_keys_values is not None else None
+        out = out + adapter.prompt_attention(attention, prompt, q, given)
+    hidden = hidden + _linear(out.transpose(1, 2).flatten(2), attention.o_proj, mv)
+    normed = _rms(hidden, layer.post_attention_layernorm)
+    gated = mlp.act_fn(_linear(normed, mlp.gate_proj, mv)) * _linear(normed, mlp.up_proj, mv)
+    return hidden + _linear(gated, mlp.down_proj, mv)
+
+
+def _heads(x: torch.Tensor, head_dim: int) -> torch.Tensor:
+    """(B, S, H * d) -> (B, H, S, d)."""
+    return x.view(*x.shape[:2], -1, head_dim).transpose(1, 2)
+
+
+def _take(x: torch.Tensor, at: torch.Tensor, dim: int) -> torch.Tensor:
+    """x's entries at positions `at` (B, Q) along `dim` (1 or 2; the trailing dimensions kept)."""
+    index = at.view(*at.shape[:1], *([1] * (dim - 1)), at.shape[1], *([1] * (x.dim() - dim - 1)))
+    return x.gather(dim, index.expand(*x.shape[:dim], -1, *x.shape[dim + 1 :]))

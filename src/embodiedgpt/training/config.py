@@ -50,6 +50,7 @@ class TrainConfig(Config):
     strategy: str = "ddp"  # with several processes: "ddp" (whole model per rank) or "fsdp" (sharded, e.g. 7B)
     inflate_video_patch: bool = True  # stage 3: inflate the Conv3D from the 2D patch weights, unless it was trained
     extra_trainable: list[str] = field(default_factory=list)  # module prefixes trained beyond the stage's own
+    lean_loss: bool = True  # the answer loss through models/lean_training.py (false: full logits, as before)
 
     def problems(self) -> list[str]:
         problems = one_of(self, "stage", sorted(STAGE_MODULES)) + one_of(self, "precision", PRECISIONS)

@@ -141,6 +141,7 @@ class Trainer:
         parameters = [p for _, p in model.named_parameters() if p.requires_grad]
         for parameter in parameters:  # fp32 master weights even beside a half-precision frozen model
             parameter.data = parameter.data.float()
+        model.lean_training = config.lean_loss
         train_mode(model.to(dist.device))
         sharded = config.strategy == "fsdp" and dist.world_size > 1
         # the parameters whose gradients this loop sums over ranks itself (FSDP reduces the rest)
