@@ -2,6 +2,7 @@
 FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak measured in the same run.
 
     python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32] [--width 768] [--rounds 3]
+        [--precisions fp32,bf16]
 
 `--width N` widens every tower of the preset to hidden size N (feed-forward 4N, heads of 64), the layer counts
 kept: matrices large enough for the matrix units to matter, unlike the demo's 192-256.
@@ -39,15 +40,19 @@ CAPTIONS = [
 ]
 
 
-def matmul_peak(dtype: torch.dtype, size: int = 2048, repeats: int = 10) -> float:
-    """FLOP/s of a square matrix product, best of `repeats`."""
+def matmul_peak(dtype: torch.dtype, size: int = 2048, repeats: int = 10, budget_s: float = 2.0) -> float:
+    """FLOP/s of a square matrix product, best of `repeats` (fewer once `budget_s` is spent: without bf16 units a
+    bf16 product of this size took a minute on one machine)."""
     a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
+    start = time.perf_counter()
     a @ b
-    best = float("inf")
+    best = time.perf_counter() - start
     for _ in range(repeats):
-        start = time.perf_counter()
+        if time.perf_counter() - start > budget_s:
+            break
+        began = time.perf_counter()
         a @ b
-        best = min(best, time.perf_counter() - start)
+        best = min(best, time.perf_counter() - began)
     return 2 * size**3 / best
 
 
@@ -57,7 +62,8 @@ def write_data(root: Path, count: int) -> str:
     rows = []
     for i in range(count):
         Image.fromarray(rng.integers(0, 255, (160, 160, 3), dtype=np.uint8)).save(root / "images" / f"{i}.png")
-        rows.append(f'{{"image": "{i}.png", "caption": "{CAPTIONS[i % len(CAPTIONS)]}"}}\n')
+        caption = f"{CAPTIONS[i % len(CAPTIONS)]}, view {i}"  # every answer its own text, as in real data
+        rows.append(f'{{"image": "{i}.png", "caption": "{caption}"}}\n')
     (root / "pairs.jsonl").write_text("".join(rows))
     return f"image-text:{root / 'pairs.jsonl'},root={root / 'images'}"
 
@@ -97,6 +103,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--width", type=int, default=None, help="widen every tower to this hidden size")
     parser.add_argument("--rounds", type=int, default=3, help="runs of the old and the new step, in turns")
+    parser.add_argument("--precisions", default="fp32,bf16", help="fp32 alone where bf16 has no hardware support")
     args = parser.parse_args()
     wide = widened(args.width)
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
@@ -108,11 +115,8 @@ def main() -> None:
         base |= {"tensorboard": False, "save_every": 10_000, "model": wide}
         flops = flops_per_step(TrainConfig(**base, out=str(Path(tmp) / "count")))
         frozen_bf16 = {"vision.dtype": "bfloat16", "language.dtype": "bfloat16"}
-        for precision, name, model in (
-            ("fp32", "fp32", {}),
-            ("bf16", "bf16", {}),
-            ("bf16", "bf16 + frozen bf16", frozen_bf16),
-        ):
+        variants = [("fp32", "fp32", {}), ("bf16", "bf16", {}), ("bf16", "bf16 + frozen bf16", frozen_bf16)]
+        for precision, name, model in [v for v in variants if v[0] in args.precisions.split(",")]:
             config = TrainConfig(**base | {"model": wide | model}, precision=precision, out=str(Path(tmp) / name))
             history = Trainer(config, progress=False).run().history["train"][2:]  # the first steps warm up
             samples = statistics.median(r["samples_per_s"] for r in history)

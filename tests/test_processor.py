@@ -1,3 +1,5 @@
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -137,3 +139,26 @@ def test_tokenizers_without_visual_or_pad_tokens_get_them(tiny_config):
     assert (processor.image_token_id, processor.video_token_id) == (5, 6)  # appended after the existing rows
     assert llm.pad_token == "<unk>" and former.pad_token == "<unk>"
     assert "<image>" not in former.get_vocab()  # the former reads text only
+
+
+def test_remembered_pieces_give_the_tokenizers_ids_and_follow_a_new_tokenizer(processor, monkeypatch):
+    processor = copy.deepcopy(processor)  # the fixture is the session's
+    conversation = [{"role": "human", "content": "<image>\nWhat is this?"}, {"role": "assistant", "content": "A cup."}]
+    first = processor.encode_conversation(conversation, visual="image")
+    tokenizer = processor.tokenizer
+    text = processor.prompt_text(conversation, visual="image")
+    placeholder = [processor.image_token_id] * processor.num_query_tokens
+    pieces = text.removeprefix(tokenizer.bos_token).split("<image>")
+    expected = [tokenizer.bos_token_id, *tokenizer(pieces[0], add_special_tokens=False)["input_ids"], *placeholder]
+    assert first["input_ids"][: len(expected)] == expected  # the tokenizer's own ids, piece by piece
+    monkeypatch.setattr(type(tokenizer), "__call__", _refused)
+    assert processor.encode_conversation(conversation, visual="image") == first  # every piece remembered
+    monkeypatch.undo()
+    other = copy.deepcopy(tokenizer)
+    other.add_tokens(["cup."])  # a tokenizer with another vocabulary: nothing remembered of the old one
+    processor.tokenizer = other
+    assert processor.encode_conversation(conversation, visual="image")["input_ids"] != first["input_ids"]
+
+
+def _refused(*args, **kwargs):
+    raise AssertionError("the tokenizer was called")

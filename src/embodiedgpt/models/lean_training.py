@@ -10,7 +10,8 @@ to do fewer of them. Three savings, each exact up to float rounding (tests/test_
   `o_proj` (transformers' forward hooks projected the queries a second time and ran `o_proj` on it again), and is
   left out where it adds nothing: gates at zero that nothing trains (stage 1; tanh(0) = 0);
 - the last layer runs its queries, `o_proj` and MLP only at the positions that predict a labelled token, a
-  quarter of a stage-1 row's own tokens: no later layer reads the others (its keys and values run everywhere).
+  quarter of a stage-1 row's own tokens: no later layer reads the others (its keys and values run everywhere);
+  and no layer runs the tokens after the last such position of the batch (the final end-of-answer token).
 """
 
 from __future__ import annotations
@@ -65,11 +66,12 @@ def summed_answer_loss(
             hidden = decoder_layer(
                 layer, index, adapter, hidden, (cos[..., :shared, :], sin[..., :shared, :]), keep, False
             )
-    own = positions[shared:]
-    valid = torch.ones(batch, length, dtype=torch.bool, device=embeds.device)
-    if attention_mask is not None:
-        valid = attention_mask.bool()
-    at, answered = _predicting_positions(predicting[:, shared:] if shared else predicting)  # own coordinates
+    at, answered = _predicting_positions(predicting[:, shared:])  # in the rows' own coordinates
+    end = shared + int(at.max()) + 1  # the tokens after the last predicting one reach no loss: left out
+    valid = (
+        attention_mask[:, :end].bool() if attention_mask is not None else embeds.new_ones(batch, end, dtype=torch.bool)
+    )
+    own = positions[shared:end]
     masks = (_mask(own[None].expand(batch, -1), valid), _mask(at + shared, valid))  # every layer's, the last one's
 
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
@@ -79,8 +81,8 @@ def summed_answer_loss(
             v = torch.cat([past_v.expand(batch, -1, -1, -1), v], dim=2)
         return _attend(q, k, v, masks[index == len(layers) - 1], scale)
 
-    rotary = (cos[..., shared:, :], sin[..., shared:, :])
-    hidden = embeds[:, shared:]
+    rotary = (cos[..., shared:end, :], sin[..., shared:end, :])
+    hidden = embeds[:, shared:end]
     for index, layer in enumerate(layers):
         last = index == len(layers) - 1
         hidden = decoder_layer(layer, index, adapter, hidden, rotary, attend, False, at=at if last else None)

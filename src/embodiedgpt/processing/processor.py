@@ -38,6 +38,7 @@ SYSTEM_PROMPT = (
 STOP_STRINGS = ("###", "Human:", "Assistant:")
 PLACEHOLDER = re.compile(f"({re.escape(IMAGE)}|{re.escape(VIDEO)})")
 PROCESSOR_CONFIG = "processor_config.json"
+PIECES_REMEMBERED = 4096  # distinct text pieces whose ids a processor keeps (the system prompt, turn markers, prompts)
 
 ImageLike = Image.Image | np.ndarray | torch.Tensor
 Truncation = Literal["error", "right"]
@@ -105,6 +106,8 @@ class EmbodiedGPTProcessor:
         self.max_length = max_length
         self.former_max_length = former_max_length
         self.system_prompt = system_prompt
+        self._piece_ids: dict[str, tuple[int, ...]] = {}  # text -> its ids by `_pieces_of`
+        self._pieces_of = tokenizer
         # tokenizer.apply_chat_template writes exactly `prompt_text` (saved with the tokenizer)
         self.tokenizer.chat_template = chat_template(system_prompt)
 
@@ -228,7 +231,20 @@ class EmbodiedGPTProcessor:
             if piece in (IMAGE, VIDEO):
                 ids.extend([self._token_id(piece)] * self.num_query_tokens)
             elif piece:
-                ids.extend(self.tokenizer(piece, add_special_tokens=False)["input_ids"])
+                ids.extend(self._ids_of(piece))
+        return ids
+
+    def _ids_of(self, piece: str) -> tuple[int, ...]:
+        """The tokenizer's ids of a text piece, remembered: every training example repeats the system prompt, the
+        turn markers and one of a few prompts, and a call of the tokenizer costs more than the rest of a piece's
+        encoding (the first PIECES_REMEMBERED distinct pieces are kept, forgotten when `tokenizer` is replaced)."""
+        if self._pieces_of is not self.tokenizer:
+            self._piece_ids, self._pieces_of = {}, self.tokenizer
+        ids = self._piece_ids.get(piece)
+        if ids is None:
+            ids = tuple(self.tokenizer(piece, add_special_tokens=False)["input_ids"])
+            if len(self._piece_ids) < PIECES_REMEMBERED:
+                self._piece_ids[piece] = ids
         return ids
 
     def encode_conversation(
