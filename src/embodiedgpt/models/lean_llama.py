@@ -284,28 +284,14 @@ def lean_forward(
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, scale=scale, enable_gqa=gqa)
 
     with bf16_products_in_fp32(bf16_on_cpu(hidden) and batch * length >= MIN_ROWS):  # acts only without bf16 units
-        hidden = decoder_layers(model, adapter, hidden, (cos, sin), attend, mv)
+        for index, layer in enumerate(model.model.layers):
+            hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, mv)
         hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm)
         logits = _linear(hidden, model.lm_head, mv)
     return CausalLMOutputWithPast(logits=logits, cache=cache)
 
 
 Attend = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, float], torch.Tensor]
-
-
-def decoder_layers(
-    model: LlamaForCausalLM,
-    adapter: PrefixAdapter | None,
-    hidden: torch.Tensor,
-    rotary: tuple[torch.Tensor, torch.Tensor],
-    attend: Attend,
-    mv: bool,
-    prompt_keys_values: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
-) -> torch.Tensor:
-    """The LLaMA's decoder layers over `hidden` (B, S, D), each a `decoder_layer`."""
-    for index, layer in enumerate(model.model.layers):
-        hidden = decoder_layer(layer, index, adapter, hidden, rotary, attend, mv, prompt_keys_values)
-    return hidden
 
 
 def decoder_layer(

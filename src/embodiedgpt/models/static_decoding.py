@@ -31,7 +31,7 @@ from embodiedgpt.models.lean_llama import (
     _rms,
     _single_row_mv,
     buffers_with_room,
-    decoder_layers,
+    decoder_layer,
     hold,
 )
 
@@ -69,7 +69,7 @@ def _step(
 ) -> torch.Tensor:
     """One token per row (B, 1, D) at `positions` (B, 1) -> logits (B, 1, V); each layer's keys and values are
     written into its buffers at `write_at` (1,), and attention reads the buffers whole where `key_mask` (B, 1, 1,
-    capacity) is True; `mv` as in `decoder_layers` (decided outside: the compiled graph cannot ask the CPU)."""
+    capacity) is True; `mv` as in `decoder_layer` (decided outside: the compiled graph cannot ask the CPU)."""
     cos, sin = (t.unsqueeze(1) for t in model.model.rotary_emb(hidden, positions))
 
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
@@ -79,7 +79,8 @@ def _step(
         gqa = q.shape[1] != keys.shape[1]
         return F.scaled_dot_product_attention(q, keys, values, attn_mask=key_mask, scale=scale, enable_gqa=gqa)
 
-    hidden = decoder_layers(model, adapter, hidden, (cos, sin), attend, mv, prompt_keys_values)
+    for index, layer in enumerate(model.model.layers):
+        hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, mv, prompt_keys_values)
     return _linear(_rms(hidden, model.model.norm), model.lm_head, mv)
 
 
