@@ -170,3 +170,22 @@ def test_a_label_inside_the_shared_tokens_is_refused(model):
     labels[:, 5] = batch["input_ids"][:, 5]
     with pytest.raises(ValueError, match="predicted inside the 10 shared tokens"):
         summed_answer_loss(model.language_model, None, embeds, batch["attention_mask"], labels, 10)
+
+
+def test_a_left_padded_batch_gives_the_full_logits_loss(model, open_gates):
+    """No shared prefix then (row 1 starts with padding); each padded query sees itself, as transformers."""
+    open_gates(model)
+    batch = _batch(model)
+    lengths = batch["attention_mask"].sum(1)
+    for name in ("input_ids", "attention_mask", "labels"):
+        fill = {"input_ids": 0, "attention_mask": 0, "labels": -100}[name]
+        rows = [
+            torch.cat([row.new_full((len(row) - n,), fill), row[:n]])
+            for row, n in zip(batch[name], lengths, strict=True)
+        ]
+        batch[name] = torch.stack(rows)
+    assert batch["attention_mask"][:, 0].min() == 0
+    apply_stage(model, 1)
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    expected = _loss_and_grads(_full_logits_loss(model, batch), parameters)
+    _assert_same(_loss_and_grads(model(**batch, answer_loss_only=True).loss, parameters), expected)
