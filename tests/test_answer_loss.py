@@ -8,8 +8,8 @@ import torch
 
 from embodiedgpt.models import embodiedgpt as embodiedgpt_module
 from embodiedgpt.models.embodiedgpt import SHARED_PREFIX_MIN
-from embodiedgpt.models.lean_llama import decoder_layer
-from embodiedgpt.models.lean_training import _attend, _mask, summed_answer_loss, supports_lean_training
+from embodiedgpt.models.lean_llama import attention, causal_mask, decoder_layer
+from embodiedgpt.models.lean_training import summed_answer_loss, supports_lean_training
 from embodiedgpt.processing.processor import Message
 from embodiedgpt.training.stages import apply_stage
 
@@ -133,10 +133,10 @@ def test_the_last_layer_at_some_positions_gives_the_whole_layers_rows_there(mode
     valid[1, 7:] = False  # right padding
     cos, sin = (t.unsqueeze(1) for t in llm.model.rotary_emb(hidden, torch.arange(9)[None]))
     at = torch.tensor([[2, 5, 8], [0, 3, 6]])
-    masks = {9: _mask(torch.arange(9).expand(2, -1), valid), 3: _mask(at, valid)}
+    masks = {9: causal_mask(torch.arange(9).expand(2, -1), valid), 3: causal_mask(at, valid)}
 
     def attend(index, q, k, v, scale):
-        return _attend(q, k, v, masks[q.shape[2]], scale)
+        return attention(q, k, v, scale, masks[q.shape[2]])
 
     with torch.no_grad():
         whole = decoder_layer(layer, index, model.adapter, hidden, (cos, sin), attend, False)

@@ -228,17 +228,32 @@ def _prefix_views(layer: DynamicLayer, buffers: tuple[torch.Tensor, torch.Tensor
 
 
 def _attention_mask(attention_mask: torch.Tensor | None, length: int) -> tuple[torch.Tensor | None, bool]:
-    """(SDPA's boolean mask or None, is_causal) for `length` new tokens; a padded prompt is on an empty cache. Each
-    padded query also sees itself, so that no row is masked whole (it would give NaN where transformers gives
-    finite values; padded positions are masked for every other query, so their values reach no other token)."""
+    """(SDPA's boolean mask or None, is_causal) for `length` new tokens; a padded prompt is on an empty cache."""
     padded = attention_mask is not None and not bool(attention_mask.all())
     if not padded:
         return None, length > 1
-    keys = attention_mask[:, None, None, :].bool()  # type: ignore[index]  # (B, 1, 1, T)
+    valid = attention_mask.bool()  # type: ignore[union-attr]  # (B, T)
     if length == 1:
-        return keys, False  # a decoding step's left padding
-    ones = torch.ones(length, length, dtype=torch.bool, device=keys.device)
-    return (ones.tril() & keys) | torch.eye(length, dtype=torch.bool, device=keys.device), False
+        return valid[:, None, None, :], False  # a decoding step's left padding
+    return causal_mask(torch.arange(length, device=valid.device).expand(len(valid), -1), valid), False
+
+
+def causal_mask(queries: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """SDPA's boolean mask (B, 1, Q, S) for queries at positions (B, Q) over a sequence's S keys, `valid` (B, S)
+    where they are not padding: the causal keys that are not padding, and each query itself, so that no padded
+    query sees no key (NaN where transformers gives finite values; a padded position is masked for every other
+    query, so its values reach no other token)."""
+    keys = torch.arange(valid.shape[1], device=valid.device)
+    causal = keys[None, None, :] <= queries[:, :, None]
+    return ((causal & valid[:, None, :]) | (keys[None, None, :] == queries[:, :, None])).unsqueeze(1)
+
+
+def attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, mask: torch.Tensor | None, causal: bool = False
+) -> torch.Tensor:
+    """SDPA of rotated queries (B, H, Q, d) over keys and values (B, Hkv, S, d), grouped-query where Hkv < H."""
+    gqa = q.shape[1] != k.shape[1]
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, scale=scale, enable_gqa=gqa)
 
 
 def lean_forward(
@@ -280,8 +295,7 @@ def lean_forward(
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
         if cache is not None:
             k, v = _append(cache, index, k, v)
-        gqa = q.shape[1] != k.shape[1]
-        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, scale=scale, enable_gqa=gqa)
+        return attention(q, k, v, scale, mask, causal)
 
     with bf16_products_in_fp32(bf16_on_cpu(hidden) and batch * length >= MIN_ROWS):  # acts only without bf16 units
         for index, layer in enumerate(model.model.layers):

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from transformers import LlamaForCausalLM
 
-from embodiedgpt.models.lean_llama import _rms, decoder_layer, supports_lean_inference
+from embodiedgpt.models.lean_llama import _rms, attention, causal_mask, decoder_layer, supports_lean_inference
 
 if TYPE_CHECKING:
     from embodiedgpt.models.language import PrefixAdapter
@@ -59,7 +59,7 @@ def summed_answer_loss(
 
         def keep(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
             prefix.append((k, v))
-            return _attend(q, k, v, None, scale)
+            return attention(q, k, v, scale, None, causal=True)
 
         hidden = embeds[:1, :shared]
         for index, layer in enumerate(layers):
@@ -72,14 +72,17 @@ def summed_answer_loss(
         attention_mask[:, :end].bool() if attention_mask is not None else embeds.new_ones(batch, end, dtype=torch.bool)
     )
     own = positions[shared:end]
-    masks = (_mask(own[None].expand(batch, -1), valid), _mask(at + shared, valid))  # every layer's, the last one's
+    masks = (
+        causal_mask(own[None].expand(batch, -1), valid),
+        causal_mask(at + shared, valid),
+    )  # every layer's, the last one's
 
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
         if prefix:
             past_k, past_v = prefix[index]
             k = torch.cat([past_k.expand(batch, -1, -1, -1), k], dim=2)
             v = torch.cat([past_v.expand(batch, -1, -1, -1), v], dim=2)
-        return _attend(q, k, v, masks[index == len(layers) - 1], scale)
+        return attention(q, k, v, scale, masks[index == len(layers) - 1])
 
     rotary = (cos[..., shared:end, :], sin[..., shared:end, :])
     hidden = embeds[:, shared:end]
@@ -99,17 +102,3 @@ def _predicting_positions(predicting: torch.Tensor) -> tuple[torch.Tensor, torch
     order = torch.sort((~predicting).to(torch.uint8), dim=1, stable=True).indices[:, :width]
     answered = torch.arange(width, device=predicting.device) < counts[:, None]
     return order.masked_fill(~answered, 0), answered
-
-
-def _mask(queries: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """SDPA's boolean mask (B, 1, Q, S) for queries at positions (B, Q) over the sequence's S keys: the causal ones
-    that are not padding, and each query itself (a padded query then never sees no key: NaN where transformers
-    gives finite values; its output reaches no other position)."""
-    keys = torch.arange(valid.shape[1], device=valid.device)
-    causal = keys[None, None, :] <= queries[:, :, None]
-    return ((causal & valid[:, None, :]) | (keys[None, None, :] == queries[:, :, None])).unsqueeze(1)
-
-
-def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, scale: float) -> torch.Tensor:
-    gqa = q.shape[1] != k.shape[1]
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=mask is None, scale=scale, enable_gqa=gqa)

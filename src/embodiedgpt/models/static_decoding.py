@@ -21,7 +21,6 @@ import weakref
 from typing import TYPE_CHECKING, Any
 
 import torch
-import torch.nn.functional as F
 from transformers import DynamicCache, LlamaForCausalLM
 from transformers.cache_utils import DynamicLayer
 
@@ -30,6 +29,7 @@ from embodiedgpt.models.lean_llama import (
     _linear,
     _rms,
     _single_row_mv,
+    attention,
     buffers_with_room,
     decoder_layer,
     hold,
@@ -76,8 +76,7 @@ def _step(
         keys, values = buffers[index]
         keys.index_copy_(2, write_at, k)
         values.index_copy_(2, write_at, v)
-        gqa = q.shape[1] != keys.shape[1]
-        return F.scaled_dot_product_attention(q, keys, values, attn_mask=key_mask, scale=scale, enable_gqa=gqa)
+        return attention(q, keys, values, scale, key_mask)
 
     for index, layer in enumerate(model.model.layers):
         hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, mv, prompt_keys_values)
