@@ -83,6 +83,11 @@ def flops_per_step(config: TrainConfig) -> int:
     return counter.get_total_flops()
 
 
+def steady_steps(config: TrainConfig) -> list[dict]:
+    """The logged steps of a run of `config`, the first two (warm-up) left out."""
+    return Trainer(config, progress=False).run().history["train"][2:]
+
+
 def widened(width: int | None) -> dict[str, int]:
     """Dotted model overrides that widen the vision, former and language towers to `width`."""
     if width is None:
@@ -105,6 +110,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="runs of the old and the new step, in turns")
     parser.add_argument("--precisions", default="fp32,bf16", help="fp32 alone where bf16 has no hardware support")
     args = parser.parse_args()
+    if "fp32" not in args.precisions.split(","):
+        parser.error(f"--precisions {args.precisions}: fp32 is the baseline of every ratio; give fp32 or fp32,bf16")
     wide = widened(args.width)
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     rows = []
@@ -118,7 +125,7 @@ def main() -> None:
         variants = [("fp32", "fp32", {}), ("bf16", "bf16", {}), ("bf16", "bf16 + frozen bf16", frozen_bf16)]
         for precision, name, model in [v for v in variants if v[0] in args.precisions.split(",")]:
             config = TrainConfig(**base | {"model": wide | model}, precision=precision, out=str(Path(tmp) / name))
-            history = Trainer(config, progress=False).run().history["train"][2:]  # the first steps warm up
+            history = steady_steps(config)
             samples = statistics.median(r["samples_per_s"] for r in history)
             tokens = statistics.median(r["tokens_per_s"] for r in history)
             achieved = flops * samples / args.batch
@@ -128,8 +135,7 @@ def main() -> None:
         for round_ in range(args.rounds):  # in turns: this machine's speed drifts by more than the gain
             for name, switches in (("before", old_step), ("now", {})):
                 config = TrainConfig(**base | switches, out=str(Path(tmp) / f"{name}-{round_}"))
-                history = Trainer(config, progress=False).run().history["train"][2:]
-                runs[name] += [r["samples_per_s"] for r in history]
+                runs[name] += [r["samples_per_s"] for r in steady_steps(config)]
     width = f", every tower {args.width} wide" if args.width else ""
     print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(

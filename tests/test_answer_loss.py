@@ -40,6 +40,18 @@ def _full_logits_loss(model, batch: dict[str, torch.Tensor]) -> torch.Tensor:
     )
 
 
+def _loss_and_grads(loss: torch.Tensor, parameters: list) -> tuple[torch.Tensor, tuple]:
+    return loss, torch.autograd.grad(loss, parameters, allow_unused=True)
+
+
+def _assert_same(got: tuple, want: tuple) -> None:
+    torch.testing.assert_close(got[0], want[0], rtol=1e-5, atol=1e-5)
+    for grad, expected in zip(got[1], want[1], strict=True):
+        assert (grad is None) == (expected is None)
+        if expected is not None:
+            torch.testing.assert_close(grad, expected, rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.parametrize(("stage", "extra"), [(1, []), (1, ["language_model"]), (3, ["language_model"])])
 def test_the_answer_loss_equals_the_full_logits_loss_and_its_gradients(model, open_gates, stage, extra):
     """Frozen LLM (stage 1 as the paper trains it) and trained (as the demo trains it); the system prompt shared."""
@@ -50,17 +62,11 @@ def test_the_answer_loss_equals_the_full_logits_loss_and_its_gradients(model, op
     trained = apply_stage(model, stage, extra)
     assert supports_lean_training(model.language_model)
     parameters = [p for p in model.parameters() if p.requires_grad]
-    expected = _full_logits_loss(model, batch)
-    expected_grads = torch.autograd.grad(expected, parameters, allow_unused=True)  # e.g. the video patches
-    loss = model(**batch, answer_loss_only=True).loss
-    grads = torch.autograd.grad(loss, parameters, allow_unused=True)
+    expected = _loss_and_grads(_full_logits_loss(model, batch), parameters)  # some unused: e.g. the video patches
+    got = _loss_and_grads(model(**batch, answer_loss_only=True).loss, parameters)
     assert any(name.startswith("language_model.lm_head") for name in trained) == bool(extra)
-    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-5)
-    assert [g is None for g in grads] == [g is None for g in expected_grads]
-    assert sum(g is not None for g in grads) > 10
-    for got, want in zip(grads, expected_grads, strict=True):
-        if want is not None:
-            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+    _assert_same(got, expected)
+    assert sum(g is not None for g in got[1]) > 10
 
 
 def test_only_what_every_row_shares_before_its_visual_prompt_and_labels_runs_once(model):
@@ -83,18 +89,6 @@ def test_the_answer_loss_needs_labels(model):
     batch = {k: v for k, v in _batch(model).items() if k != "labels"}
     with pytest.raises(ValueError, match="answer_loss_only needs labels"):
         model(**batch, answer_loss_only=True)
-
-
-def _loss_and_grads(loss: torch.Tensor, parameters: list) -> tuple[torch.Tensor, tuple]:
-    return loss, torch.autograd.grad(loss, parameters, allow_unused=True)
-
-
-def _assert_same(got: tuple, want: tuple) -> None:
-    torch.testing.assert_close(got[0], want[0], rtol=1e-5, atol=1e-5)
-    for grad, expected in zip(got[1], want[1], strict=True):
-        assert (grad is None) == (expected is None)
-        if expected is not None:
-            torch.testing.assert_close(grad, expected, rtol=1e-4, atol=1e-6)
 
 
 def _refuse(*args, **kwargs):
