@@ -7,8 +7,9 @@ FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak mea
 `--width N` widens every tower of the preset to hidden size N (feed-forward 4N, heads of 64), the layer counts
 kept: matrices large enough for the matrix units to matter, unlike the demo's 192-256.
 
-Then the fp32 step against the step before issue 21 (`lean_loss=false`: the loss from transformers' full logits),
-whole iterations, `--rounds` runs of each in turns.
+Then whole fp32 iterations of this working tree against the training code that issue 21 measured (`--baseline`,
+the last commit before its first change, read from this repository's git history), `--rounds` runs of each in
+turns, each run in a process of its own with that code's package first on the path.
 
 FLOPs per step are counted by torch's FlopCounterMode on a real training step (forward and backward of the frozen
 and the trained parts, as they run), not estimated from the parameter count.
@@ -17,7 +18,13 @@ and the trained parts, as they run), not estimated from the parameter count.
 from __future__ import annotations
 
 import argparse
+import io
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -38,6 +45,18 @@ CAPTIONS = [
     "a green apple lies in a bowl next to the sink",
     "the kettle stands on the left burner of the stove",
 ]
+
+
+ROOT = Path(__file__).resolve().parents[1]
+FILED_AT = "387aef5"  # the last commit before issue 21's first change: the training code the issue measured
+
+RUN = """
+import json, sys
+from embodiedgpt.training.config import TrainConfig
+from embodiedgpt.training.trainer import Trainer
+history = Trainer(TrainConfig(**json.loads(sys.argv[1])), progress=False).run().history["train"][2:]
+print(json.dumps([step["samples_per_s"] for step in history]))
+"""
 
 
 def matmul_peak(dtype: torch.dtype, size: int = 2048, repeats: int = 10, budget_s: float = 2.0) -> float:
@@ -88,6 +107,30 @@ def steady_steps(config: TrainConfig) -> list[dict]:
     return Trainer(config, progress=False).run().history["train"][2:]
 
 
+def sources_at(revision: str, into: Path) -> Path:
+    """The package sources (`src/`) of `revision` of this repository, extracted under `into`."""
+    try:
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", revision, "src"], check=True, capture_output=True)
+    except (OSError, subprocess.CalledProcessError) as error:
+        raise SystemExit(f"--baseline {revision}: not readable from the git history of {ROOT} ({error})") from error
+    with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+        tar.extractall(into, filter="data")
+    return into / "src"
+
+
+def steady_steps_of(sources: Path, config: dict) -> list[float]:
+    """samples/s of the logged steps after two warm-ups, of a run of `config` by the package in `sources`."""
+    done = subprocess.run(
+        [sys.executable, "-c", RUN, json.dumps(config)],
+        env=os.environ | {"PYTHONPATH": str(sources)},
+        capture_output=True,
+        text=True,
+    )
+    if done.returncode:
+        raise SystemExit(f"the training run of {sources} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.splitlines()[-1])
+
+
 def widened(width: int | None) -> dict[str, int]:
     """Dotted model overrides that widen the vision, former and language towers to `width`."""
     if width is None:
@@ -107,7 +150,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=8)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--width", type=int, default=None, help="widen every tower to this hidden size")
-    parser.add_argument("--rounds", type=int, default=3, help="runs of the old and the new step, in turns")
+    parser.add_argument("--rounds", type=int, default=3, help="runs of the old and the new code, in turns")
+    parser.add_argument("--baseline", default=FILED_AT, help="the git revision whose training code is 'before'")
     parser.add_argument("--precisions", default="fp32,bf16", help="fp32 alone where bf16 has no hardware support")
     args = parser.parse_args()
     if "fp32" not in args.precisions.split(","):
@@ -130,12 +174,11 @@ def main() -> None:
             tokens = statistics.median(r["tokens_per_s"] for r in history)
             achieved = flops * samples / args.batch
             rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
-        old_step = {"lean_loss": False}  # transformers' full logits, the loss before issue 21 (README, Training)
+        code = {"before": sources_at(args.baseline, Path(tmp) / "before"), "now": ROOT / "src"}
         runs: dict[str, list[float]] = {"before": [], "now": []}
         for round_ in range(args.rounds):  # in turns: this machine's speed drifts by more than the gain
-            for name, switches in (("before", old_step), ("now", {})):
-                config = TrainConfig(**base | switches, out=str(Path(tmp) / f"{name}-{round_}"))
-                runs[name] += [r["samples_per_s"] for r in steady_steps(config)]
+            for name, sources in code.items():
+                runs[name] += steady_steps_of(sources, base | {"out": str(Path(tmp) / f"{name}-{round_}")})
     width = f", every tower {args.width} wide" if args.width else ""
     print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(
@@ -151,16 +194,16 @@ def main() -> None:
             f"| {precision} | {samples:.2f} | {samples / rows[0][1]:.2f}x | {tokens:.0f} | {achieved / 1e12:.3f} | "
             f"{100 * mfu_bf16:.1f} % | {100 * mfu_own:.1f} % |"
         )
-    print_against_before(runs, args.rounds)
+    print_against_before(runs, args.rounds, args.baseline)
 
 
-def print_against_before(runs: dict[str, list[float]], rounds: int) -> None:
+def print_against_before(runs: dict[str, list[float]], rounds: int, baseline: str) -> None:
     before, now = (statistics.median(runs[name]) for name in ("before", "now"))
     print(f"\nfp32, whole iterations, {rounds} runs of each in turns (median of their steps after two warm-ups):\n")
-    print("| step | samples/s | vs before |")
+    print("| training code | samples/s | vs before |")
     print("|---|---|---|")
-    print(f"| before issue 21 (`lean_loss=false`: transformers' full logits) | {before:.2f} | 1.00x |")
-    print(f"| now (the defaults) | {now:.2f} | {now / before:.2f}x |")
+    print(f"| at issue 21's filing ({baseline}) | {before:.2f} | 1.00x |")
+    print(f"| now (this working tree) | {now:.2f} | {now / before:.2f}x |")
 
 
 if __name__ == "__main__":

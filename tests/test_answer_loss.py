@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from embodiedgpt.models import embodiedgpt as embodiedgpt_module
+from embodiedgpt.models import lean_training
 from embodiedgpt.models.embodiedgpt import SHARED_PREFIX_MIN
 from embodiedgpt.models.lean_llama import attention, causal_mask, decoder_layer
 from embodiedgpt.models.lean_training import summed_answer_loss, supports_lean_training
@@ -83,6 +84,25 @@ def test_only_what_every_row_shares_before_its_visual_prompt_and_labels_runs_onc
     assert model._shared_prefix(ids[:1], mask[:1], labels[:1]) == 0  # one row
     for name in ("input_ids", "attention_mask", "labels"):
         assert torch.equal(batch[name], _batch(model)[name])  # nothing changed in place
+
+
+@pytest.mark.parametrize(("extra", "recorded"), [([], False), (["language_model"], True)])
+def test_a_frozen_llms_system_prompt_has_no_backward_pass(model, monkeypatch, extra, recorded):
+    """Its embeddings carry no visual prompt: with the LLM frozen, the shared pass is constants (no autograd
+    record, no backward), while a trained LLM's weights need it recorded (their gradients are tested above)."""
+    batch = _batch(model)
+    apply_stage(model, 1, extra)
+    records = []
+
+    def recording(layer, index, adapter, hidden, *args, **kwargs):
+        out = decoder_layer(layer, index, adapter, hidden, *args, **kwargs)
+        if hidden.shape[0] == 1:  # the shared pass runs one row
+            records.append(out.requires_grad)
+        return out
+
+    monkeypatch.setattr(lean_training, "decoder_layer", recording)
+    model(**batch, answer_loss_only=True).loss.backward()
+    assert records == [recorded] * model.config.language.num_hidden_layers
 
 
 def test_the_answer_loss_needs_labels(model):

@@ -55,6 +55,25 @@ def test_visual_prompts_are_scattered_into_the_placeholders(model, processor):
     torch.testing.assert_close(embeds[~mask], text_embeds[~mask])
 
 
+def test_prompts_of_some_rows_go_to_their_rows_in_order(model, processor):
+    """`rows` names each prompt's row (here out of batch order), a text-only row keeps its embeddings, and each
+    prompt's gradient is the gradient at its own placeholders."""
+    ids = image_inputs(processor)["input_ids"]
+    mask = ids == model.config.image_token_id
+    text_only = ids[0].masked_fill(mask[0], 7)
+    batch = torch.stack([ids[0], text_only, ids[1]])
+    prompts = torch.randn(2, 4, model.config.language.hidden_size, requires_grad=True)
+    embeds = model.embed_inputs(batch, prompts, rows=torch.tensor([2, 0]))
+    placed = batch == model.config.image_token_id
+    torch.testing.assert_close(embeds[2][placed[2]], prompts[0].detach())
+    torch.testing.assert_close(embeds[0][placed[0]], prompts[1].detach())
+    text_embeds = model.language_model.get_input_embeddings()(batch)
+    torch.testing.assert_close(embeds[~placed], text_embeds[~placed])
+    weights = torch.randn_like(embeds)
+    (embeds * weights).sum().backward()
+    torch.testing.assert_close(prompts.grad, torch.stack([weights[2][placed[2]], weights[0][placed[0]]]))
+
+
 def test_placeholder_count_mismatch_raises(model, processor):
     inputs = image_inputs(processor)
     ids = inputs["input_ids"].clone()

@@ -123,6 +123,15 @@ def test_mixture_is_addressable_by_position_and_seeded():
         WeightedMixture([1, 2], [1.0], seed=0)
 
 
+def test_augmenting_uint8_frames_equals_augmenting_them_as_floats():
+    """The crop comes first and only it becomes floats: exactly the values of converting the frames whole."""
+    frames = torch.randint(0, 256, (2, 3, 50, 70), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    for seed in range(4):
+        got = Augmentation()(frames, 32, seed=seed, allow_flip=True)
+        assert got.dtype == torch.float32
+        assert torch.equal(got, Augmentation()(frames.float() / 255.0, 32, seed=seed, allow_flip=True))
+
+
 def test_augmentation_is_the_same_on_every_frame_and_seeded():
     frame = torch.rand(3, 40, 48)
     clip = frame.expand(8, -1, -1, -1).clone()

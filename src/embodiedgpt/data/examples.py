@@ -62,11 +62,15 @@ class Augmentation:
         return (height - h) // 2, (width - w) // 2, h, w
 
     def __call__(self, frames: torch.Tensor, size: int, seed: int, *, allow_flip: bool) -> torch.Tensor:
-        """(T, 3, H, W) in [0, 1] -> (T, 3, size, size): one crop and one flip for all T frames. Its own
-        generator, never torch's global one, so data can be prepared in a thread beside the training step."""
+        """(T, 3, H, W) uint8, or float in [0, 1] -> (T, 3, size, size) float in [0, 1]: one crop and one flip
+        for all T frames. Its own generator, never torch's global one, so data can be prepared in a thread beside
+        the training step. uint8 frames become floats after the crop: the values of converting them whole, for
+        the crop's share of the work."""
         rng = np.random.default_rng(seed)
         top, left, h, w = self.crop_box(frames.shape[-2], frames.shape[-1], rng)
         crop = frames[..., top : top + h, left : left + w]
+        if crop.dtype == torch.uint8:
+            crop = crop.float() / 255.0
         out = F.interpolate(crop, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
         flip = bool(rng.integers(0, 2))
         return out.flip(-1) if self.flip and allow_flip and flip else out
@@ -109,7 +113,7 @@ def _image(source: Path | TarMember, where: str) -> np.ndarray:
 
 
 def load_frames(record: Record, num_frames: int) -> tuple[torch.Tensor, Modality] | None:
-    """(T, 3, H, W) float in [0, 1] (T = 1 for an image), or None for a text-only record."""
+    """(T, 3, H, W) uint8 (T = 1 for an image), or None for a text-only record."""
     try:
         if record.video is not None:
             frames, modality = read_video(record.video, num_frames), "video"
@@ -119,7 +123,7 @@ def load_frames(record: Record, num_frames: int) -> tuple[torch.Tensor, Modality
             return None
     except (FileNotFoundError, ValueError) as error:
         raise ExampleError(f"{record.source}: {error}") from error
-    return torch.from_numpy(np.array(frames)).permute(0, 3, 1, 2).float() / 255.0, modality  # type: ignore[return-value]
+    return torch.from_numpy(np.array(frames)).permute(0, 3, 1, 2), modality  # type: ignore[return-value]
 
 
 @dataclass

@@ -186,10 +186,11 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
                 )
         if visual_prompts is None:
             return embeds
-        if rows is None:
-            return embeds.masked_scatter(mask.unsqueeze(-1), visual_prompts.to(embeds.dtype))
-        placed = embeds[rows].masked_scatter(mask[rows].unsqueeze(-1), visual_prompts.to(embeds.dtype))
-        return embeds.index_put((rows,), placed)
+        # by index, row by row in order: masked_scatter did the same, but its backward (masked_select over the
+        # mask broadcast to every channel) was 2 % of a demo training step
+        owners = torch.arange(len(counts), device=input_ids.device) if rows is None else rows
+        prompt_row, column = mask[owners].nonzero(as_tuple=True)
+        return embeds.index_put((owners[prompt_row], column), visual_prompts.to(embeds.dtype).flatten(0, 1))
 
     def embed_groups(self, input_ids: torch.Tensor, groups: Sequence[VisualGroup]) -> torch.Tensor:
         """Embeddings of a batch whose rows carry images, clips or nothing: each group has its own visual pass,

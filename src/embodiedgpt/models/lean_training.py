@@ -6,6 +6,7 @@ to do fewer of them. Three savings, each exact up to float rounding (tests/test_
 
 - the leading tokens that every row shares (the system prompt) run once, for one row; the rows' own tokens read
   that row's keys and values expanded over the batch, so autograd sums the rows' gradients into a trained LLM;
+  of a frozen one (a frozen embedding table) the system prompt is a constant, with no backward pass;
 - the adapter's prompt attention reads the layer's own rotated queries and joins the attention's output before
   `o_proj` (transformers' forward hooks projected the queries a second time and ran `o_proj` on it again), and is
   left out where it adds nothing: gates at zero that nothing trains (stage 1; tanh(0) = 0);
@@ -43,8 +44,9 @@ def summed_answer_loss(
     shared: int,
 ) -> torch.Tensor:
     """The next-token cross-entropy summed over the labelled tokens, in fp32, of embeddings (B, S, D) whose first
-    `shared` tokens are the same in every row (and unpadded); `labels` (B, S) carry -100 where there is none. The
-    position that predicts the first labelled token must come after the shared ones."""
+    `shared` tokens are the same in every row (and unpadded) and are `model`'s token embeddings (no visual prompt
+    among them: their gradient, if any, is the embedding table's); `labels` (B, S) carry -100 where there is none.
+    The position that predicts the first labelled token must come after the shared ones."""
     batch, length = embeds.shape[:2]
     predicting = labels[:, 1:] != -100  # (B, S - 1): position p predicts token p + 1
     if bool(predicting[:, :shared].any()) or shared >= length:
@@ -62,6 +64,8 @@ def summed_answer_loss(
             return attention(q, k, v, scale, None, causal=True)
 
         hidden = embeds[:1, :shared]
+        if not model.get_input_embeddings().weight.requires_grad:
+            hidden = hidden.detach()  # constants: a frozen LLM's system prompt then has no backward pass
         for index, layer in enumerate(layers):
             hidden = decoder_layer(
                 layer, index, adapter, hidden, (cos[..., :shared, :], sin[..., :shared, :]), keep, False

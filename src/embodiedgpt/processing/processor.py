@@ -31,6 +31,7 @@ from embodiedgpt.processing.video import keyframe_indices
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+_CLIP_MEAN, _CLIP_STD = (torch.tensor(values).view(1, 3, 1, 1) for values in (CLIP_MEAN, CLIP_STD))
 SYSTEM_PROMPT = (
     "A conversation between a human and an embodied assistant that sees what the robot sees. "
     "The assistant describes scenes, answers questions and plans tasks step by step."
@@ -181,10 +182,7 @@ class EmbodiedGPTProcessor:
         size = (self.image_size, self.image_size)
         if pixels.shape[-2:] != size:
             pixels = F.interpolate(pixels, size=size, mode="bicubic", antialias=True, align_corners=False)
-        pixels = pixels.clamp(0.0, 1.0)
-        mean = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1)
-        std = torch.tensor(CLIP_STD).view(1, 3, 1, 1)
-        return (pixels - mean) / std
+        return pixels.clamp(0.0, 1.0).sub_(_CLIP_MEAN).div_(_CLIP_STD)
 
     def preprocess_images(self, images: ImageLike | Sequence[ImageLike]) -> torch.Tensor:
         """Images -> (B, 3, S, S)."""
