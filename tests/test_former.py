@@ -32,6 +32,27 @@ def test_output_is_the_query_positions_of_the_instruction_aware_qformer():
     torch.testing.assert_close(former(visual, text), full[:, :4])
 
 
+def test_the_last_layers_text_feed_forward_is_skipped_and_changes_no_query():
+    former = make_former()
+    visual, text = torch.randn(2, 17, 32), torch.randint(6, 100, (2, 5))
+    last = former.qformer.encoder.layer[-1]
+    calls = {"text": 0, "query": 0}
+    last.intermediate.register_forward_hook(lambda *_: calls.__setitem__("text", calls["text"] + 1))
+    last.intermediate_query.register_forward_hook(lambda *_: calls.__setitem__("query", calls["query"] + 1))
+    queries = former(visual, text)
+    assert calls == {"text": 0, "query": 1}
+    assert "feed_forward_chunk" not in vars(last)  # transformers' own method again
+    mask = torch.ones(2, 9, dtype=torch.long)
+    full = former.qformer(
+        input_ids=text,
+        attention_mask=mask,
+        query_embeds=former.query_tokens.expand(2, -1, -1),
+        encoder_hidden_states=visual,
+    ).last_hidden_state
+    assert calls == {"text": 1, "query": 2}
+    assert torch.equal(queries, full[:, :4])  # bit for bit: the skipped work feeds no query
+
+
 def test_padding_in_the_text_is_masked():
     former = make_former()
     visual = torch.randn(1, 17, 32)

@@ -8,6 +8,9 @@ Q-Former weights map onto it. Only the query positions are returned: z (B, N, D)
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 from torch import nn
 from transformers import InstructBlipQFormerConfig, InstructBlipQFormerModel
@@ -61,10 +64,29 @@ class EmbodiedFormer(nn.Module):
             query_mask = torch.ones(batch, queries.shape[1], dtype=text_mask.dtype, device=text_mask.device)
             mask = torch.cat([query_mask, text_mask], dim=1)  # (B, N + S)
         dtype = self.query_tokens.dtype
-        output = self.qformer(
-            input_ids=text_ids,
-            attention_mask=mask,
-            query_embeds=queries,
-            encoder_hidden_states=visual_tokens.to(dtype),
-        )
+        with _last_text_feed_forward_skipped(self.qformer):
+            output = self.qformer(
+                input_ids=text_ids,
+                attention_mask=mask,
+                query_embeds=queries,
+                encoder_hidden_states=visual_tokens.to(dtype),
+            )
         return output.last_hidden_state[:, : queries.shape[1]]  # (B, N, D)
+
+
+@contextmanager
+def _last_text_feed_forward_skipped(qformer: InstructBlipQFormerModel) -> Iterator[None]:
+    """Only the queries leave the former, so the text tokens' feed-forward in its last layer reaches nothing (a
+    third of that layer's work at the demo's sizes): transformers' layer runs it as `self.feed_forward_chunk`,
+    which passes its input through for the duration. Every output the former returns is unchanged; the override
+    is dropped afterwards, by whichever call ends first where calls overlap (the rest then run it in full)."""
+    last = qformer.encoder.layer[-1]
+    vars(last)["feed_forward_chunk"] = _passed_through
+    try:
+        yield
+    finally:
+        vars(last).pop("feed_forward_chunk", None)
+
+
+def _passed_through(attention_output: torch.Tensor) -> torch.Tensor:
+    return attention_output
