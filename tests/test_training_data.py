@@ -130,7 +130,7 @@ def test_augmenting_uint8_frames_is_augmenting_them_as_floats_rounded_to_whole_l
     for seed in range(4):
         got = Augmentation()(frames, 32, seed=seed, allow_flip=True)
         want = Augmentation()(frames.float() / 255.0, 32, seed=seed, allow_flip=True) * 255.0
-        assert got.dtype == torch.uint8 and got.shape == (2, 3, 32, 32)
+        assert got.dtype == torch.uint8 and got.shape == (2, 3, 32, 32) and got.is_contiguous()
         assert (got.float() - want).abs().max() <= 1.0
         assert (got.float() - want).abs().mean() < 0.4  # rounding's own error is 0.25 on average
 

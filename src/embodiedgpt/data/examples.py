@@ -72,7 +72,8 @@ class Augmentation:
         crop = frames[..., top : top + h, left : left + w]
         out = F.interpolate(crop, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
         flip = bool(rng.integers(0, 2))
-        return out.flip(-1) if self.flip and allow_flip and flip else out
+        out = out.flip(-1) if self.flip and allow_flip and flip else out
+        return out.contiguous()  # decoded frames are channels-last: normalising them so took 3x the time
 
 
 def mentions_sides(conversation: list[Message]) -> bool:
