@@ -7,6 +7,8 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -16,6 +18,7 @@ from safetensors.torch import load_file
 from embodiedgpt.cli import main
 from embodiedgpt.data.examples import ExampleError
 from embodiedgpt.models import embodiedgpt as embodiedgpt_module
+from embodiedgpt.training import trainer as trainer_module
 from embodiedgpt.training.checkpoint import completed_checkpoints
 from embodiedgpt.training.config import TrainConfig, resolve
 from embodiedgpt.training.trainer import Trainer, TrainingInterrupted
@@ -232,3 +235,26 @@ def test_the_loss_before_issue_21_is_a_switch_away_and_trains_the_same(world, tm
     monkeypatch.setattr(embodiedgpt_module, "summed_answer_loss", None)  # the lean pass must not run
     before = Trainer(_config(world, tmp_path / "before", lean_loss=False, **settings), progress=False).run()
     assert _losses(before) == pytest.approx(_losses(now), rel=1e-5)
+
+
+def test_training_batches_are_collated_in_the_data_thread_and_validation_waits_for_it(world, tmp_path, monkeypatch):
+    """Off the step's path, and never two threads in the tokenizers at once: validation collates in the loop's
+    thread once every batch the data thread was given is ready."""
+    collate, submit = trainer_module.collate, ThreadPoolExecutor.submit
+    submitted, calls = [], []
+
+    def recording(examples, processor):
+        in_main = threading.current_thread() is threading.main_thread()
+        calls.append((in_main, in_main and all(future.done() for future in submitted)))
+        return collate(examples, processor)
+
+    def tracked(self, *args, **kwargs):
+        submitted.append(submit(self, *args, **kwargs))
+        return submitted[-1]
+
+    monkeypatch.setattr(trainer_module, "collate", recording)
+    monkeypatch.setattr(ThreadPoolExecutor, "submit", tracked)
+    Trainer(_config(world, tmp_path / "run", steps=4, eval_every=2), progress=False).run()
+    assert sum(not in_main for in_main, _ in calls) == 4 * 2  # every step's two micro-batches, in the data thread
+    validation = [ready for in_main, ready in calls if in_main]
+    assert validation and all(validation)

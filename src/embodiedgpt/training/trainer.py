@@ -174,21 +174,20 @@ class Trainer:
         self._record_skipped(self.val_batch.skipped)
         try:
             with _interrupts_as_exceptions(), ThreadPoolExecutor(1, thread_name_prefix="data") as prefetch:
-                upcoming = prefetch.submit(self._batch_of, data, step)
+                upcoming = prefetch.submit(self._batch_of, data, step, processor)
                 while step < config.steps:
                     started = time.perf_counter()
-                    batch = upcoming.result()  # the next step's data is prepared while this one computes
+                    batch, inputs = upcoming.result()  # the next step's data is prepared while this one computes
                     if step + 1 < config.steps:
-                        upcoming = prefetch.submit(self._batch_of, data, step + 1)
+                        upcoming = prefetch.submit(self._batch_of, data, step + 1, processor)
                     self._record_skipped(batch.skipped)
-                    info = self._step(
-                        model, batch.examples, processor, parameters, optimizer, schedule, scaler, started
-                    )
+                    info = self._step(model, batch.examples, inputs, parameters, optimizer, schedule, scaler, started)
                     step += 1
                     state = {"step": step, "history": logger.history, "skipped": self.skipped}
                     if step % config.log_every == 0 or step == config.steps:
                         logger.train(step, info)
                     if step % config.eval_every == 0 or step == config.steps:
+                        upcoming.result()  # validation collates here: one thread at a time calls the tokenizers
                         loss = self.validate(model, processor)
                         if loss is not None:
                             logger.validation(step, loss)
@@ -208,29 +207,35 @@ class Trainer:
         return TrainResult(self.out, final, logger.history, trained)
 
     # --- one step ------------------------------------------------------------------------------------------------
-    def _batch_of(self, data: StageData, step: int) -> Batch:
+    def _batch_of(
+        self, data: StageData, step: int, processor: EmbodiedGPTProcessor
+    ) -> tuple[Batch, list[dict[str, Any]]]:
+        """The step's examples and the model inputs of its micro-batches, collated (in the data thread, off the
+        training step's path: collating was 1.5 % of a demo step)."""
         start = step * self.config.batch_size
-        return data.train_examples(start, start + self.config.batch_size, self.dist.rank, self.dist.world_size)
+        batch = data.train_examples(start, start + self.config.batch_size, self.dist.rank, self.dist.world_size)
+        return batch, [collate(chunk, processor) for chunk in _chunks(batch.examples, self.config.micro_batch_size)]
 
     def _step(
         self,
         model: EmbodiedGPTForConditionalGeneration,
         examples: list[Example],
-        processor: EmbodiedGPTProcessor,
+        micro_batches: list[dict[str, Any]],
         parameters: list[torch.nn.Parameter],
         optimizer: torch.optim.Optimizer,
         schedule: Any,
         scaler: torch.amp.GradScaler,
         started: float,
     ) -> dict[str, float]:
-        """One optimiser step; rates count from `started`, when the step began waiting for its data."""
+        """One optimiser step over `examples`, collated as `micro_batches`; rates count from `started`, when the
+        step began waiting for its data."""
         config, dist = self.config, self.dist
         tokens = dist.all_sum(torch.tensor(float(count_answer_tokens(examples)))).item()
         norm = max(tokens, 1.0)
         loss_sum = torch.zeros((), dtype=torch.float64)
         seen_tokens = 0
-        for chunk in _chunks(examples, config.micro_batch_size):
-            batch = to_device(collate(chunk, processor), self.dist.device)
+        for inputs in micro_batches:
+            batch = to_device(inputs, self.dist.device)
             with self._autocast():
                 loss = model(**batch, answer_loss_only=True).loss
             scaler.scale(loss * self.loss_scale / norm).backward()
