@@ -123,16 +123,14 @@ def test_mixture_is_addressable_by_position_and_seeded():
         WeightedMixture([1, 2], [1.0], seed=0)
 
 
-def test_augmenting_uint8_frames_is_augmenting_them_as_floats_rounded_to_whole_levels():
-    """torch's uint8 kernel (fixed-point weights): the float path's values to within one level."""
+def test_augmenting_uint8_frames_equals_augmenting_them_as_floats():
+    """The crop comes first and only it becomes floats: exactly the values of converting the frames whole."""
     frames = torch.randint(0, 256, (2, 3, 50, 70), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
     frames = frames.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)  # channels last, as decoded frames are
     for seed in range(4):
         got = Augmentation()(frames, 32, seed=seed, allow_flip=True)
-        want = Augmentation()(frames.float() / 255.0, 32, seed=seed, allow_flip=True) * 255.0
-        assert got.dtype == torch.uint8 and got.shape == (2, 3, 32, 32) and got.is_contiguous()
-        assert (got.float() - want).abs().max() <= 1.0
-        assert (got.float() - want).abs().mean() < 0.4  # rounding's own error is 0.25 on average
+        assert got.dtype == torch.float32 and got.shape == (2, 3, 32, 32) and got.is_contiguous()
+        assert torch.equal(got, Augmentation()(frames.float() / 255.0, 32, seed=seed, allow_flip=True))
 
 
 def test_augmentation_is_the_same_on_every_frame_and_seeded():

@@ -1,11 +1,10 @@
 """Records -> training examples: the prompt before a lone answer, pixels (augmented for training), token ids.
 
 Augmentation follows the paper: a 224 x 224 random resized crop (scale 0.5-1 as BLIP-2's training transform,
-aspect 3/4-4/3, bilinear with antialiasing, on the uint8 frames) and a horizontal flip, drawn once per example
-and applied alike to every frame of a clip. A flip mirrors the scene, so an example whose text says "left" or
-"right" is never flipped (swapping the words would also hit "left the room" or "the right tool"). The randomness is
-seeded by the example's stream position, so a resumed or multi-process run augments exactly as a single
-uninterrupted one.
+aspect 3/4-4/3, bilinear with antialiasing) and a horizontal flip, drawn once per example and applied alike to
+every frame of a clip. A flip mirrors the scene, so an example whose text says "left" or "right" is never flipped
+(swapping the words would also hit "left the room" or "the right tool"). The randomness is seeded by the example's
+stream position, so a resumed or multi-process run augments exactly as a single uninterrupted one.
 """
 
 from __future__ import annotations
@@ -63,17 +62,19 @@ class Augmentation:
         return (height - h) // 2, (width - w) // 2, h, w
 
     def __call__(self, frames: torch.Tensor, size: int, seed: int, *, allow_flip: bool) -> torch.Tensor:
-        """(T, 3, H, W) uint8, or float in [0, 1] -> (T, 3, size, size) of the same dtype: one crop and one flip
+        """(T, 3, H, W) uint8, or float in [0, 1] -> (T, 3, size, size) float in [0, 1]: one crop and one flip
         for all T frames. Its own generator, never torch's global one, so data can be prepared in a thread beside
-        the training step. uint8 frames are resized as uint8 (rounded to whole levels, as the PIL transforms of
-        BLIP-2's training code leave them): torch's uint8 kernel took a quarter of the float path's time."""
+        the training step. uint8 frames become floats after the crop: the values of converting them whole, for
+        the crop's share of the work. (torch's uint8 resize took a quarter of the time, but its rounding, within
+        one level, changed what the demo's model learned: README, Performance.)"""
         rng = np.random.default_rng(seed)
         top, left, h, w = self.crop_box(frames.shape[-2], frames.shape[-1], rng)
         crop = frames[..., top : top + h, left : left + w]
+        crop = crop.float() / 255.0 if crop.dtype == torch.uint8 else crop
         out = F.interpolate(crop, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
         flip = bool(rng.integers(0, 2))
         out = out.flip(-1) if self.flip and allow_flip and flip else out
-        return out.contiguous()  # decoded frames are channels-last: normalising them so took 3x the time
+        return out.contiguous()  # decoded frames are channels-last: normalising the crop so took 3x the time
 
 
 def mentions_sides(conversation: list[Message]) -> bool:
