@@ -175,10 +175,10 @@ def main() -> None:
             achieved = flops * samples / args.batch
             rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
         code = {"before": sources_at(args.baseline, Path(tmp) / "before"), "now": ROOT / "src"}
-        runs: dict[str, list[float]] = {"before": [], "now": []}
+        runs: dict[str, list[list[float]]] = {"before": [], "now": []}
         for round_ in range(args.rounds):  # in turns: this machine's speed drifts by more than the gain
             for name, sources in code.items():
-                runs[name] += steady_steps_of(sources, base | {"out": str(Path(tmp) / f"{name}-{round_}")})
+                runs[name].append(steady_steps_of(sources, base | {"out": str(Path(tmp) / f"{name}-{round_}")}))
     width = f", every tower {args.width} wide" if args.width else ""
     print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(
@@ -197,13 +197,19 @@ def main() -> None:
     print_against_before(runs, args.rounds, args.baseline)
 
 
-def print_against_before(runs: dict[str, list[float]], rounds: int, baseline: str) -> None:
-    before, now = (statistics.median(runs[name]) for name in ("before", "now"))
-    print(f"\nfp32, whole iterations, {rounds} runs of each in turns (median of their steps after two warm-ups):\n")
-    print("| training code | samples/s | vs before |")
-    print("|---|---|---|")
-    print(f"| at issue 21's filing ({baseline}) | {before:.2f} | 1.00x |")
-    print(f"| now (this working tree) | {now:.2f} | {now / before:.2f}x |")
+def print_against_before(runs: dict[str, list[list[float]]], rounds: int, baseline: str) -> None:
+    """Each round's two runs side by side (a round's runs are minutes apart, so drift moves both alike), then the
+    median over the pooled steps of each code and the median of the rounds' ratios."""
+    print(f"\nfp32, whole iterations, {rounds} rounds of a run of each in turns (medians after two warm-up steps):\n")
+    print(f"| round | at issue 21's filing ({baseline}), samples/s | now (this working tree), samples/s | ratio |")
+    print("|---|---|---|---|")
+    ratios = []
+    for round_, (before, now) in enumerate(zip(runs["before"], runs["now"], strict=True), start=1):
+        ratios.append(statistics.median(now) / statistics.median(before))
+        print(f"| {round_} | {statistics.median(before):.2f} | {statistics.median(now):.2f} | {ratios[-1]:.2f}x |")
+    pooled = [statistics.median(step for run in runs[name] for step in run) for name in ("before", "now")]
+    print(f"| all steps | {pooled[0]:.2f} | {pooled[1]:.2f} | {pooled[1] / pooled[0]:.2f}x |")
+    print(f"\nmedian of the rounds' ratios: {statistics.median(ratios):.2f}x")
 
 
 if __name__ == "__main__":
