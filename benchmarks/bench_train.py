@@ -50,11 +50,12 @@ CAPTIONS = [
 ROOT = Path(__file__).resolve().parents[1]
 FILED_AT = "387aef5"  # the last commit before issue 21's first change: the training code the issue measured
 
-RUN = """
+WARM_UP_STEPS = 2  # left out of every rate: the first steps allocate and warm the caches
+RUN = f"""
 import json, sys
 from embodiedgpt.training.config import TrainConfig
 from embodiedgpt.training.trainer import Trainer
-history = Trainer(TrainConfig(**json.loads(sys.argv[1])), progress=False).run().history["train"][2:]
+history = Trainer(TrainConfig(**json.loads(sys.argv[1])), progress=False).run().history["train"][{WARM_UP_STEPS}:]
 print(json.dumps([step["samples_per_s"] for step in history]))
 """
 
@@ -103,8 +104,8 @@ def flops_per_step(config: TrainConfig) -> int:
 
 
 def steady_steps(config: TrainConfig) -> list[dict]:
-    """The logged steps of a run of `config`, the first two (warm-up) left out."""
-    return Trainer(config, progress=False).run().history["train"][2:]
+    """The logged steps of a run of `config` after the warm-up steps."""
+    return Trainer(config, progress=False).run().history["train"][WARM_UP_STEPS:]
 
 
 def sources_at(revision: str, into: Path) -> Path:
@@ -119,7 +120,7 @@ def sources_at(revision: str, into: Path) -> Path:
 
 
 def steady_steps_of(sources: Path, config: dict) -> list[float]:
-    """samples/s of the logged steps after two warm-ups, of a run of `config` by the package in `sources`."""
+    """samples/s of the logged steps after the warm-up steps, of a run of `config` by the package in `sources`."""
     done = subprocess.run(
         [sys.executable, "-c", RUN, json.dumps(config)],
         env=os.environ | {"PYTHONPATH": str(sources)},

@@ -237,15 +237,17 @@ def test_the_loss_before_issue_21_is_a_switch_away_and_trains_the_same(world, tm
     assert _losses(before) == pytest.approx(_losses(now), rel=1e-5)
 
 
-def test_training_batches_are_collated_in_the_data_thread_and_validation_waits_for_it(world, tmp_path, monkeypatch):
-    """Off the step's path, and never two threads in the tokenizers at once: validation collates in the loop's
-    thread once every batch the data thread was given is ready."""
+def test_training_batches_are_collated_in_the_data_thread_and_validation_inputs_once_before_it(
+    world, tmp_path, monkeypatch
+):
+    """Off the step's path, and never two threads in the tokenizers at once: the validation inputs are collated
+    once, in the loop's thread, before the data thread is given any batch, and every validation reuses them."""
     collate, submit = trainer_module.collate, ThreadPoolExecutor.submit
     submitted, calls = [], []
 
     def recording(examples, processor):
         in_main = threading.current_thread() is threading.main_thread()
-        calls.append((in_main, in_main and all(future.done() for future in submitted)))
+        calls.append((in_main, in_main and not submitted))
         return collate(examples, processor)
 
     def tracked(self, *args, **kwargs):
@@ -254,7 +256,10 @@ def test_training_batches_are_collated_in_the_data_thread_and_validation_waits_f
 
     monkeypatch.setattr(trainer_module, "collate", recording)
     monkeypatch.setattr(ThreadPoolExecutor, "submit", tracked)
-    Trainer(_config(world, tmp_path / "run", steps=4, eval_every=2), progress=False).run()
+    trainer = Trainer(_config(world, tmp_path / "run", steps=4, eval_every=2), progress=False)
+    result = trainer.run()
     assert sum(not in_main for in_main, _ in calls) == 4 * 2  # every step's two micro-batches, in the data thread
-    validation = [ready for in_main, ready in calls if in_main]
+    validation = [before_the_thread for in_main, before_the_thread in calls if in_main]
     assert validation and all(validation)
+    assert len(validation) == len(trainer.val_inputs)  # once, for the validations at steps 2 and 4 alike
+    assert len(result.history["val"]) == 2

@@ -170,8 +170,11 @@ class Trainer:
             progress=self.progress,
         )
         step = state["step"]
-        self.val_batch = data.val_examples(config.val_max_examples, dist.rank, dist.world_size)
-        self._record_skipped(self.val_batch.skipped)
+        val_batch = data.val_examples(config.val_max_examples, dist.rank, dist.world_size)
+        self._record_skipped(val_batch.skipped)
+        # collated once, before the data thread starts: the same inputs at every validation, and the tokenizers
+        # are never called from two threads at once
+        self.val_inputs = self._collated(val_batch.examples, processor)
         try:
             with _interrupts_as_exceptions(), ThreadPoolExecutor(1, thread_name_prefix="data") as prefetch:
                 upcoming = prefetch.submit(self._batch_of, data, step, processor)
@@ -187,8 +190,7 @@ class Trainer:
                     if step % config.log_every == 0 or step == config.steps:
                         logger.train(step, info)
                     if step % config.eval_every == 0 or step == config.steps:
-                        upcoming.result()  # validation collates here: one thread at a time calls the tokenizers
-                        loss = self.validate(model, processor)
+                        loss = self.validate(model)
                         if loss is not None:
                             logger.validation(step, loss)
                     logger.advance()
@@ -214,7 +216,11 @@ class Trainer:
         training step's path: collating was 1.5 % of a demo step)."""
         start = step * self.config.batch_size
         batch = data.train_examples(start, start + self.config.batch_size, self.dist.rank, self.dist.world_size)
-        return batch, [collate(chunk, processor) for chunk in _chunks(batch.examples, self.config.micro_batch_size)]
+        return batch, self._collated(batch.examples, processor)
+
+    def _collated(self, examples: list[Example], processor: EmbodiedGPTProcessor) -> list[dict[str, Any]]:
+        """The model inputs of `examples`' micro-batches."""
+        return [collate(chunk, processor) for chunk in _chunks(examples, self.config.micro_batch_size)]
 
     def _step(
         self,
@@ -266,12 +272,12 @@ class Trainer:
         return torch.autocast(self.dist.device.type, dtype=AUTOCAST[self.config.precision])
 
     @torch.no_grad()
-    def validate(self, model: EmbodiedGPTForConditionalGeneration, processor: EmbodiedGPTProcessor) -> float | None:
+    def validate(self, model: EmbodiedGPTForConditionalGeneration) -> float | None:
         """The mean answer-token loss on the held-out split (None when there is none)."""
         total = torch.zeros(2, dtype=torch.float64)
         model.eval()
-        for chunk in _chunks(self.val_batch.examples, self.config.micro_batch_size):
-            batch = to_device(collate(chunk, processor), self.dist.device)
+        for inputs in self.val_inputs:
+            batch = to_device(inputs, self.dist.device)
             answers = float((batch["labels"] != -100).sum())
             with self._autocast():
                 total += torch.tensor([model(**batch, answer_loss_only=True).loss.item(), answers])
