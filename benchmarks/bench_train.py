@@ -28,6 +28,7 @@ import tarfile
 import tempfile
 import time
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 import torch
@@ -50,13 +51,23 @@ CAPTIONS = [
 ROOT = Path(__file__).resolve().parents[1]
 FILED_AT = "387aef5"  # the last commit before issue 21's first change: the training code the issue measured
 
+
+class Run(TypedDict):
+    samples_per_s: list[float]
+    faults_per_step: float
+
+
 WARM_UP_STEPS = 2  # left out of every rate: the first steps allocate and warm the caches
 RUN = f"""
-import json, sys
+import json, resource, sys
 from embodiedgpt.training.config import TrainConfig
 from embodiedgpt.training.trainer import Trainer
-history = Trainer(TrainConfig(**json.loads(sys.argv[1])), progress=False).run().history["train"][{WARM_UP_STEPS}:]
-print(json.dumps([step["samples_per_s"] for step in history]))
+faults = []  # minor page faults so far, after each step: glibc handing freed memory back shows here
+count = lambda info: faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
+result = Trainer(TrainConfig(**json.loads(sys.argv[1])), progress=False).run(callbacks=[count])
+steady = faults[{WARM_UP_STEPS}:]
+rates = [step["samples_per_s"] for step in result.history["train"][{WARM_UP_STEPS}:]]
+print(json.dumps({{"samples_per_s": rates, "faults_per_step": (steady[-1] - steady[0]) / max(len(steady) - 1, 1)}}))
 """
 
 
@@ -119,8 +130,9 @@ def sources_at(revision: str, into: Path) -> Path:
     return into / "src"
 
 
-def steady_steps_of(sources: Path, config: dict) -> list[float]:
-    """samples/s of the logged steps after the warm-up steps, of a run of `config` by the package in `sources`."""
+def steady_steps_of(sources: Path, config: dict) -> Run:
+    """samples/s of the logged steps after the warm-up steps, of a run of `config` by the package in `sources`, and
+    its minor page faults per step."""
     done = subprocess.run(
         [sys.executable, "-c", RUN, json.dumps(config)],
         env=os.environ | {"PYTHONPATH": str(sources)},
@@ -176,7 +188,7 @@ def main() -> None:
             achieved = flops * samples / args.batch
             rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
         code = {"before": sources_at(args.baseline, Path(tmp) / "before"), "now": ROOT / "src"}
-        runs: dict[str, list[list[float]]] = {"before": [], "now": []}
+        runs: dict[str, list[Run]] = {"before": [], "now": []}
         for round_ in range(args.rounds):  # in turns: this machine's speed drifts by more than the gain
             for name, sources in code.items():
                 runs[name].append(steady_steps_of(sources, base | {"out": str(Path(tmp) / f"{name}-{round_}")}))
@@ -198,18 +210,23 @@ def main() -> None:
     print_against_before(runs, args.rounds, args.baseline)
 
 
-def print_against_before(runs: dict[str, list[list[float]]], rounds: int, baseline: str) -> None:
-    """Each round's two runs side by side (a round's runs are minutes apart, so drift moves both alike), then the
-    median over the pooled steps of each code and the median of the rounds' ratios."""
+def print_against_before(runs: dict[str, list[Run]], rounds: int, baseline: str) -> None:
+    """Each round's two runs side by side (a round's runs are minutes apart, so drift moves both alike), with their
+    page faults per step, then the median over the pooled steps of each code and the median of the rounds' ratios."""
     print(f"\nfp32, whole iterations, {rounds} rounds of a run of each in turns (medians after two warm-up steps):\n")
-    print(f"| round | at issue 21's filing ({baseline}), samples/s | now (this working tree), samples/s | ratio |")
-    print("|---|---|---|---|")
+    print(
+        f"| round | at issue 21's filing ({baseline}), samples/s | now (this working tree), samples/s | ratio "
+        "| page faults / step, before / now |"
+    )
+    print("|---|---|---|---|---|")
     ratios = []
     for round_, (before, now) in enumerate(zip(runs["before"], runs["now"], strict=True), start=1):
-        ratios.append(statistics.median(now) / statistics.median(before))
-        print(f"| {round_} | {statistics.median(before):.2f} | {statistics.median(now):.2f} | {ratios[-1]:.2f}x |")
-    pooled = [statistics.median(step for run in runs[name] for step in run) for name in ("before", "now")]
-    print(f"| all steps | {pooled[0]:.2f} | {pooled[1]:.2f} | {pooled[1] / pooled[0]:.2f}x |")
+        rates = [statistics.median(run["samples_per_s"]) for run in (before, now)]
+        ratios.append(rates[1] / rates[0])
+        faults = f"{before['faults_per_step']:.0f} / {now['faults_per_step']:.0f}"
+        print(f"| {round_} | {rates[0]:.2f} | {rates[1]:.2f} | {ratios[-1]:.2f}x | {faults} |")
+    pooled = [statistics.median(step for run in runs[name] for step in run["samples_per_s"]) for name in runs]
+    print(f"| all steps | {pooled[0]:.2f} | {pooled[1]:.2f} | {pooled[1] / pooled[0]:.2f}x | |")
     print(f"\nmedian of the rounds' ratios: {statistics.median(ratios):.2f}x")
 
 

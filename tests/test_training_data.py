@@ -9,6 +9,7 @@ import tarfile
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from PIL import Image
 
 from embodiedgpt.data.examples import Augmentation, ExampleError, conversation_for, encode_example, mentions_sides
@@ -131,6 +132,23 @@ def test_augmenting_uint8_frames_equals_augmenting_them_as_floats():
         got = Augmentation()(frames, 32, seed=seed, allow_flip=True)
         assert got.dtype == torch.float32 and got.shape == (2, 3, 32, 32) and got.is_contiguous()
         assert torch.equal(got, Augmentation()(frames.float() / 255.0, 32, seed=seed, allow_flip=True))
+
+
+def test_the_layout_of_decoded_frames_does_not_change_the_augmented_values():
+    """Decoded frames are channels-last and their crop is resized channels-first: the values of resizing the
+    channels-last crop itself (what training computed before), bit for bit, at either size and any crop."""
+    generator = torch.Generator().manual_seed(1)
+    for shape, size in (((1, 3, 61, 97), 32), ((8, 3, 40, 44), 32), ((1, 3, 150, 120), 112)):
+        frames = torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator)
+        channels_last = frames.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+        for seed in range(6):
+            top, left, h, w = Augmentation().crop_box(shape[2], shape[3], np.random.default_rng(seed))
+            crop = channels_last[..., top : top + h, left : left + w].float() / 255.0
+            expected = F.interpolate(crop, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+            assert expected.stride(1) == 1  # the reference really is resized channels-last
+            got = Augmentation()(channels_last, size, seed=seed, allow_flip=False)
+            assert got.is_contiguous() and torch.equal(got, expected)
+            assert torch.equal(Augmentation()(frames, size, seed=seed, allow_flip=False), expected)
 
 
 def test_augmentation_is_the_same_on_every_frame_and_seeded():

@@ -12,6 +12,8 @@ import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+from embodiedgpt.heap import retain_freed_memory
+
 if TYPE_CHECKING:
     from embodiedgpt.cli.common import Handler
 
@@ -34,6 +36,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     expected = (FileNotFoundError, FileExistsError, ValueError, ImportError, PlanParseError, RecordingError)
     args = build_parser().parse_args(argv)
     handler: Handler = args.handler
+    retain_freed_memory()  # every command's repeated batches reuse their pages (embodiedgpt/heap.py)
     try:
         return handler(args)
     except expected as error:

@@ -65,16 +65,17 @@ class Augmentation:
         """(T, 3, H, W) uint8, or float in [0, 1] -> (T, 3, size, size) float in [0, 1]: one crop and one flip
         for all T frames. Its own generator, never torch's global one, so data can be prepared in a thread beside
         the training step. uint8 frames become floats after the crop: the values of converting them whole, for
-        the crop's share of the work. (torch's uint8 resize took a quarter of the time, but its rounding, within
-        one level, changed what the demo's model learned: README, Performance.)"""
+        the crop's share of the work. The crop is laid out channels-first before it is resized: decoded frames are
+        channels-last, whose resize gives the same values in 1.8x the time (and normalising a channels-last crop
+        took 3x). (torch's uint8 resize took a quarter of the time, but its rounding, within one level, changed
+        what the demo's model learned: README, Performance.)"""
         rng = np.random.default_rng(seed)
         top, left, h, w = self.crop_box(frames.shape[-2], frames.shape[-1], rng)
-        crop = frames[..., top : top + h, left : left + w]
+        crop = frames[..., top : top + h, left : left + w].contiguous()
         crop = crop.float() / 255.0 if crop.dtype == torch.uint8 else crop
         out = F.interpolate(crop, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
         flip = bool(rng.integers(0, 2))
-        out = out.flip(-1) if self.flip and allow_flip and flip else out
-        return out.contiguous()  # decoded frames are channels-last: normalising the crop so took 3x the time
+        return out.flip(-1) if self.flip and allow_flip and flip else out
 
 
 def mentions_sides(conversation: list[Message]) -> bool:

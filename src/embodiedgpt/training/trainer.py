@@ -25,6 +25,7 @@ from safetensors.torch import save_file
 from embodiedgpt.configs import EmbodiedGPTConfig
 from embodiedgpt.data.examples import Augmentation, Example, ExampleError
 from embodiedgpt.fileio import write_text_atomic
+from embodiedgpt.heap import retain_freed_memory
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 from embodiedgpt.runinfo import run_environment
@@ -86,6 +87,7 @@ def build_model(config: TrainConfig, corpus: Callable[[], list[str]]) -> Embodie
 
 class Trainer:
     def __init__(self, config: TrainConfig, *, dist: Distributed | None = None, progress: bool = True) -> None:
+        retain_freed_memory()  # each step's tensors reuse the last step's pages (embodiedgpt/heap.py)
         self.config = config
         self.dist = dist or init_distributed()
         self.out = Path(config.out)
