@@ -1,15 +1,16 @@
 """Training throughput of one stage of the `demo` preset on this CPU, fp32 against bf16 autocast, and the model
 FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak measured in the same run.
 
-    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32] [--width 768] [--rounds 3]
-        [--precisions fp32,bf16]
+    python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32] [--width 768] [--rounds 8]
+        [--turn 3] [--precisions fp32,bf16]
 
 `--width N` widens every tower of the preset to hidden size N (feed-forward 4N, heads of 64), the layer counts
 kept: matrices large enough for the matrix units to matter, unlike the demo's 192-256.
 
 Then whole fp32 iterations of this working tree against the training code that issue 21 measured (`--baseline`,
-the last commit before its first change, read from this repository's git history), `--rounds` runs of each in
-turns, each run in a process of its own with that code's package first on the path.
+the last commit before its first change, read from this repository's git history): a run of each, in a process of
+its own with that code's package first on the path, both started at once; they take turns of `--turn` steps,
+`--rounds` times, so that the two codes' steps are seconds apart and this machine's drift moves both alike.
 
 FLOPs per step are counted by torch's FlopCounterMode on a real training step (forward and backward of the frozen
 and the trained parts, as they run), not estimated from the parameter count.
@@ -52,22 +53,29 @@ ROOT = Path(__file__).resolve().parents[1]
 FILED_AT = "387aef5"  # the last commit before issue 21's first change: the training code the issue measured
 
 
-class Run(TypedDict):
-    samples_per_s: list[float]
-    faults_per_step: float
+class Turn(TypedDict):
+    seconds: list[float]  # each step's wall clock, data preparation, optimiser and logging included
+    faults_per_step: float  # minor page faults: glibc handing freed memory back to the kernel shows here
 
 
 WARM_UP_STEPS = 2  # left out of every rate: the first steps allocate and warm the caches
-RUN = f"""
-import json, resource, sys
+# A training run that stops after its warm-up steps and after every `turn` steps, reports those steps on stdout
+# and waits for a line on stdin before it goes on: two such runs take turns step by step.
+TAKING_TURNS = f"""
+import json, resource, sys, time
 from embodiedgpt.training.config import TrainConfig
 from embodiedgpt.training.trainer import Trainer
-faults = []  # minor page faults so far, after each step: glibc handing freed memory back shows here
-count = lambda info: faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
-result = Trainer(TrainConfig(**json.loads(sys.argv[1])), progress=False).run(callbacks=[count])
-steady = faults[{WARM_UP_STEPS}:]
-rates = [step["samples_per_s"] for step in result.history["train"][{WARM_UP_STEPS}:]]
-print(json.dumps({{"samples_per_s": rates, "faults_per_step": (steady[-1] - steady[0]) / max(len(steady) - 1, 1)}}))
+config, turn = json.loads(sys.argv[1]), int(sys.argv[2])
+marks, faults = [time.perf_counter()], [0]
+def take_turns(info):
+    marks.append(time.perf_counter())
+    if info.step >= {WARM_UP_STEPS} and (info.step - {WARM_UP_STEPS}) % turn == 0:
+        seconds = [b - a for a, b in zip(marks, marks[1:])]
+        done = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults[0]
+        print(json.dumps({{"seconds": seconds, "faults_per_step": done / len(seconds)}}), flush=True)
+        sys.stdin.readline()
+        marks[:], faults[0] = [time.perf_counter()], resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+Trainer(TrainConfig(**config), progress=False).run(callbacks=[take_turns])
 """
 
 
@@ -130,18 +138,50 @@ def sources_at(revision: str, into: Path) -> Path:
     return into / "src"
 
 
-def steady_steps_of(sources: Path, config: dict) -> Run:
-    """samples/s of the logged steps after the warm-up steps, of a run of `config` by the package in `sources`, and
-    its minor page faults per step."""
-    done = subprocess.run(
-        [sys.executable, "-c", RUN, json.dumps(config)],
-        env=os.environ | {"PYTHONPATH": str(sources)},
-        capture_output=True,
-        text=True,
-    )
-    if done.returncode:
-        raise SystemExit(f"the training run of {sources} failed:\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.splitlines()[-1])
+def in_turns(code: dict[str, Path], config: dict, rounds: int, turn: int) -> dict[str, list[Turn]]:
+    """Runs of `config` by each package of `code` at once, which take turns of `turn` steps, `rounds` times: a
+    turn of one, then of the other, a few seconds apart, so that this machine's drift (20-100 % within minutes)
+    moves both alike. While one computes, the other waits in its callback, its next batch already prepared."""
+    steps = WARM_UP_STEPS + rounds * turn
+    workers = {name: start_run(sources, config | {"steps": steps, "out": f"{config['out']}-{name}"}, turn)
+               for name, sources in code.items()}  # fmt: skip
+    turns: dict[str, list[Turn]] = {name: [] for name in code}
+    try:
+        for worker in workers.values():
+            report(worker)  # the warm-up steps, which the two runs took at the same time
+        for _ in range(rounds):
+            for name, worker in workers.items():
+                go(worker)
+                turns[name].append(report(worker))
+        for worker in workers.values():
+            go(worker)
+            if worker.wait():
+                raise SystemExit(f"a training run failed (exit status {worker.returncode}); its error is above")
+    finally:
+        for worker in workers.values():
+            worker.kill()
+    return turns
+
+
+def start_run(sources: Path, config: dict, turn: int) -> subprocess.Popen:
+    """A run of `config` by the package in `sources` that takes turns of `turn` steps (TAKING_TURNS)."""
+    command = [sys.executable, "-c", TAKING_TURNS, json.dumps(config), str(turn)]
+    environ = os.environ | {"PYTHONPATH": str(sources)}
+    return subprocess.Popen(command, env=environ, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def go(worker: subprocess.Popen) -> None:
+    assert worker.stdin is not None
+    worker.stdin.write("go\n")
+    worker.stdin.flush()
+
+
+def report(worker: subprocess.Popen) -> Turn:
+    assert worker.stdout is not None
+    line = worker.stdout.readline()
+    if not line:
+        raise SystemExit(f"a training run ended before its turn (exit status {worker.wait()}); its error is above")
+    return json.loads(line)
 
 
 def widened(width: int | None) -> dict[str, int]:
@@ -160,10 +200,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--preset", default="demo")
     parser.add_argument("--stage", type=int, default=1)
-    parser.add_argument("--steps", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=8, help="steps of the fp32 / bf16 runs")
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--width", type=int, default=None, help="widen every tower to this hidden size")
-    parser.add_argument("--rounds", type=int, default=3, help="runs of the old and the new code, in turns")
+    parser.add_argument("--rounds", type=int, default=8, help="turns of the old and the new code's runs")
+    parser.add_argument("--turn", type=int, default=3, help="steps of a run's turn")
     parser.add_argument("--baseline", default=FILED_AT, help="the git revision whose training code is 'before'")
     parser.add_argument("--precisions", default="fp32,bf16", help="fp32 alone where bf16 has no hardware support")
     args = parser.parse_args()
@@ -188,10 +229,7 @@ def main() -> None:
             achieved = flops * samples / args.batch
             rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
         code = {"before": sources_at(args.baseline, Path(tmp) / "before"), "now": ROOT / "src"}
-        runs: dict[str, list[Run]] = {"before": [], "now": []}
-        for round_ in range(args.rounds):  # in turns: this machine's speed drifts by more than the gain
-            for name, sources in code.items():
-                runs[name].append(steady_steps_of(sources, base | {"out": str(Path(tmp) / f"{name}-{round_}")}))
+        turns = in_turns(code, base | {"out": str(Path(tmp) / "turns")}, args.rounds, args.turn)
     width = f", every tower {args.width} wide" if args.width else ""
     print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(
@@ -207,25 +245,27 @@ def main() -> None:
             f"| {precision} | {samples:.2f} | {samples / rows[0][1]:.2f}x | {tokens:.0f} | {achieved / 1e12:.3f} | "
             f"{100 * mfu_bf16:.1f} % | {100 * mfu_own:.1f} % |"
         )
-    print_against_before(runs, args.rounds, args.baseline)
+    print_against_before(turns, args.batch, args.baseline)
 
 
-def print_against_before(runs: dict[str, list[Run]], rounds: int, baseline: str) -> None:
-    """Each round's two runs side by side (a round's runs are minutes apart, so drift moves both alike), with their
-    page faults per step, then the median over the pooled steps of each code and the median of the rounds' ratios."""
-    print(f"\nfp32, whole iterations, {rounds} rounds of a run of each in turns (medians after two warm-up steps):\n")
+def print_against_before(turns: dict[str, list[Turn]], batch: int, baseline: str) -> None:
+    """Each round's two turns side by side with their page faults per step, then the median over the pooled steps
+    of each code and the median of the rounds' ratios."""
+    rounds, steps = len(turns["now"]), len(turns["now"][0]["seconds"])
+    print(f"\nfp32, whole iterations, {rounds} rounds of {steps} steps of each run in turns (after two warm-ups):\n")
     print(
-        f"| round | at issue 21's filing ({baseline}), samples/s | now (this working tree), samples/s | ratio "
+        f"| round | {'at issue 21s filing' if baseline == FILED_AT else 'before'} ({baseline}), samples/s "
+        "| now (this working tree), samples/s | ratio "
         "| page faults / step, before / now |"
     )
     print("|---|---|---|---|---|")
     ratios = []
-    for round_, (before, now) in enumerate(zip(runs["before"], runs["now"], strict=True), start=1):
-        rates = [statistics.median(run["samples_per_s"]) for run in (before, now)]
+    for round_, (before, now) in enumerate(zip(turns["before"], turns["now"], strict=True), start=1):
+        rates = [batch / statistics.median(turn["seconds"]) for turn in (before, now)]
         ratios.append(rates[1] / rates[0])
         faults = f"{before['faults_per_step']:.0f} / {now['faults_per_step']:.0f}"
         print(f"| {round_} | {rates[0]:.2f} | {rates[1]:.2f} | {ratios[-1]:.2f}x | {faults} |")
-    pooled = [statistics.median(step for run in runs[name] for step in run["samples_per_s"]) for name in runs]
+    pooled = [batch / statistics.median(s for turn in turns[name] for s in turn["seconds"]) for name in turns]
     print(f"| all steps | {pooled[0]:.2f} | {pooled[1]:.2f} | {pooled[1] / pooled[0]:.2f}x | |")
     print(f"\nmedian of the rounds' ratios: {statistics.median(ratios):.2f}x")
 

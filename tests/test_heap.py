@@ -62,10 +62,19 @@ def test_freed_blocks_are_reused_without_page_faults() -> None:
 
 
 @pytest.mark.skipif(not GLIBC, reason="glibc's malloc only")
-def test_a_user_setting_of_malloc_is_left_alone() -> None:
-    retained, faults = faults_per_round("retain", MALLOC_TRIM_THRESHOLD_="131072")  # glibc's own default
+def test_the_opt_out_keeps_glibcs_own_thresholds() -> None:
+    retained, faults = faults_per_round("retain", **{heap.OPT_OUT: "0"})
     assert retained is False
     assert faults > PAGES_PER_ROUND / 2
+
+
+def test_a_user_setting_of_malloc_is_left_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")
+    heap.retain_freed_memory.cache_clear()
+    try:
+        assert heap.retain_freed_memory() is False
+    finally:
+        heap.retain_freed_memory.cache_clear()
 
 
 def test_which_environments_configure_malloc() -> None:
