@@ -21,6 +21,7 @@ import torch
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
 from embodiedgpt.from_scratch import new_model
+from embodiedgpt.heap import retain_freed_memory
 from embodiedgpt.keys import OBS_STATE, image_key
 from embodiedgpt.models.policy_networks import NetworkConfig
 
@@ -63,6 +64,7 @@ def main() -> None:
     parser.add_argument("--presets", default="demo")
     parser.add_argument("--steps", type=int, default=20)
     args = parser.parse_args()
+    retain_freed_memory()  # as every embodiedgpt command does (EMBODIEDGPT_RETAIN_FREED_MEMORY=0: glibc's own)
     rows = []
     for name in args.presets.split(","):
         preset, size = PRESETS[name]
