@@ -34,7 +34,7 @@ from transformers.cache_utils import DynamicLayer
 from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm, rotate_half
 
-from embodiedgpt.models import bf16_products
+from embodiedgpt.models import bf16_gemv, bf16_products
 from embodiedgpt.models.bf16_products import MIN_ROWS, bf16_on_cpu, bf16_products_in_fp32
 
 if TYPE_CHECKING:
@@ -143,7 +143,8 @@ def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
 
 # A CPU without bf16 units (no AMX, no AVX512-BF16) multiplies one bf16 row by a large matrix 1.4-1.9x faster
 # through torch.mv than through F.linear, and small ones 0.4-0.8x as fast (benchmarks/bench_paper_decode.py,
-# README): from about a million weights on, a single row goes through mv there.
+# README): from about a million weights on, a single row goes through mv there, or through our AVX2 kernel
+# (models/bf16_gemv.py, 1.4-1.6x torch.mv) where it builds.
 MV_MIN_WEIGHTS = 1 << 20
 
 
@@ -155,7 +156,11 @@ def _single_row_mv(hidden: torch.Tensor) -> bool:
 
 def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:
     if mv and layer.weight.numel() >= MV_MIN_WEIGHTS:
-        out = torch.mv(layer.weight, x.reshape(-1)).view(*x.shape[:-1], -1)
+        row = x.reshape(-1)
+        product = (
+            bf16_gemv.matrix_times_row(layer.weight, row) if bf16_gemv.available() else torch.mv(layer.weight, row)
+        )
+        out = product.view(*x.shape[:-1], -1)
         return out if layer.bias is None else out + layer.bias
     return F.linear(x, layer.weight, layer.bias)
 

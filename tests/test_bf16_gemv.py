@@ -1,0 +1,41 @@
+"""The AVX2 kernel for one bf16 row times a bf16 matrix (models/bf16_gemv.py) against fp32 arithmetic."""
+
+from __future__ import annotations
+
+import platform
+
+import pytest
+import torch
+from torch import nn
+
+from embodiedgpt.models import bf16_gemv, lean_llama
+
+X86 = platform.machine().lower() in ("x86_64", "amd64")
+
+
+@pytest.mark.skipif(not X86, reason="an x86 kernel")
+def test_the_kernel_builds_here() -> None:
+    assert bf16_gemv.available()
+
+
+@pytest.mark.skipif(not X86, reason="an x86 kernel")
+@pytest.mark.parametrize("rows, width", [(1, 1), (3, 17), (5, 33), (7, 16), (64, 4096), (4097, 40)])
+def test_a_row_times_a_matrix_is_the_fp32_product_rounded_to_bf16(rows: int, width: int) -> None:
+    """Every shape's tails (rows past a group of four, columns past a block of 16) and the threads' groups."""
+    generator = torch.Generator().manual_seed(rows * width)
+    weight = torch.randn(rows, width, generator=generator).bfloat16()
+    row = torch.randn(width, generator=generator).bfloat16()
+    exact = weight.double() @ row.double()
+    got = bf16_gemv.matrix_times_row(weight, row)
+    assert got.dtype == torch.bfloat16 and got.shape == (rows,)
+    scale = weight.double().abs() @ row.double().abs()  # what fp32 rounding in the sum is relative to
+    assert torch.all((got.double() - exact).abs() <= exact.abs() * 2**-8 + scale * 1e-6)
+
+
+def test_the_lean_step_falls_back_to_torch_mv(monkeypatch: pytest.MonkeyPatch) -> None:
+    layer = nn.Linear(48, 20, bias=True).bfloat16()
+    x = torch.randn(1, 1, 48).bfloat16()
+    monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
+    monkeypatch.setattr(bf16_gemv, "available", lambda: False)
+    fallback = lean_llama._linear(x, layer, mv=True)
+    assert torch.equal(fallback, (torch.mv(layer.weight, x.reshape(-1)) + layer.bias).view(1, 1, 20))
