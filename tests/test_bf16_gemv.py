@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import platform
+import shutil
 
 import pytest
 import torch
@@ -11,14 +12,15 @@ from torch import nn
 from embodiedgpt.models import bf16_gemv, lean_llama
 
 X86 = platform.machine().lower() in ("x86_64", "amd64")
+BUILDS = X86 and shutil.which("ninja") is not None and shutil.which("c++") is not None  # what load_inline needs
 
 
-@pytest.mark.skipif(not X86, reason="an x86 kernel")
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
 def test_the_kernel_builds_here() -> None:
     assert bf16_gemv.available()
 
 
-@pytest.mark.skipif(not X86, reason="an x86 kernel")
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
 @pytest.mark.parametrize("rows, width", [(1, 1), (3, 17), (5, 33), (7, 16), (64, 4096), (4097, 40)])
 def test_a_row_times_a_matrix_is_the_fp32_product_rounded_to_bf16(rows: int, width: int) -> None:
     """Every shape's tails (rows past a group of four, columns past a block of 16) and the threads' groups."""
