@@ -253,9 +253,9 @@ def print_against_before(turns: dict[str, list[Turn]], batch: int, baseline: str
     of each code and the median of the rounds' ratios."""
     rounds, steps = len(turns["now"]), len(turns["now"][0]["seconds"])
     print(f"\nfp32, whole iterations, {rounds} rounds of {steps} steps of each run in turns (after two warm-ups):\n")
+    label = "at issue 21's filing" if baseline == FILED_AT else "before"
     print(
-        f"| round | {'at issue 21s filing' if baseline == FILED_AT else 'before'} ({baseline}), samples/s "
-        "| now (this working tree), samples/s | ratio "
+        f"| round | {label} ({baseline}), samples/s | now (this working tree), samples/s | ratio "
         "| page faults / step, before / now |"
     )
     print("|---|---|---|---|---|")

@@ -3,9 +3,9 @@
 A training step, an encoder's batch or a decoding pass allocates the same tensors of a few MiB each time. glibc's
 malloc returns freed memory at the top of its heap to the kernel once it exceeds a trim threshold that it adjusts
 itself (twice the largest block it has mapped), and maps blocks above a threshold of its own directly: the next
-step then takes a page fault for every 4 KiB page it writes (the demo preset's frozen ViT: some 8000 faults and a
-quarter of its time per batch of 32 on a 2-core machine). Fixing both thresholds keeps the pages: the process holds
-on to its peak instead of going back to the kernel between steps.
+step then takes a page fault for every 4 KiB page it writes (the demo preset's frozen ViT: 8000-12000 faults and
+a quarter to two fifths of its time per batch of 32 on a 2-core machine). Fixing both thresholds keeps the
+pages: the process holds on to its peak instead of going back to the kernel between steps.
 """
 
 from __future__ import annotations

@@ -83,9 +83,8 @@ torch::Tensor bf16_matrix_times_row(torch::Tensor weight, torch::Tensor row) {
 @functools.cache
 def _extension() -> Any:
     """The compiled kernel, or None where it cannot be built here (the reason is warned once)."""
-    if platform.machine().lower() not in ("x86_64", "amd64") or not torch.backends.cpu.get_cpu_capability().startswith(
-        "AVX"
-    ):
+    x86 = platform.machine().lower() in ("x86_64", "amd64")
+    if not x86 or not torch.backends.cpu.get_cpu_capability().startswith("AVX"):  # AVX2 or AVX512: AVX2 is there
         return None
     from torch.utils.cpp_extension import load_inline
 
