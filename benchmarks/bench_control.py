@@ -2,11 +2,12 @@
 ResNet-50 and, per variant, the Embodied-former reading the cached plan) and the policy head, in fp32 and bf16.
 The plan itself is generated once per episode; its cost is reported on its own.
 
-    python benchmarks/bench_control.py [--presets demo,paper] [--steps 20]
+    python benchmarks/bench_control.py [--presets demo,paper] [--steps 20] [--device cuda]
 
 The `demo` preset runs the demo EmbodiedGPT with ResNet-50 at 112 px; `paper` the 7.9 B `paper` model is out of
 reach of a 2-core CPU, so its row uses the paper's encoders at their real sizes (ViT-g/14 + Q-Former, ResNet-50 at
-224 px) without the LLM, which the loop does not run between plans.
+224 px) without the LLM, which the loop does not run between plans. `--device cuda` runs the encoders and the
+head on a GPU (observations and actions still cross from and to numpy on the CPU, as in a rollout).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import torch
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
+from embodiedgpt.devices import device_name, usable_device
 from embodiedgpt.from_scratch import new_model
 from embodiedgpt.heap import retain_freed_memory
 from embodiedgpt.keys import OBS_STATE, image_key
@@ -63,7 +65,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--presets", default="demo")
     parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--device", default="cpu", help="where the policy runs: cpu, cuda or cuda:N")
     args = parser.parse_args()
+    try:
+        device = usable_device(args.device, "--device")
+    except ValueError as error:
+        parser.error(str(error))
     retain_freed_memory()  # as every embodiedgpt command does (EMBODIEDGPT_RETAIN_FREED_MEMORY=0: glibc's own)
     rows = []
     for name in args.presets.split(","):
@@ -79,10 +86,11 @@ def main() -> None:
                 precision = "bf16" if dtype == torch.bfloat16 else "fp32"
                 config = EmbodiedGPTPolicyConfig(
                     variant, state_dim=4, networks=NetworkConfig(resnet_image_size=size), precision=precision,
-                    plan_tokens=32,
+                    plan_tokens=32, device=args.device,
                 )  # fmt: skip
                 plan, hz = rate(EmbodiedGPTPolicy(config, model).eval(), obs, args.steps)
                 rows.append((name, str(dtype).removeprefix("torch."), variant, hz, plan))
+    print(f"control loop, batch 1, {args.steps} steps after the planning step, on {device_name(device)}")
     print("| preset | dtype | variant | actions/s | plan (s, once per episode) |\n|---|---|---|---:|---:|")
     for name, dtype, variant, hz, plan in rows:
         print(f"| {name} | {dtype} | {variant} | {hz:.1f} | {plan:.2f} |")

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from embodiedgpt.runinfo import cpu_name
+from embodiedgpt.devices import device_name
 
 sys.path.insert(0, str(Path(__file__).parent))
 from paper_folder import write_zero_folder
@@ -47,10 +47,6 @@ def synchronize(device: torch.device) -> None:
     """Waits for `device`'s queued work, so that a wall clock around it times the work (a no-op on CPU)."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def device_name(device: torch.device) -> str:
-    return torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
 
 
 def peak_bytes(device: torch.device) -> tuple[str, int]:

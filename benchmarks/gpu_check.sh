@@ -4,15 +4,29 @@
 #
 #     bash benchmarks/gpu_check.sh            # the tables go to $OUT when it is set, else to ./gpu-check/
 #
-# The paper-size decode (bench_paper_decode.py --device cuda: 7.9 B parameters, bf16, batch 1, against the GPU's
-# copy bandwidth). The control loop has no device option yet (its policy runs on CPU), so it is not here.
+# 1. the paper-size decode (bench_paper_decode.py --device cuda: 7.9 B parameters, bf16, batch 1, against the GPU's
+#    copy bandwidth); 2. the control loop (bench_control.py --device cuda: the demo preset and the paper's encoders,
+#    fp32 and bf16); 3. the policy's CUDA test (acts as on the CPU, behaviour cloning fits). Each part runs even
+#    when one before it failed (its log says why); the script's status is the first failure's.
 # Not yet run on a GPU: this project's sessions have not been lent one since it was written.
-set -euo pipefail
+set -uo pipefail
 out=${OUT:-gpu-check}
 mkdir -p "$out"
 export PYTHONPATH=src PYTHONUNBUFFERED=1 HF_HUB_OFFLINE=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.csv"
-python3 -c "import torch, transformers; print('torch', torch.__version__, 'transformers', transformers.__version__)" \
-    | tee "$out/versions.txt"
-python3 benchmarks/bench_paper_decode.py --device cuda --tokens 32 --folder /tmp/paper-zeros \
-    | tee "$out/paper_decode_cuda.md"
+status=0
+part() {  # part NAME COMMAND...: runs COMMAND, its output to the screen and to $out/NAME
+    local name=$1
+    shift
+    "$@" 2>&1 | tee "$out/$name"
+    local rc=${PIPESTATUS[0]}
+    if [ "$rc" -ne 0 ]; then
+        echo "gpu_check: $name failed with status $rc" | tee -a "$out/$name"
+        [ "$status" -eq 0 ] && status=$rc
+    fi
+}
+part gpu.csv nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
+part versions.txt python3 -c "import torch, transformers; print('torch', torch.__version__, 'transformers', transformers.__version__)"
+part paper_decode_cuda.md python3 benchmarks/bench_paper_decode.py --device cuda --tokens 32 --folder /tmp/paper-zeros
+part control_cuda.md python3 benchmarks/bench_control.py --presets demo,paper --device cuda
+part policy_cuda_test.txt python3 -m pytest -q -p no:cacheprovider tests/test_control_policy.py -k gpu
+exit "$status"

@@ -83,6 +83,11 @@ CASES = [
     (lambda f: ["control", "benchmark", "--suite", "metaworld", "--set", "seeds=0"], "seeds must be >= 1, got 0"),
     (lambda f: ["control", "benchmark", "--suite", "metaworld", "--config", str(f / "bench.toml")], "bc.steps must be"),
     (lambda f: ["control", "benchmark", "--suite", "metaworld", "--set", "views=[]"], "must not be empty"),
+    (
+        lambda f: ["control", "benchmark", "--suite", "metaworld", "--device", "gpu"],
+        "device must be 'cpu', 'cuda' or 'cuda:N', got 'gpu'",
+    ),
+    (lambda f: ["serve", "--model", str(f / "m"), "--device", "cuda:99"], "--device 'cuda:99': "),  # no such GPU
     (lambda f: ["demo", "--set", "bc_steps=-1", "--out", str(f / "d")], "bc_steps must be >= 1, got -1"),
     (lambda f: ["demo", "--set", "colour=red", "--out", str(f / "d")], "unknown key 'colour'"),
     (

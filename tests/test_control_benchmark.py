@@ -76,6 +76,12 @@ def test_tiny_benchmark_runs_every_cell_and_reports_what_it_measured(tmp_path, m
     stamps = {c["folder"]: (out / c["folder"] / "result.json").stat().st_mtime_ns for c in cells}
     again = run_benchmark(config, out, progress=False)  # resumes: every cell is done already
     assert again["cells"] == cells
+    written = json.loads((out / "config.json").read_text())
+    del written["device"]  # as benchmarks were written before the setting: read as its default
+    (out / "config.json").write_text(json.dumps(written))
+    assert run_benchmark(config, out, progress=False)["cells"] == cells
+    with pytest.raises(ValueError, match="holds a benchmark with other device"):
+        run_benchmark(replace(config, device="cuda:3"), out, progress=False)
     assert stamps == {c["folder"]: (out / c["folder"] / "result.json").stat().st_mtime_ns for c in cells}
     wider = run_benchmark(replace(config, num_envs=2), out, progress=False)  # how cells run, not what they measure
     assert wider["cells"] == cells and json.loads((out / "config.json").read_text())["num_envs"] == 2

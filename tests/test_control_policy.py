@@ -14,6 +14,7 @@ from safetensors.torch import load_file, save_file
 from embodiedgpt.control.bc import BCConfig, Demonstrations, train_policy
 from embodiedgpt.control.features import FeatureExtractor
 from embodiedgpt.control.policy import EmbodiedGPTPolicy, EmbodiedGPTPolicyConfig
+from embodiedgpt.devices import usable_device
 from embodiedgpt.inference import plan_prompt
 from embodiedgpt.keys import ACTION, ACTIVE, OBS_STATE, TASK, image_key
 from embodiedgpt.models.policy_networks import GlobalEncoder, NetworkConfig, PolicyHead
@@ -367,3 +368,47 @@ def test_rows_marked_inactive_are_neither_planned_nor_encoded_and_the_others_act
     np.testing.assert_allclose(masked[[0, 2]], alone, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match=r"active has shape \(2,\); expected \(3,\), one flag per row"):
         policy.select_action(obs | {ACTIVE: np.array([True, False])})
+
+
+def test_a_policys_device_is_checked_where_it_is_named_and_where_it_runs(tmp_path):
+    with pytest.raises(ValueError, match="device must be 'cpu', 'cuda' or 'cuda:N', got 'gpu'"):
+        _r3m(device="gpu")
+    assert _r3m(device="cuda:1").device == "cuda:1"  # a config may be written for another machine
+    with pytest.raises(ValueError, match="policy device 'mps': expected 'cpu', 'cuda' or 'cuda:N'"):
+        usable_device("mps", "policy device")
+    assert usable_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="policy device 'cuda': torch sees no CUDA device on this machine"):
+            EmbodiedGPTPolicy(_r3m(device="cuda"))
+    torch.manual_seed(0)
+    policy = EmbodiedGPTPolicy(_r3m()).eval()
+    policy.save_pretrained(tmp_path / "p")
+    saved = json.loads((tmp_path / "p" / "config.json").read_text())
+    (tmp_path / "p" / "config.json").write_text(json.dumps(saved | {"device": "cuda:7"}))  # trained on a GPU box
+    here = EmbodiedGPTPolicy.from_pretrained(tmp_path / "p", device="cpu")
+    assert here.config.device == "cpu" and here.device == torch.device("cpu")
+    np.testing.assert_allclose(here.select_action(_obs(state=3)), policy.select_action(_obs(state=3)), rtol=1e-5)
+    policy.extractor.device = torch.device("cuda", 0)  # as if built for a GPU (nothing is moved by this)
+    with pytest.raises(ValueError, match="the extractor runs on cuda:0, the policy on cpu: one device"):
+        EmbodiedGPTPolicy(_r3m(), extractor=policy.extractor)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (benchmarks/gpu_check.sh runs it)")
+def test_a_policy_on_a_gpu_acts_and_trains_as_on_the_cpu(model, make_model):
+    config = EmbodiedGPTPolicyConfig(state_dim=4, action_dim=4, networks=replace(TINY, loss="mse"), finetune="queries")
+    torch.manual_seed(0)
+    on_cpu = EmbodiedGPTPolicy(config, model)
+    on_gpu = EmbodiedGPTPolicy(replace(config, device="cuda"), make_model())
+    on_gpu.head.load_state_dict(on_cpu.head.state_dict())
+    on_gpu.global_encoder.load_state_dict(on_cpu.global_encoder.state_dict())
+    assert {p.device.type for p in on_gpu.parameters()} == {"cuda"}
+    actions = on_gpu.select_action(_obs())
+    assert isinstance(actions, np.ndarray)
+    np.testing.assert_allclose(actions, on_cpu.select_action(_obs()), atol=2e-3)
+    observed = on_cpu.extractor.observe(_images(16), [PLAN_A] * 16)  # on the CPU, as cached demonstrations are
+    targets = torch.tanh(torch.randn(16, 4, generator=torch.Generator().manual_seed(0)))
+    demos = Demonstrations(observed.global_features, torch.zeros(16, 4), targets, [PLAN_A, PLAN_B],
+                           torch.tensor([0] * 8 + [1] * 8), observed.tokens.half())  # fmt: skip
+    result = train_policy(on_gpu, demos, BCConfig(steps=50, eval_every=50, batch_size=8), None, progress=False)
+    losses = [row["loss"] for row in result.history if "loss" in row]
+    assert losses[-1] < losses[0]

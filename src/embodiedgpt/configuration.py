@@ -20,6 +20,7 @@ import copy
 import dataclasses
 import json
 import math
+import re
 import tomllib
 import types
 import typing
@@ -212,6 +213,14 @@ def share(config: Any, *names: str) -> list[str]:
 def one_of(config: Any, name: str, choices: Sequence[Any]) -> list[str]:
     value = getattr(config, name)
     return [] if value in choices else [f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}"]
+
+
+def a_device(config: Any, name: str = "device") -> list[str]:
+    """A device this project runs on: "cpu", "cuda" or "cuda:N" (whether it exists is asked where it is used: a
+    config may be written on one machine and run on another)."""
+    value = getattr(config, name)
+    ok = isinstance(value, str) and re.fullmatch(r"cpu|cuda(:\d+)?", value) is not None
+    return [] if ok else [f"{name} must be 'cpu', 'cuda' or 'cuda:N', got {value!r}"]
 
 
 def seed_range(config: Any, name: str = "seed") -> list[str]:

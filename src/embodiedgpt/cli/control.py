@@ -9,14 +9,14 @@ from typing import Any
 from embodiedgpt.cli.common import add_config_file, add_set, given, integers, names
 from embodiedgpt.configuration import parse_assignments, read_settings, resolve
 
-FLAGS = ("seeds", "episodes", "size", "horizon", "num_envs", "precision", "pooling", "finetune", "model", "r3m_path")
+FLAGS = ("seeds", "episodes", "size", "horizon", "num_envs", "precision", "device", "pooling", "finetune", "model")
 
 
 def benchmark_config(args: argparse.Namespace) -> Any:
     """The protocol's settings, then the --config file's, then the flags, then --set: one override path."""
     from embodiedgpt.control.benchmark import BenchmarkConfig, protocol
 
-    flags: dict[str, Any] = given(args, *FLAGS, "caption_model")
+    flags: dict[str, Any] = given(args, *FLAGS, "caption_model", "r3m_path")
     flags |= {key: names(getattr(args, key)) for key in ("tasks", "variants", "views") if getattr(args, key)}
     flags |= {"demos": integers(args.demos)} if args.demos else {}
     flags |= {"projected": True} if args.projected else {}
@@ -71,7 +71,7 @@ def cmd_control_probe(args: argparse.Namespace) -> int:
     networks = NetworkConfig(resnet_path=args.resnet, resnet_image_size=args.resnet_size)
     policy = EmbodiedGPTPolicyConfig(
         variant="embodiedgpt", camera=args.view, networks=networks, precision=args.precision,
-        plan_tokens=args.plan_tokens, model=args.model,
+        plan_tokens=args.plan_tokens, model=args.model, device=args.device,
     )  # fmt: skip
     report = run_probe(build_extractor(policy), datasets, args.view, config, args.out, progress=not args.quiet)
     print(report_table(report))
@@ -98,6 +98,7 @@ def register(sub: Any) -> None:
     probe.add_argument("--resnet", help="a local transformers ResNet-50 folder (default: random weights)")
     probe.add_argument("--resnet-size", type=int, default=64, help="z_global's input size")
     probe.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
+    probe.add_argument("--device", default="cpu", help="where the encoders run: cpu, cuda or cuda:N")
     probe.add_argument("--plan-tokens", type=int, default=128)
     probe.add_argument(
         "--plans", choices=["model", "expert", "recorded"],
@@ -137,6 +138,7 @@ def register(sub: Any) -> None:
     p.add_argument("--horizon", type=int)
     p.add_argument("--num-envs", type=int)
     p.add_argument("--precision", choices=["fp32", "bf16"])
+    p.add_argument("--device", help="where the encoders and policies run: cpu (default), cuda or cuda:N")
     p.add_argument("--pooling", choices=["flatten", "mean"])
     p.add_argument("--projected", action="store_true", help="z_instance after the language mapping layer (z')")
     p.add_argument("--finetune", choices=["none", "queries", "queries+projection"], help="default: frozen")

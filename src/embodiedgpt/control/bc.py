@@ -130,7 +130,8 @@ NOT_SHARED = SharedParts(None, None)
 
 
 def _chunked(encode: Callable[[np.ndarray], torch.Tensor | None], frames: np.ndarray) -> torch.Tensor:
-    return torch.cat([encode(frames[i : i + CHUNK]) for i in range(0, len(frames), CHUNK)])  # type: ignore[misc]
+    """`encode` of `frames`, CHUNK at a time, on the CPU (where caches are written and demonstrations kept)."""
+    return torch.cat([encode(frames[i : i + CHUNK]).cpu() for i in range(0, len(frames), CHUNK)])  # type: ignore[union-attr]
 
 
 def _stored(folder: Path | None, name: str, compute: Callable[[], torch.Tensor]) -> torch.Tensor:
@@ -160,7 +161,7 @@ def _episode_tensors(
         ids, mask = extractor.encode_texts([text] * len(frames[rows]))
         chunk = tokens[rows] if tokens is not None else None
         features.append(extractor.features(Observation(chunk, ids, mask, global_features[rows])))
-    return {"features": torch.cat(features)}
+    return {"features": torch.cat(features).cpu()}
 
 
 def demonstration_features(

@@ -17,13 +17,13 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from embodiedgpt.configuration import Config, at_least, one_of, rule
+from embodiedgpt.configuration import Config, a_device, at_least, one_of, rule
 from embodiedgpt.control.bc import (
     BCConfig,
     Demonstrations,
@@ -74,6 +74,7 @@ class BenchmarkConfig(Config):
     demo_steps_after_success: int | None = 10  # None: demonstrations run their whole horizon (appendix A)
     num_envs: int = 2
     precision: str = "fp32"  # of the frozen encoders: fp32 or bf16
+    device: str = "cpu"  # where the encoders and the policies run (the simulators step on the CPU)
     pooling: str = "flatten"
     projected: bool = False  # z_instance after the language mapping layer (z') instead of the former's z
     finetune: str = "none"  # or "queries" / "queries+projection": trained with the policy (frozen by default)
@@ -97,7 +98,7 @@ class BenchmarkConfig(Config):
             problems += at_least(self, 1, "horizon")
         problems += one_of(self, "finetune", FINETUNE) + one_of(self, "pooling", ("flatten", "mean"))
         problems += rule(not self.multitask or len(self.tasks) >= 2, "multitask needs at least two tasks")
-        return problems + one_of(self, "precision", ("fp32", "bf16"))
+        return problems + one_of(self, "precision", ("fp32", "bf16")) + a_device(self)
 
 
 PROTOCOLS = ("paper", "cpu", "quick")
@@ -170,7 +171,7 @@ def policy_config(config: BenchmarkConfig, name: str, view: str = "left") -> Emb
     return EmbodiedGPTPolicyConfig(
         variant=name, camera=view, networks=networks, pooling=config.pooling, projected=config.projected,
         finetune=config.finetune if variant(name).uses_former else "none", precision=config.precision,
-        plan_tokens=config.plan_tokens, model=folder if variant(name).uses_former else None,
+        plan_tokens=config.plan_tokens, model=folder if variant(name).uses_former else None, device=config.device,
     )  # fmt: skip
 
 
@@ -211,7 +212,10 @@ def run_benchmark(
     settings = _jsonable(config)
     if (out / "config.json").is_file():
         before = json.loads((out / "config.json").read_text())
-        changed = sorted(k for k in settings if before.get(k) != settings[k] and k not in GROWABLE + EXECUTION)
+        defaults = {f.name: f.default for f in fields(BenchmarkConfig)}  # of settings added since it was written
+        changed = sorted(
+            k for k in settings if before.get(k, defaults.get(k)) != settings[k] and k not in GROWABLE + EXECUTION
+        )
         if changed:
             raise ValueError(f"{out} holds a benchmark with other {', '.join(changed)}; choose another --out")
     weights = _same_weights(out / "weights.json", _weights(config))  # checked before anything is written

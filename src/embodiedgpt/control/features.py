@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from embodiedgpt.devices import usable_device
 from embodiedgpt.inference import GenerationOptions, Visual, generate_batch, plan_prompt, prepare_inputs
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
 from embodiedgpt.models.policy_networks import GlobalEncoder
@@ -130,20 +131,24 @@ class FeatureExtractor:
         dtype: torch.dtype = torch.float32,
         plan_tokens: int = 96,
         projected: bool = False,
+        device: str | torch.device = "cpu",
     ) -> None:
+        """`device`: where the encoders run (the model and the global encoder are moved there); features come out
+        there, numpy images and text ids go in from the CPU."""
         self.variant = variant(variant_name)
+        self.device = usable_device(device, "policy device")
         if self.variant.uses_former and (model is None or model.processor is None):
             raise ValueError(f"variant {variant_name!r} needs an EmbodiedGPT model folder with its processor")
         if pooling not in ("flatten", "mean"):
             raise ValueError(f"pooling {pooling!r}: expected 'flatten' or 'mean'")
         if model is not None:
             check_former_reads_text(self.variant, model.config.former.text_input)
-        self.model = model.eval().to(dtype) if model is not None and self.variant.uses_former else None
+        self.model = model.eval().to(self.device, dtype) if model is not None and self.variant.uses_former else None
         self.instance = None
         if self.model is not None:
             projection = self.model.language_projection if projected else None
             self.instance = InstanceEncoder(self.model.former, projection, pooling).eval()
-        self.global_encoder = global_encoder.eval().to(dtype)
+        self.global_encoder = global_encoder.eval().to(self.device, dtype)
         self.pooling = pooling
         self.projected = projected
         self.dtype = dtype
@@ -224,7 +229,7 @@ class FeatureExtractor:
             return None, None
         assert self.model.processor is not None
         encoded = self.model.processor.encode_former_text([t or "" for t in texts])
-        return encoded["former_input_ids"], encoded["former_attention_mask"]
+        return encoded["former_input_ids"].to(self.device), encoded["former_attention_mask"].to(self.device)
 
     @torch.no_grad()
     def visual_tokens(self, images: np.ndarray | torch.Tensor) -> torch.Tensor | None:
@@ -233,24 +238,28 @@ class FeatureExtractor:
             return None
         assert self.model.processor is not None
         batch = torch.as_tensor(np.asarray(images)).permute(0, 3, 1, 2)  # (B, 3, H, W) uint8
-        return self.model.encode_visual(self.model.processor.preprocess_images(list(batch)).to(self.dtype))
+        pixels = self.model.processor.preprocess_images(list(batch))
+        return self.model.encode_visual(pixels.to(self.device, self.dtype))
 
     @torch.no_grad()
     def global_features(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
         """z_global (B, G) of images (B, H, W, 3) uint8."""
-        return self.global_encoder(torch.as_tensor(np.asarray(images)).permute(0, 3, 1, 2))
+        return self.global_encoder(torch.as_tensor(np.asarray(images)).permute(0, 3, 1, 2).to(self.device))
 
     def observe(self, images: np.ndarray | torch.Tensor, texts: Sequence[str | None]) -> Observation:
         text_ids, text_mask = self.encode_texts(texts)
         return Observation(self.visual_tokens(images), text_ids, text_mask, self.global_features(images))
 
     def features(self, observation: Observation, instance: InstanceEncoder | None = None) -> torch.Tensor:
-        """[z_instance, z_global]; `instance` replaces the frozen encoder with a fine-tuned copy."""
+        """[z_instance, z_global] on the extractor's device (the parts may be anywhere, cached ones on the CPU);
+        `instance` replaces the frozen encoder with a fine-tuned copy."""
         encoder = instance if instance is not None else self.instance
+        global_features = observation.global_features.to(self.device)
         if encoder is None or observation.tokens is None:
-            return observation.global_features
-        z = encoder(observation.tokens, observation.text_ids, observation.text_mask)
-        return torch.cat([z, observation.global_features], dim=1)
+            return global_features
+        text = [t if t is None else t.to(self.device) for t in (observation.text_ids, observation.text_mask)]
+        z = encoder(observation.tokens.to(self.device), *text)
+        return torch.cat([z, global_features], dim=1)
 
     @torch.no_grad()
     def __call__(self, images: np.ndarray | torch.Tensor, texts: Sequence[str | None]) -> torch.Tensor:

@@ -27,8 +27,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from embodiedgpt.configuration import Config, at_least, build, one_of
+from embodiedgpt.configuration import Config, a_device, at_least, build, one_of, override
 from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, Observation, Pooling, variant
+from embodiedgpt.devices import usable_device
 from embodiedgpt.fileio import read_json, write_text_atomic
 from embodiedgpt.keys import (
     ACTION,
@@ -65,11 +66,13 @@ class EmbodiedGPTPolicyConfig(Config):
     replan_every: int | None = None  # None: one plan per episode, at its first step
     task: str | None = None  # the task to plan for; default: the batch's `task` (not every vector env carries it)
     model: str | None = None  # the EmbodiedGPT folder the features come from (variants with a former)
+    device: str = "cpu"  # where the encoders and the head run: "cpu", "cuda" or "cuda:N" (observations and
+    # actions stay numpy on the CPU); from_pretrained(..., device=) overrides the saved one
 
     def problems(self) -> list[str]:
         problems = one_of(self, "variant", list(VARIANTS)) + one_of(self, "finetune", FINETUNE)
         problems += one_of(self, "pooling", ("flatten", "mean")) + one_of(self, "precision", sorted(PRECISIONS))
-        problems += at_least(self, 0, "state_dim") + at_least(self, 1, "action_dim", "plan_tokens")
+        problems += at_least(self, 0, "state_dim") + at_least(self, 1, "action_dim", "plan_tokens") + a_device(self)
         if self.replan_every is not None:
             problems += at_least(self, 1, "replan_every")
         return problems
@@ -97,6 +100,7 @@ def build_extractor(
         dtype=config.dtype,
         plan_tokens=config.plan_tokens,
         projected=config.projected,
+        device=config.device,
     )
 
 
@@ -119,6 +123,9 @@ class EmbodiedGPTPolicy(nn.Module):
         self.extractor = extractor if extractor is not None else build_extractor(config, model)
         if self.extractor.variant.name != config.variant:
             raise ValueError(f"the extractor reads {self.extractor.variant.name} features, not {config.variant}")
+        self.device = usable_device(config.device, "policy device")
+        if self.extractor.device != self.device:
+            raise ValueError(f"the extractor runs on {self.extractor.device}, the policy on {self.device}: one device")
         self.global_encoder = self.extractor.global_encoder
         self.instance = None
         if config.finetune != "none":
@@ -127,6 +134,7 @@ class EmbodiedGPTPolicy(nn.Module):
             self.instance = self.extractor.instance.trainable_copy(config.finetune)
         blocks = (*self.extractor.blocks, config.state_dim)
         self.head = PolicyHead(self.extractor.dim + config.state_dim, config.action_dim, config.networks, blocks)
+        self.head.to(self.device)
         self.reset()
         self.eval()  # a policy acts unless it is being trained (train_policy switches the head to train mode)
 
@@ -164,11 +172,11 @@ class EmbodiedGPTPolicy(nn.Module):
 
     def _state(self, batch: dict[str, Any], count: int) -> torch.Tensor:
         if self.config.state_dim == 0:
-            return torch.zeros(count, 0)
+            return torch.zeros(count, 0, device=self.device)
         state = torch.as_tensor(np.asarray(batch[OBS_STATE]), dtype=torch.float32)
         if state.shape != (count, self.config.state_dim):
             raise ValueError(f"{OBS_STATE} has shape {tuple(state.shape)}; expected ({count}, {self.config.state_dim})")
-        return state
+        return state.to(self.device)
 
     def select_action(self, batch: dict[str, Any]) -> np.ndarray:
         images = np.asarray(batch[image_key(self.config.camera)])
@@ -196,14 +204,15 @@ class EmbodiedGPTPolicy(nn.Module):
     def act(self, images: np.ndarray, texts: Sequence[str | None], state: torch.Tensor) -> np.ndarray:
         """Actions (B, A) for images (B, H, W, 3) uint8, the former's text per row and the state (B, P)."""
         features = self.extractor.features(self.extractor.observe(images, texts), self.instance)
-        return self.head.act(torch.cat([features, state], dim=1)).numpy()
+        return self.head.act(torch.cat([features, state.to(self.device)], dim=1)).cpu().numpy()
 
     # --- training ----------------------------------------------------------------------------------------------------
     def inputs(self, batch: dict[str, Any]) -> torch.Tensor:
         """The head's inputs [z_instance, z_global, state] from a batch of raw observations (images and the
         former's `text` per row), or of cached parts: `observation.features` (frozen [z_instance, z_global]), or
         `observation.visual_tokens` with `observation.global_features` and the former's text ids (to train the
-        instance copy)."""
+        instance copy). Tensors are moved to the policy's device."""
+        batch = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         state = batch[OBS_STATE] if self.config.state_dim else None
         if OBS_FEATURES in batch:
             features = batch[OBS_FEATURES]
@@ -218,7 +227,7 @@ class EmbodiedGPTPolicy(nn.Module):
         return features if state is None else torch.cat([features, state], dim=1)
 
     def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        loss = self.head.loss(self.inputs(batch), batch[ACTION])
+        loss = self.head.loss(self.inputs(batch), batch[ACTION].to(self.device))
         return loss, {"loss": float(loss.detach())}
 
     # --- files -------------------------------------------------------------------------------------------------------
@@ -230,7 +239,7 @@ class EmbodiedGPTPolicy(nn.Module):
             tensors |= {f"global_encoder.{k}": v for k, v in self.global_encoder.state_dict().items()}
         if self.instance is not None:
             tensors |= {f"instance.{n}": p.detach() for n, p in self.instance.named_parameters() if p.requires_grad}
-        save_file({k: v.contiguous() for k, v in tensors.items()}, str(directory / WEIGHTS_FILE))
+        save_file({k: v.cpu().contiguous() for k, v in tensors.items()}, str(directory / WEIGHTS_FILE))
         payload = asdict(self.config) | {"type": self.name, "input_dim": self.head.input_dim}
         write_text_atomic(directory / CONFIG_FILE, json.dumps(payload, indent=2) + "\n")
 
@@ -256,10 +265,15 @@ class EmbodiedGPTPolicy(nn.Module):
         model: EmbodiedGPTForConditionalGeneration | None = None,
         *,
         extractor: FeatureExtractor | None = None,
+        device: str | None = None,
     ) -> EmbodiedGPTPolicy:
-        """The saved policy, in eval mode; `model` (or `extractor`) replaces loading the EmbodiedGPT folder."""
+        """The saved policy, in eval mode; `model` (or `extractor`) replaces loading the EmbodiedGPT folder;
+        `device` replaces the saved config's (a policy trained on a GPU machine, run on a CPU one)."""
         directory = Path(directory)
-        policy = cls(cls.read_config(directory), model, extractor=extractor)
+        config = cls.read_config(directory)
+        if device is not None:
+            config = override(config, {"device": device})
+        policy = cls(config, model, extractor=extractor)
         saved_width = read_json(directory / CONFIG_FILE, "policy config").get("input_dim")
         if saved_width is not None and saved_width != policy.head.input_dim:
             raise ValueError(

@@ -49,7 +49,8 @@ class ActionServer:
         max_sessions: int = 1024,
     ) -> None:
         self.engine = engine
-        self.policy = EmbodiedGPTPolicy.from_pretrained(Path(policy_dir), engine.model)
+        device = str(next(engine.model.parameters()).device)  # the served model's, whatever the policy was trained on
+        self.policy = EmbodiedGPTPolicy.from_pretrained(Path(policy_dir), engine.model, device=device)
         self.state_dim, self.action_dim = self.policy.config.state_dim, self.policy.config.action_dim
         self.max_batch = max_batch
         self.batcher = MicroBatcher(self._step, "act", max_batch=max_batch, wait_s=wait_s, queue_size=queue_size)

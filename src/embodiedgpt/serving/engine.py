@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from embodiedgpt.devices import usable_device
 from embodiedgpt.inference import (
     GenerationOptions,
     Reply,
@@ -85,7 +86,8 @@ class Engine:
     ) -> Engine:
         """`compiled_decoding`: lone replies decode through compiled steps (models/static_decoding.py): faster
         steps, and some seconds of compiling at the first reply of each prompt length class."""
-        model = EmbodiedGPTForConditionalGeneration.from_pretrained(directory).to(device)
+        where = usable_device(device, "--device")  # before minutes of loading, not after
+        model = EmbodiedGPTForConditionalGeneration.from_pretrained(directory).to(where)
         model.compiled_decoding = compiled_decoding
         return cls(model, Path(directory).name, max_waiting=max_waiting, max_batch=max_batch)
 
