@@ -10,7 +10,9 @@ lean inference passes of models/lean_llama.py (what `generate` runs).
 memory, the peak its allocator's), for the GPU figures beside the CPU ones (benchmarks/gpu_check.sh).
 
 The weights are zeros (paper_folder.py writes them without memory); a matrix product takes as long on zeros as
-on any other values. Weights are read once before timing, so the first token does not pay for page faults.
+on any other values. Weights are read once before timing, so the first token does not pay for page faults. The
+bandwidth is measured before and after the decodes and the higher one is the bound's (on a shared VM it drifts by
+a quarter within minutes: the stricter figure of the two).
 """
 
 from __future__ import annotations
@@ -71,7 +73,8 @@ def main() -> None:
     rate = bandwidth(args.copy_gib, args.device)
     model = EmbodiedGPTForConditionalGeneration.from_pretrained(args.folder, dtype=torch.bfloat16).to(args.device)
     llm = model.language_model
-    weights = sum(p.numel() * p.element_size() for p in llm.parameters())
+    embedding = llm.get_input_embeddings().weight  # a token reads one row of it, not the table
+    weights = sum(p.numel() * p.element_size() for p in llm.parameters()) - embedding.numel() * embedding.element_size()
     if model.adapter is not None:
         weights += sum(p.numel() * p.element_size() for p in model.adapter.parameters())
     with torch.no_grad():
@@ -88,8 +91,9 @@ def main() -> None:
             model.adapter.cache_prompts = cached
         with lean_inference(llm, model.adapter, enabled=lean):
             rows.append((name, decode_seconds(llm, args.tokens, args.device)))
+    peak_name, peak = peak_bytes(args.device)  # the decodes' (before the second copy's buffers)
+    rate = max(rate, bandwidth(args.copy_gib, args.device))  # this machine's bandwidth drifts: the stricter bound
     bound = weights / rate
-    peak_name, peak = peak_bytes(args.device)
     print(f"paper preset LLM + adapter, bf16, batch 1, {args.tokens} tokens after a 16-token prompt ({args.folder}), "
           f"on {device_name(args.device)}")  # fmt: skip
     print("| adapter | memory bandwidth GB/s | weights read per token GiB | bound s/token | measured s/token "

@@ -3,9 +3,10 @@
 Decoding at paper size multiplies one row by every weight matrix at every token, so it should run at the memory's
 speed. On a CPU without AMX or AVX512-BF16 it does not: PyTorch's bf16 matrix-vector product widens each weight to
 fp32 in a loop that is slower than the memory (the 2-core AMD EPYC: torch.mv 18-21 GB/s where an fp32 sum reads
-36; inductor's fused product 15-19). This kernel widens 16 weights of four rows at a time (a shift of their bits),
-multiplies them with fp32 FMAs and sums in fp32 (25.8-32.6 GB/s there), then the result is rounded to bf16, as a
-bf16 product is: the same values up to the order of summation. It is compiled with the host's C++ compiler at
+36; inductor's fused product 15-19). This kernel widens 16 weights of eight rows at a time (a shift or a mask of
+their bits, no shuffles), multiplies them with fp32 FMAs and sums in fp32 (1.3x the first version of it, which
+widened four rows by shuffles, in one run: 39.1 against 29.8 GB/s), then the result is rounded to bf16, as a bf16
+product is: the same values up to the order of summation. It is compiled with the host's C++ compiler at
 first use (torch.utils.cpp_extension, cached on disk); where that fails, or off x86, `available()` is False and
 callers keep torch.mv.
 """
@@ -24,10 +25,10 @@ SOURCE = r"""
 #include <immintrin.h>
 #include <ATen/Parallel.h>
 #include <cstring>
+#include <vector>
 
-static inline __m256 widen(__m128i bits) {
-  return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(bits), 16));
-}
+constexpr int ROWS = 8;  // rows a group: 16 accumulators, no spills (2 and 4 rows read 20-30 % slower)
+
 static inline float total(__m256 v) {
   __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
   s = _mm_hadd_ps(s, s);
@@ -40,21 +41,27 @@ static inline float widen_one(uint16_t bits) {
   std::memcpy(&value, &wide, 4);
   return value;
 }
-// `count` consecutive rows (1 to 4) of W (bf16 bits, `width` columns) times x (fp32) into y.
-static inline void rows_times(const uint16_t* W, int64_t width, const float* x, float* y, int count) {
-  __m256 low[4], high[4];
-  for (int r = 0; r < 4; ++r) { low[r] = _mm256_setzero_ps(); high[r] = _mm256_setzero_ps(); }
+// N consecutive rows of W (bf16 bits, `width` columns) times x into y. Each 32-bit lane of a 256-bit load holds
+// an even column's bf16 in its low half and the next odd column's in its high half: a shift widens the evens and
+// a mask the odds, no shuffles; `split` is x with each block of 16 columns reordered evens first, then odds, to
+// meet them. N is a compile-time constant so that the accumulators stay in registers.
+template <int N>
+static inline void rows_times(const uint16_t* W, int64_t width, const float* x, const float* split, float* y) {
+  __m256 even[N], odd[N];
+  for (int r = 0; r < N; ++r) { even[r] = _mm256_setzero_ps(); odd[r] = _mm256_setzero_ps(); }
+  const __m256i high_half = _mm256_set1_epi32(int(0xFFFF0000u));
   const int64_t body = width - width % 16;
   for (int64_t i = 0; i < body; i += 16) {
-    const __m256 x0 = _mm256_loadu_ps(x + i), x1 = _mm256_loadu_ps(x + i + 8);
-    for (int r = 0; r < count; ++r) {
+    const __m256 x_even = _mm256_loadu_ps(split + i), x_odd = _mm256_loadu_ps(split + i + 8);
+#pragma GCC unroll 8
+    for (int r = 0; r < N; ++r) {
       const __m256i w = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(W + r * width + i));
-      low[r] = _mm256_fmadd_ps(widen(_mm256_castsi256_si128(w)), x0, low[r]);
-      high[r] = _mm256_fmadd_ps(widen(_mm256_extracti128_si256(w, 1)), x1, high[r]);
+      even[r] = _mm256_fmadd_ps(_mm256_castsi256_ps(_mm256_slli_epi32(w, 16)), x_even, even[r]);
+      odd[r] = _mm256_fmadd_ps(_mm256_castsi256_ps(_mm256_and_si256(w, high_half)), x_odd, odd[r]);
     }
   }
-  for (int r = 0; r < count; ++r) {
-    float sum = total(_mm256_add_ps(low[r], high[r]));
+  for (int r = 0; r < N; ++r) {
+    float sum = total(_mm256_add_ps(even[r], odd[r]));
     for (int64_t i = body; i < width; ++i) sum += widen_one(W[r * width + i]) * x[i];
     y[r] = sum;
   }
@@ -67,12 +74,19 @@ torch::Tensor bf16_matrix_times_row(torch::Tensor weight, torch::Tensor row) {
   auto out = torch::empty({rows}, row.options());
   const uint16_t* W = reinterpret_cast<const uint16_t*>(weight.data_ptr<at::BFloat16>());
   const float* x = row.data_ptr<float>();
+  std::vector<float> split(width);
+  for (int64_t i = 0; i + 16 <= width; i += 16)
+    for (int j = 0; j < 8; ++j) { split[i + j] = x[i + 2 * j]; split[i + 8 + j] = x[i + 2 * j + 1]; }
   float* y = out.data_ptr<float>();
-  const int64_t groups = (rows + 3) / 4;
-  at::parallel_for(0, groups, 16, [&](int64_t begin, int64_t end) {
+  const int64_t groups = (rows + ROWS - 1) / ROWS;
+  at::parallel_for(0, groups, 8, [&](int64_t begin, int64_t end) {
     for (int64_t g = begin; g < end; ++g) {
-      const int count = static_cast<int>(std::min<int64_t>(4, rows - 4 * g));
-      rows_times(W + 4 * g * width, width, x, y + 4 * g, count);
+      const int64_t first = ROWS * g, count = std::min<int64_t>(ROWS, rows - first);
+      if (count == ROWS) {
+        rows_times<ROWS>(W + first * width, width, x, split.data(), y + first);
+      } else {  // the last rows, one at a time
+        for (int64_t r = first; r < first + count; ++r) rows_times<1>(W + r * width, width, x, split.data(), y + r);
+      }
     }
   });
   return out;
