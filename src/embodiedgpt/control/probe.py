@@ -123,7 +123,8 @@ def collect(
     config: ProbeConfig,
     progress: bool = True,
 ) -> ProbeData:
-    """Every feature set's rows for the episodes of `task` (the extractor's former reads the plan)."""
+    """Every feature set's rows for the episodes of `task` (the extractor's former reads the plan), on the CPU
+    whatever device the extractor runs on."""
     if extractor.instance is None or extractor.variant.text != "plan":
         raise ValueError("the probe needs a plan-reading extractor with a former (the embodiedgpt variant)")
     rows: dict[str, list[np.ndarray]] = {name: [] for name in FEATURE_SETS}
@@ -147,11 +148,11 @@ def collect(
             observation = extractor.observe(frames[chosen], [plan] * len(chosen))
             assert observation.tokens is not None
             rows["z_instance + plan"].append(
-                extractor.instance(observation.tokens, observation.text_ids, observation.text_mask).numpy()
+                extractor.instance(observation.tokens, observation.text_ids, observation.text_mask).cpu().numpy()
             )
-            rows["z_instance, no text"].append(extractor.instance(observation.tokens, None, None).numpy())
-            rows["visual tokens"].append(pooled_tokens(observation.tokens.float(), config.token_grid).numpy())
-            rows["z_global"].append(observation.global_features.float().numpy())
+            rows["z_instance, no text"].append(extractor.instance(observation.tokens, None, None).cpu().numpy())
+            rows["visual tokens"].append(pooled_tokens(observation.tokens.float(), config.token_grid).cpu().numpy())
+            rows["z_global"].append(observation.global_features.float().cpu().numpy())
             rows["pixels"].append(small_pixels(frames[chosen], config.pixels))
         targets.append(targets_of(task, episode.environment_state)[picked])
         episodes.append(np.full(len(picked), index))
