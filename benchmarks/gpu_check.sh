@@ -8,11 +8,18 @@
 #    copy bandwidth); 2. the control loop (bench_control.py --device cuda: the demo preset and the paper's encoders,
 #    fp32 and bf16); 3. the policy's CUDA test (acts as on the CPU, behaviour cloning fits). Each part runs even
 #    when one before it failed (its log says why); the script's status is the first failure's.
+# The image's transformers is older than this project's range: carry .gpu-wheels (benchmarks/gpu_wheels.sh, run
+# here first), which this script installs into a folder of its own ahead of the image's packages.
 # Not yet run on a GPU: this project's sessions have not been lent one since it was written.
 set -uo pipefail
 out=${OUT:-gpu-check}
 mkdir -p "$out"
 export PYTHONPATH=src PYTHONUNBUFFERED=1 HF_HUB_OFFLINE=1
+if compgen -G ".gpu-wheels/*.whl" >/dev/null; then  # carried: benchmarks/gpu_wheels.sh made them
+    site=$(mktemp -d)
+    python3 -m pip install --quiet --no-deps --target "$site" .gpu-wheels/*.whl
+    export PYTHONPATH="src:$site"
+fi
 status=0
 part() {  # part NAME COMMAND...: runs COMMAND, its output to the screen and to $out/NAME
     local name=$1
