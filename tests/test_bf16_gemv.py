@@ -43,3 +43,31 @@ def test_the_lean_step_falls_back_to_torch_mv(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setattr(bf16_gemv, "available", lambda: False)
     fallback = lean_llama._linear(x, layer, mv=True)
     assert torch.equal(fallback, (torch.mv(layer.weight, x.reshape(-1)) + layer.bias).view(1, 1, 20))
+
+
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
+def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.MonkeyPatch) -> None:
+    """fullgraph=True fails on any graph break: the availability check and the kernel both trace."""
+    layer = nn.Linear(64, 40, bias=False).bfloat16().requires_grad_(False)  # a bias would round once, fused
+    x = torch.randn(1, 1, 64).bfloat16()
+    monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
+    original = bf16_gemv._extension()
+
+    class Counting:  # the extension, counting its products
+        calls = 0
+
+        def bf16_matrix_times_row(self, weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+            Counting.calls += 1
+            return original.bf16_matrix_times_row(weight, row)
+
+    monkeypatch.setattr(bf16_gemv, "_extension", Counting)
+
+    def step(hidden: torch.Tensor) -> torch.Tensor:
+        return lean_llama._linear(hidden, layer, mv=True) * 2  # exact in bf16: the same values compiled
+
+    eager = step(x)
+    assert Counting.calls == 1
+    torch._dynamo.reset()
+    compiled = torch.compile(step, fullgraph=True)(x)
+    assert torch.equal(compiled, eager)
+    assert Counting.calls == 2  # the compiled graph ran the kernel once (through its operator), not a fallback

@@ -115,13 +115,27 @@ def _extension() -> Any:
         return None
 
 
+@torch.compiler.assume_constant_result  # a compiled step decides it once, when traced, instead of breaking there
 def available() -> bool:
     return _extension() is not None
 
 
+@torch.library.custom_op("embodiedgpt::bf16_matrix_times_row", mutates_args=())
+def _operator(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+    """The kernel as one of torch's operators, so that a compiled decoding step calls it as one opaque node
+    instead of breaking its graph there (eager calls skip it: its dispatch cost 30-140 us a call, measured)."""
+    return _extension().bf16_matrix_times_row(weight, row)
+
+
+@_operator.register_fake
+def _(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+    return row.new_empty(weight.shape[0])
+
+
 def matrix_times_row(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
     """weight (O, I) bf16 @ row (I,) -> (O,) bf16, summed in fp32 (call only where `available()`)."""
-    return _extension().bf16_matrix_times_row(weight.contiguous(), row.float().contiguous()).to(torch.bfloat16)
+    multiply = _operator if torch.compiler.is_compiling() else _extension().bf16_matrix_times_row
+    return multiply(weight.contiguous(), row.float().contiguous()).to(torch.bfloat16)
 
 
 __all__ = ["available", "matrix_times_row"]
