@@ -4,8 +4,8 @@ Decoding at paper size multiplies one row by every weight matrix at every token,
 speed. On a CPU without AMX or AVX512-BF16 it does not: PyTorch's bf16 matrix-vector product widens each weight to
 fp32 in a loop that is slower than the memory (the 2-core AMD EPYC: torch.mv 18-21 GB/s where an fp32 sum reads
 36; inductor's fused product 15-19). This kernel widens 16 weights of eight rows at a time (a shift or a mask of
-their bits, no shuffles), multiplies them with fp32 FMAs and sums in fp32 (1.3x the first version of it, which
-widened four rows by shuffles, in one run: 39.1 against 29.8 GB/s), then the result is rounded to bf16, as a bf16
+their bits, no shuffles), multiplies them with fp32 FMAs and sums in fp32 (1.10x and 1.31x the first version of
+it, which widened four rows by shuffles, in two runs taking turns), then the result is rounded to bf16, as a bf16
 product is: the same values up to the order of summation. It is compiled with the host's C++ compiler at
 first use (torch.utils.cpp_extension, cached on disk); where that fails, or off x86, `available()` is False and
 callers keep torch.mv.
@@ -27,7 +27,7 @@ SOURCE = r"""
 #include <cstring>
 #include <vector>
 
-constexpr int ROWS = 8;  // rows a group: 16 accumulators, no spills (2 and 4 rows read 20-30 % slower)
+constexpr int ROWS = 8;  // rows a group: of 4, 8 and 12, eight read fastest (4: 9 % slower, 12: 5 %, one run)
 
 static inline float total(__m256 v) {
   __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
