@@ -233,17 +233,19 @@ def main() -> None:
     width = f", every tower {args.width} wide" if args.width else ""
     print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(
-        f"{flops / 1e9:.1f} GFLOP per step (FlopCounterMode); matmul peak fp32 {peaks['fp32'] / 1e12:.2f} "
-        f"TFLOP/s, bf16 {peaks['bf16'] / 1e12:.2f} TFLOP/s (measured now)\n"
+        f"{flops / 1e9:.1f} GFLOP per step (FlopCounterMode); matmul peak fp32 {peaks['fp32'] / 1e9:.1f} "
+        f"GFLOP/s, bf16 {peaks['bf16'] / 1e9:.1f} GFLOP/s (measured now)\n"
     )
     print(
         "| precision | samples/s | vs fp32 | tokens/s | achieved TFLOP/s | MFU vs bf16 peak | MFU vs own-dtype peak |"
     )
     print("|---|---|---|---|---|---|---|")
+    bf16_units = peaks["bf16"] > peaks["fp32"]  # else a "bf16 peak" is fp32 arithmetic behind conversions
     for precision, samples, tokens, achieved, mfu_bf16, mfu_own in rows:
+        against_bf16 = f"{100 * mfu_bf16:.1f} %" if bf16_units else "n/a (no bf16 units)"
         print(
             f"| {precision} | {samples:.2f} | {samples / rows[0][1]:.2f}x | {tokens:.0f} | {achieved / 1e12:.3f} | "
-            f"{100 * mfu_bf16:.1f} % | {100 * mfu_own:.1f} % |"
+            f"{against_bf16} | {100 * mfu_own:.1f} % |"
         )
     print_against_before(turns, args.batch, args.baseline)
 
