@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from embodiedgpt.devices import device_name
+from embodiedgpt.devices import device_name, usable_device
 
 sys.path.insert(0, str(Path(__file__).parent))
 from paper_folder import write_zero_folder
@@ -62,10 +62,12 @@ def main() -> None:
     parser.add_argument("--folder", type=Path, default=Path("runs/paper-zeros"))
     parser.add_argument("--tokens", type=int, default=8)
     parser.add_argument("--copy-gib", type=float, default=2.0)
-    parser.add_argument("--device", type=torch.device, default=torch.device("cpu"))
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     args = parser.parse_args()
-    if args.device.type == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda: torch sees no CUDA device here")
+    try:
+        args.device = usable_device(args.device, "--device")
+    except ValueError as error:
+        parser.error(str(error))
     from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
     from embodiedgpt.models.lean_llama import lean_inference
 

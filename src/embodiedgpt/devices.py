@@ -12,12 +12,12 @@ def usable_device(name: str | torch.device, what: str = "device") -> torch.devic
     """`name` as a torch device that exists on this machine; `what` names the setting in the error."""
     try:
         device = torch.device(name)
-    except (RuntimeError, TypeError) as error:
-        raise ValueError(f"{what} {str(name)!r}: expected 'cpu', 'cuda' or 'cuda:N'") from error
+    except (RuntimeError, TypeError):
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{what} {str(name)!r}: expected 'cpu', 'cuda' or 'cuda:N'")
     if device.type == "cpu":
         return device
-    if device.type != "cuda":
-        raise ValueError(f"{what} {str(name)!r}: expected 'cpu', 'cuda' or 'cuda:N'")
     if not torch.cuda.is_available():
         raise ValueError(f"{what} {str(name)!r}: torch sees no CUDA device on this machine (use 'cpu')")
     count = torch.cuda.device_count()

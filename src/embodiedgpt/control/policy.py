@@ -29,7 +29,6 @@ from torch import nn
 
 from embodiedgpt.configuration import Config, a_device, at_least, build, one_of, override
 from embodiedgpt.control.features import FINETUNE, VARIANTS, FeatureExtractor, Observation, Pooling, variant
-from embodiedgpt.devices import usable_device
 from embodiedgpt.fileio import read_json, write_text_atomic
 from embodiedgpt.keys import (
     ACTION,
@@ -123,9 +122,10 @@ class EmbodiedGPTPolicy(nn.Module):
         self.extractor = extractor if extractor is not None else build_extractor(config, model)
         if self.extractor.variant.name != config.variant:
             raise ValueError(f"the extractor reads {self.extractor.variant.name} features, not {config.variant}")
-        self.device = usable_device(config.device, "policy device")
-        if self.extractor.device != self.device:
-            raise ValueError(f"the extractor runs on {self.extractor.device}, the policy on {self.device}: one device")
+        if self.extractor.device != torch.device(config.device):  # the extractor checked that its device exists
+            where = f"the extractor runs on {self.extractor.device}, the policy on {config.device}"
+            raise ValueError(f"{where}: one device")
+        self.device = self.extractor.device
         self.global_encoder = self.extractor.global_encoder
         self.instance = None
         if config.finetune != "none":
@@ -172,11 +172,11 @@ class EmbodiedGPTPolicy(nn.Module):
 
     def _state(self, batch: dict[str, Any], count: int) -> torch.Tensor:
         if self.config.state_dim == 0:
-            return torch.zeros(count, 0, device=self.device)
+            return torch.zeros(count, 0)
         state = torch.as_tensor(np.asarray(batch[OBS_STATE]), dtype=torch.float32)
         if state.shape != (count, self.config.state_dim):
             raise ValueError(f"{OBS_STATE} has shape {tuple(state.shape)}; expected ({count}, {self.config.state_dim})")
-        return state.to(self.device)
+        return state  # on the CPU: `act` moves the rows it acts on
 
     def select_action(self, batch: dict[str, Any]) -> np.ndarray:
         images = np.asarray(batch[image_key(self.config.camera)])
