@@ -9,15 +9,18 @@
 #    fp32 and bf16); 3. the policy's CUDA test (acts as on the CPU, behaviour cloning fits). Each part runs even
 #    when one before it failed (its log says why); the script's status is the first failure's.
 # The image's transformers is older than this project's range: carry .gpu-wheels (benchmarks/gpu_wheels.sh, run
-# here first), which this script installs into a folder of its own ahead of the image's packages.
+# here first); benchmarks/gpu_site.py installs from it, into a folder of its own ahead of the image's packages,
+# the wheels whose requirement the image does not meet (a missing one stops the script here, by name).
 # Not yet run on a GPU: this project's sessions have not been lent one since it was written.
 set -uo pipefail
 out=${OUT:-gpu-check}
 mkdir -p "$out"
 export PYTHONPATH=src PYTHONUNBUFFERED=1 HF_HUB_OFFLINE=1
-if compgen -G ".gpu-wheels/*.whl" >/dev/null; then  # carried: benchmarks/gpu_wheels.sh made them
+if [ -f .gpu-wheels/requirements.txt ]; then  # carried: benchmarks/gpu_wheels.sh made it
     site=$(mktemp -d)
-    python3 -m pip install --quiet --no-deps --target "$site" .gpu-wheels/*.whl
+    # shellcheck disable=SC2046  # one pin a line
+    python3 benchmarks/gpu_site.py .gpu-wheels "$site" $(cat .gpu-wheels/requirements.txt) 2>&1 | tee "$out/site.txt"
+    [ "${PIPESTATUS[0]}" -eq 0 ] || exit 1
     export PYTHONPATH="src:$site"
 fi
 status=0
