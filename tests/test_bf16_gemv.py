@@ -1,4 +1,4 @@
-"""The AVX2 kernel for one bf16 row times a bf16 matrix (models/bf16_gemv.py) against fp32 arithmetic."""
+"""The AVX2 kernels for one row times a bf16 or fp32 matrix (models/bf16_gemv.py) against fp64 arithmetic."""
 
 from __future__ import annotations
 
@@ -36,6 +36,19 @@ def test_a_row_times_a_matrix_is_the_fp32_product_rounded_to_bf16(rows: int, wid
     assert torch.all((got.double() - exact).abs() <= exact.abs() * 2**-8 + scale * 1e-6)
 
 
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
+@pytest.mark.parametrize("rows, width", [(1, 1), (3, 17), (9, 48), (15, 31), (11, 4099), (4097, 40)])
+def test_an_fp32_row_times_an_fp32_matrix_is_the_product_up_to_summation_order(rows: int, width: int) -> None:
+    generator = torch.Generator().manual_seed(rows + width)
+    weight, row = torch.randn(rows, width, generator=generator), torch.randn(width, generator=generator)
+    exact = weight.double() @ row.double()
+    got = bf16_gemv.matrix_times_row(weight, row)
+    assert got.dtype == torch.float32 and got.shape == (rows,)
+    scale = weight.double().abs() @ row.double().abs()
+    assert torch.all((got.double() - exact).abs() <= scale * width * 2**-24)  # fp32 summation's bound
+    assert not torch.equal(got, torch.zeros_like(got))
+
+
 def test_the_lean_step_falls_back_to_torch_mv(monkeypatch: pytest.MonkeyPatch) -> None:
     layer = nn.Linear(48, 20, bias=True).bfloat16()
     x = torch.randn(1, 1, 48).bfloat16()
@@ -56,9 +69,9 @@ def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.M
     class Counting:  # the extension, counting its products
         calls = 0
 
-        def bf16_matrix_times_row(self, weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+        def matrix_times_row(self, weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
             Counting.calls += 1
-            return original.bf16_matrix_times_row(weight, row)
+            return original.matrix_times_row(weight, row)
 
     monkeypatch.setattr(bf16_gemv, "_extension", Counting)
 

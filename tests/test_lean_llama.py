@@ -7,11 +7,12 @@ from __future__ import annotations
 import pytest
 import torch
 from torch import nn
-from transformers import DynamicCache
+from transformers import DynamicCache, LogitsProcessorList
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
-from embodiedgpt.models import bf16_products, lean_llama
+from embodiedgpt.models import bf16_gemv, bf16_products, lean_llama
+from embodiedgpt.models.decoding_loop import decode
 from gated_models import open_gates
 
 
@@ -195,7 +196,9 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
     model = _model().to(torch.bfloat16)
     lm = model.language_model
     embeds, _ = _prompt(model, 1, 6, False)
-    assert lean_llama._single_row_mv(embeds[:, :1].bfloat16()) and not lean_llama._single_row_mv(embeds[:, :1])
+    assert lean_llama._single_row_mv(embeds[:, :1].bfloat16()) and not lean_llama._single_row_mv(
+        embeds[:, :2].bfloat16()
+    )
     logits = {}
     with torch.inference_mode():
         for path in ("mv", "linear"):
@@ -205,6 +208,34 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
                 monkeypatch.setattr(bf16_products, "cpu_without_bf16_units", lambda: False)
             logits[path] = lean_llama.lean_forward(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache).logits
     torch.testing.assert_close(logits["mv"].float(), logits["linear"].float(), rtol=2e-2, atol=2e-2)
+
+
+def test_single_fp32_rows_through_the_kernel_give_f_linear_logits_and_tokens(monkeypatch):
+    """One fp32 row goes through the fp32 kernel (models/bf16_gemv.py) where it builds: the decoding step's logits
+    are F.linear's up to the order of summation, and greedy decoding picks the same tokens."""
+    if not bf16_gemv.available():
+        pytest.skip("the AVX2 kernels do not build here")
+    model = _model()
+    lm = model.language_model
+    embeds, mask = _prompt(model, 1, 6, False)
+    assert lean_llama._single_row_mv(embeds[:, :1]) and not lean_llama._single_row_mv(embeds[:, :2])
+    calls = []
+    kernel = bf16_gemv.matrix_times_row
+    monkeypatch.setattr(bf16_gemv, "matrix_times_row", lambda w, r: calls.append(w.shape) or kernel(w, r))
+    outputs = {}
+    with torch.inference_mode(), lean_llama.lean_inference(lm, model.adapter):
+        for path in ("kernel", "linear"):
+            if path == "linear":
+                monkeypatch.setattr(bf16_gemv, "available", lambda: False)
+            cache = DynamicCache(config=lm.config)
+            lm(inputs_embeds=embeds, cache=cache, use_cache=True)
+            step = lean_llama.lean_forward(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache)
+            tokens = decode(lm, embeds, mask, max_new_tokens=12, processors=LogitsProcessorList())
+            outputs[path] = step.logits, tokens
+    per_step = 7 * lm.config.num_hidden_layers + 1  # q, k, v, o, gate, up, down in every layer, and the head
+    assert len(calls) == per_step * 12  # the step above, then 11 steps of the 12-token decode
+    torch.testing.assert_close(outputs["kernel"][0], outputs["linear"][0], rtol=1e-5, atol=1e-5)
+    assert torch.equal(outputs["kernel"][1], outputs["linear"][1])
 
 
 def test_the_lean_cache_appends_in_place_and_follows_what_transformers_does_to_it():

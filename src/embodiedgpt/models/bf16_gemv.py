@@ -1,14 +1,17 @@
-"""One bf16 row times a large bf16 matrix on x86 CPUs without bf16 units: a small AVX2 kernel of our own.
+"""One row times a large bf16 or fp32 matrix on x86 CPUs: small AVX2 kernels of our own, for decoding steps.
 
 Decoding at paper size multiplies one row by every weight matrix at every token, so it should run at the memory's
 speed. On a CPU without AMX or AVX512-BF16 it does not: PyTorch's bf16 matrix-vector product widens each weight to
 fp32 in a loop that is slower than the memory (the 2-core AMD EPYC: torch.mv 18-21 GB/s where an fp32 sum reads
-36; inductor's fused product 15-19). This kernel widens 16 weights of eight rows at a time (a shift or a mask of
+36; inductor's fused product 15-19). The bf16 kernel widens 16 weights of eight rows at a time (a shift or a mask of
 their bits, no shuffles), multiplies them with fp32 FMAs and sums in fp32 (1.10x and 1.31x the first version of
 it, which widened four rows by shuffles, in two runs taking turns), then the result is rounded to bf16, as a bf16
-product is: the same values up to the order of summation. It is compiled with the host's C++ compiler at
-first use (torch.utils.cpp_extension, cached on disk); where that fails, or off x86, `available()` is False and
-callers keep torch.mv.
+product is: the same values up to the order of summation. One fp32 row fares no better through PyTorch: F.linear
+on it read the demo preset's 29 decoding matrices at 14-18 GB/s (its own many-row kernels at one row), the fp32
+kernel here, the same loop without the widening, at 40 GB/s (1.5-2.7x F.linear on every shape from 40 x 64 to
+4096 x 4096, one run). Both are compiled with the host's C++ compiler at first use (torch.utils.cpp_extension,
+cached on disk); where that fails, or off x86, `available()` is False and callers keep torch.mv (bf16) or
+F.linear (fp32).
 """
 
 from __future__ import annotations
@@ -66,28 +69,59 @@ static inline void rows_times(const uint16_t* W, int64_t width, const float* x, 
     y[r] = sum;
   }
 }
-torch::Tensor bf16_matrix_times_row(torch::Tensor weight, torch::Tensor row) {
-  TORCH_CHECK(weight.dim() == 2 && weight.is_contiguous() && weight.scalar_type() == at::kBFloat16);
+// The same for fp32 weights: two blocks of 8 columns a step, no widening.
+template <int N>
+static inline void f32_rows_times(const float* W, int64_t width, const float* x, float* y) {
+  __m256 low[N], high[N];
+  for (int r = 0; r < N; ++r) { low[r] = _mm256_setzero_ps(); high[r] = _mm256_setzero_ps(); }
+  const int64_t body = width - width % 16;
+  for (int64_t i = 0; i < body; i += 16) {
+    const __m256 x_low = _mm256_loadu_ps(x + i), x_high = _mm256_loadu_ps(x + i + 8);
+#pragma GCC unroll 8
+    for (int r = 0; r < N; ++r) {
+      low[r] = _mm256_fmadd_ps(_mm256_loadu_ps(W + r * width + i), x_low, low[r]);
+      high[r] = _mm256_fmadd_ps(_mm256_loadu_ps(W + r * width + i + 8), x_high, high[r]);
+    }
+  }
+  for (int r = 0; r < N; ++r) {
+    float sum = total(_mm256_add_ps(low[r], high[r]));
+    for (int64_t i = body; i < width; ++i) sum += W[r * width + i] * x[i];
+    y[r] = sum;
+  }
+}
+// Groups of ROWS rows over the threads; `group(first row, count)` multiplies one group (count < ROWS: the last).
+template <typename Group>
+static void over_row_groups(int64_t rows, const Group& group) {
+  const int64_t groups = (rows + ROWS - 1) / ROWS;
+  at::parallel_for(0, groups, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t g = begin; g < end; ++g) group(ROWS * g, std::min<int64_t>(ROWS, rows - ROWS * g));
+  });
+}
+// weight (O, I) bf16 or fp32, row (I,) fp32 -> (O,) fp32, summed in fp32.
+torch::Tensor matrix_times_row(torch::Tensor weight, torch::Tensor row) {
+  const bool bf16 = weight.scalar_type() == at::kBFloat16;
+  TORCH_CHECK(weight.dim() == 2 && weight.is_contiguous() && (bf16 || weight.scalar_type() == at::kFloat));
   TORCH_CHECK(row.dim() == 1 && row.is_contiguous() && row.scalar_type() == at::kFloat);
   TORCH_CHECK(row.size(0) == weight.size(1));
   const int64_t rows = weight.size(0), width = weight.size(1);
   auto out = torch::empty({rows}, row.options());
-  const uint16_t* W = reinterpret_cast<const uint16_t*>(weight.data_ptr<at::BFloat16>());
   const float* x = row.data_ptr<float>();
+  float* y = out.data_ptr<float>();
+  if (!bf16) {
+    const float* W = weight.data_ptr<float>();
+    over_row_groups(rows, [&](int64_t first, int64_t count) {
+      if (count == ROWS) f32_rows_times<ROWS>(W + first * width, width, x, y + first);
+      else for (int64_t r = first; r < first + count; ++r) f32_rows_times<1>(W + r * width, width, x, y + r);
+    });
+    return out;
+  }
+  const uint16_t* W = reinterpret_cast<const uint16_t*>(weight.data_ptr<at::BFloat16>());
   std::vector<float> split(width);
   for (int64_t i = 0; i + 16 <= width; i += 16)
     for (int j = 0; j < 8; ++j) { split[i + j] = x[i + 2 * j]; split[i + 8 + j] = x[i + 2 * j + 1]; }
-  float* y = out.data_ptr<float>();
-  const int64_t groups = (rows + ROWS - 1) / ROWS;
-  at::parallel_for(0, groups, 8, [&](int64_t begin, int64_t end) {
-    for (int64_t g = begin; g < end; ++g) {
-      const int64_t first = ROWS * g, count = std::min<int64_t>(ROWS, rows - first);
-      if (count == ROWS) {
-        rows_times<ROWS>(W + first * width, width, x, split.data(), y + first);
-      } else {  // the last rows, one at a time
-        for (int64_t r = first; r < first + count; ++r) rows_times<1>(W + r * width, width, x, split.data(), y + r);
-      }
-    }
+  over_row_groups(rows, [&](int64_t first, int64_t count) {
+    if (count == ROWS) rows_times<ROWS>(W + first * width, width, x, split.data(), y + first);
+    else for (int64_t r = first; r < first + count; ++r) rows_times<1>(W + r * width, width, x, split.data(), y + r);
   });
   return out;
 }
@@ -104,14 +138,17 @@ def _extension() -> Any:
 
     try:
         return load_inline(
-            "embodiedgpt_bf16_gemv",
+            "embodiedgpt_row_kernels",
             cpp_sources=SOURCE,
-            functions=["bf16_matrix_times_row"],
+            functions=["matrix_times_row"],
             extra_cflags=["-O3", "-mavx2", "-mfma", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
         )
     except Exception as error:  # a missing compiler or ninja: torch.mv serves instead
-        warnings.warn(f"the AVX2 bf16 kernel could not be built ({error}); single bf16 rows use torch.mv", stacklevel=2)
+        warnings.warn(
+            f"the AVX2 row kernels could not be built ({error}); single rows use torch.mv (bf16) or F.linear",
+            stacklevel=2,
+        )
         return None
 
 
@@ -120,11 +157,11 @@ def available() -> bool:
     return _extension() is not None
 
 
-@torch.library.custom_op("embodiedgpt::bf16_matrix_times_row", mutates_args=())
+@torch.library.custom_op("embodiedgpt::matrix_times_row", mutates_args=())
 def _operator(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
-    """The kernel as one of torch's operators, so that a compiled decoding step calls it as one opaque node
+    """The kernels as one of torch's operators, so that a compiled decoding step calls them as one opaque node
     instead of breaking its graph there (eager calls skip it: its dispatch cost 30-140 us a call, measured)."""
-    return _extension().bf16_matrix_times_row(weight, row)
+    return _extension().matrix_times_row(weight, row)
 
 
 @_operator.register_fake
@@ -133,9 +170,10 @@ def _(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
 
 
 def matrix_times_row(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
-    """weight (O, I) bf16 @ row (I,) -> (O,) bf16, summed in fp32 (call only where `available()`)."""
-    multiply = _operator if torch.compiler.is_compiling() else _extension().bf16_matrix_times_row
-    return multiply(weight.contiguous(), row.float().contiguous()).to(torch.bfloat16)
+    """weight (O, I) bf16 or fp32 @ row (I,) -> (O,) in the weight's dtype, summed in fp32 (call only where
+    `available()`)."""
+    multiply = _operator if torch.compiler.is_compiling() else _extension().matrix_times_row
+    return multiply(weight.contiguous(), row.float().contiguous()).to(weight.dtype)
 
 
 __all__ = ["available", "matrix_times_row"]

@@ -144,18 +144,23 @@ def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
 # A CPU without bf16 units (no AMX, no AVX512-BF16) multiplies one bf16 row by a large matrix 1.4-1.9x faster
 # through torch.mv than through F.linear, and small ones 0.4-0.8x as fast (benchmarks/bench_paper_decode.py,
 # README): from about a million weights on, a single row goes through mv there, or through our AVX2 kernel
-# (models/bf16_gemv.py, 1.4-1.6x torch.mv) where it builds.
+# (models/bf16_gemv.py, 1.4-1.6x torch.mv) where it builds. One fp32 row goes through the fp32 kernel there at
+# every size (1.5-2.7x F.linear from 40 x 64 up).
 MV_MIN_WEIGHTS = 1 << 20
 
 
 def _single_row_mv(hidden: torch.Tensor) -> bool:
-    """Whether this step's one row of bf16 activations goes through torch.mv for large matrices."""
-    single = hidden.shape[0] * hidden.shape[1] == 1
-    return single and bf16_on_cpu(hidden) and bf16_products.cpu_without_bf16_units()
+    """Whether this step's one row of activations goes through a matrix-vector product: bf16 ones for large
+    matrices where the CPU has no bf16 units, fp32 ones where the AVX2 kernels build."""
+    if hidden.shape[0] * hidden.shape[1] != 1 or hidden.device.type != "cpu":
+        return False
+    if hidden.dtype == torch.float32:
+        return bf16_gemv.available()
+    return bf16_on_cpu(hidden) and bf16_products.cpu_without_bf16_units()
 
 
 def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:
-    if mv and layer.weight.numel() >= MV_MIN_WEIGHTS:
+    if mv and (layer.weight.dtype == torch.float32 or layer.weight.numel() >= MV_MIN_WEIGHTS):
         row = x.reshape(-1)
         product = (
             bf16_gemv.matrix_times_row(layer.weight, row) if bf16_gemv.available() else torch.mv(layer.weight, row)
