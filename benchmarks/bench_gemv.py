@@ -1,4 +1,4 @@
-"""One bf16 row times the paper's LLaMA matrices (models/bf16_gemv.py against torch.mv, its fallback), the way a
+"""One bf16 row times the paper's LLaMA matrices (models/row_kernels.py against torch.mv, its fallback), the way a
 paper-size decoding step multiplies them: GB/s of weights read, the two taking turns over the same matrices so that
 this machine's drift (a quarter within minutes on a shared VM) falls on both alike.
 
@@ -16,7 +16,7 @@ import time
 
 import torch
 
-from embodiedgpt.models import bf16_gemv
+from embodiedgpt.models import row_kernels
 from embodiedgpt.runinfo import cpu_name
 
 LAYER = [(4096, 4096)] * 4 + [(11008, 4096)] * 2 + [(4096, 11008)]
@@ -27,12 +27,12 @@ def main() -> None:
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--rounds", type=int, default=12)
     args = parser.parse_args()
-    if not bf16_gemv.available():
+    if not row_kernels.available():
         parser.error("the AVX2 kernel does not build here (an x86 CPU, a C++ compiler and ninja are needed)")
     generator = torch.Generator().manual_seed(0)
     matrices = [torch.randn(shape, generator=generator).bfloat16() for _ in range(args.layers) for shape in LAYER]
     rows = {width: torch.randn(width, generator=generator).bfloat16() for _, width in LAYER}
-    paths = {"torch.mv": torch.mv, "bf16_gemv kernel": bf16_gemv.matrix_times_row}
+    paths = {"torch.mv": torch.mv, "AVX2 kernel": row_kernels.matrix_times_row}
     for matrix in matrices[: len(LAYER)]:  # the same product, up to the order of the sums
         exact = matrix.double() @ rows[matrix.shape[1]].double()
         for multiply in paths.values():

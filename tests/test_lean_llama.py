@@ -11,7 +11,7 @@ from transformers import DynamicCache, LogitsProcessorList
 
 from embodiedgpt import EmbodiedGPTConfig
 from embodiedgpt.from_scratch import new_model
-from embodiedgpt.models import bf16_gemv, bf16_products, lean_llama
+from embodiedgpt.models import bf16_products, lean_llama, row_kernels
 from embodiedgpt.models.decoding_loop import decode
 from gated_models import open_gates
 
@@ -211,22 +211,22 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
 
 
 def test_single_fp32_rows_through_the_kernel_give_f_linear_logits_and_tokens(monkeypatch):
-    """One fp32 row goes through the fp32 kernel (models/bf16_gemv.py) where it builds: the decoding step's logits
+    """One fp32 row goes through the fp32 kernel (models/row_kernels.py) where it builds: the decoding step's logits
     are F.linear's up to the order of summation, and greedy decoding picks the same tokens."""
-    if not bf16_gemv.available():
+    if not row_kernels.available():
         pytest.skip("the AVX2 kernels do not build here")
     model = _model()
     lm = model.language_model
     embeds, mask = _prompt(model, 1, 6, False)
     assert lean_llama._single_row_mv(embeds[:, :1]) and not lean_llama._single_row_mv(embeds[:, :2])
     calls = []
-    kernel = bf16_gemv.matrix_times_row
-    monkeypatch.setattr(bf16_gemv, "matrix_times_row", lambda w, r: calls.append(w.shape) or kernel(w, r))
+    kernel = row_kernels.matrix_times_row
+    monkeypatch.setattr(row_kernels, "matrix_times_row", lambda w, r: calls.append(w.shape) or kernel(w, r))
     outputs = {}
     with torch.inference_mode(), lean_llama.lean_inference(lm, model.adapter):
         for path in ("kernel", "linear"):
             if path == "linear":
-                monkeypatch.setattr(bf16_gemv, "available", lambda: False)
+                monkeypatch.setattr(row_kernels, "available", lambda: False)
             cache = DynamicCache(config=lm.config)
             lm(inputs_embeds=embeds, cache=cache, use_cache=True)
             step = lean_llama.lean_forward(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache)

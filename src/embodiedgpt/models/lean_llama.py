@@ -34,7 +34,7 @@ from transformers.cache_utils import DynamicLayer
 from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm, rotate_half
 
-from embodiedgpt.models import bf16_gemv, bf16_products
+from embodiedgpt.models import bf16_products, row_kernels
 from embodiedgpt.models.bf16_products import MIN_ROWS, bf16_on_cpu, bf16_products_in_fp32
 
 if TYPE_CHECKING:
@@ -144,7 +144,7 @@ def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
 # A CPU without bf16 units (no AMX, no AVX512-BF16) multiplies one bf16 row by a large matrix 1.4-1.9x faster
 # through torch.mv than through F.linear, and small ones 0.4-0.8x as fast (benchmarks/bench_paper_decode.py,
 # README): from about a million weights on, a single row goes through mv there, or through our AVX2 kernel
-# (models/bf16_gemv.py, 1.4-1.6x torch.mv) where it builds. One fp32 row goes through the fp32 kernel there at
+# (models/row_kernels.py, 1.4-1.6x torch.mv) where it builds. One fp32 row goes through the fp32 kernel there at
 # every size (1.5-2.7x F.linear from 40 x 64 up).
 MV_MIN_WEIGHTS = 1 << 20
 
@@ -155,7 +155,7 @@ def _single_row_mv(hidden: torch.Tensor) -> bool:
     if hidden.shape[0] * hidden.shape[1] != 1 or hidden.device.type != "cpu":
         return False
     if hidden.dtype == torch.float32:
-        return bf16_gemv.available()
+        return row_kernels.available()
     return bf16_on_cpu(hidden) and bf16_products.cpu_without_bf16_units()
 
 
@@ -163,7 +163,7 @@ def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor
     if mv and (layer.weight.dtype == torch.float32 or layer.weight.numel() >= MV_MIN_WEIGHTS):
         row = x.reshape(-1)
         product = (
-            bf16_gemv.matrix_times_row(layer.weight, row) if bf16_gemv.available() else torch.mv(layer.weight, row)
+            row_kernels.matrix_times_row(layer.weight, row) if row_kernels.available() else torch.mv(layer.weight, row)
         )
         out = product.view(*x.shape[:-1], -1)
         return out if layer.bias is None else out + layer.bias

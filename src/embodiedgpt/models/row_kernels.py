@@ -144,7 +144,7 @@ def _extension() -> Any:
             extra_cflags=["-O3", "-mavx2", "-mfma", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
         )
-    except Exception as error:  # a missing compiler or ninja: torch.mv serves instead
+    except Exception as error:  # a missing compiler or ninja: torch.mv or F.linear serve instead
         warnings.warn(
             f"the AVX2 row kernels could not be built ({error}); single rows use torch.mv (bf16) or F.linear",
             stacklevel=2,

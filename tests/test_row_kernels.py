@@ -1,4 +1,4 @@
-"""The AVX2 kernels for one row times a bf16 or fp32 matrix (models/bf16_gemv.py) against fp64 arithmetic."""
+"""The AVX2 kernels for one row times a bf16 or fp32 matrix (models/row_kernels.py) against fp64 arithmetic."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from embodiedgpt.models import bf16_gemv, lean_llama
+from embodiedgpt.models import lean_llama, row_kernels
 
 X86 = platform.machine().lower() in ("x86_64", "amd64")
 BUILDS = X86 and shutil.which("ninja") is not None and shutil.which("c++") is not None  # what load_inline needs
@@ -17,7 +17,7 @@ BUILDS = X86 and shutil.which("ninja") is not None and shutil.which("c++") is no
 
 @pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
 def test_the_kernel_builds_here() -> None:
-    assert bf16_gemv.available()
+    assert row_kernels.available()
 
 
 @pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
@@ -30,7 +30,7 @@ def test_a_row_times_a_matrix_is_the_fp32_product_rounded_to_bf16(rows: int, wid
     weight = torch.randn(rows, width, generator=generator).bfloat16()
     row = torch.randn(width, generator=generator).bfloat16()
     exact = weight.double() @ row.double()
-    got = bf16_gemv.matrix_times_row(weight, row)
+    got = row_kernels.matrix_times_row(weight, row)
     assert got.dtype == torch.bfloat16 and got.shape == (rows,)
     scale = weight.double().abs() @ row.double().abs()  # what fp32 rounding in the sum is relative to
     assert torch.all((got.double() - exact).abs() <= exact.abs() * 2**-8 + scale * 1e-6)
@@ -42,7 +42,7 @@ def test_an_fp32_row_times_an_fp32_matrix_is_the_product_up_to_summation_order(r
     generator = torch.Generator().manual_seed(rows + width)
     weight, row = torch.randn(rows, width, generator=generator), torch.randn(width, generator=generator)
     exact = weight.double() @ row.double()
-    got = bf16_gemv.matrix_times_row(weight, row)
+    got = row_kernels.matrix_times_row(weight, row)
     assert got.dtype == torch.float32 and got.shape == (rows,)
     scale = weight.double().abs() @ row.double().abs()
     assert torch.all((got.double() - exact).abs() <= scale * width * 2**-24)  # fp32 summation's bound
@@ -53,18 +53,19 @@ def test_the_lean_step_falls_back_to_torch_mv(monkeypatch: pytest.MonkeyPatch) -
     layer = nn.Linear(48, 20, bias=True).bfloat16()
     x = torch.randn(1, 1, 48).bfloat16()
     monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
-    monkeypatch.setattr(bf16_gemv, "available", lambda: False)
+    monkeypatch.setattr(row_kernels, "available", lambda: False)
     fallback = lean_llama._linear(x, layer, mv=True)
     assert torch.equal(fallback, (torch.mv(layer.weight, x.reshape(-1)) + layer.bias).view(1, 1, 20))
 
 
 @pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
-def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.MonkeyPatch, dtype) -> None:
     """fullgraph=True fails on any graph break: the availability check and the kernel both trace."""
-    layer = nn.Linear(64, 40, bias=False).bfloat16().requires_grad_(False)  # a bias would round once, fused
-    x = torch.randn(1, 1, 64).bfloat16()
+    layer = nn.Linear(64, 40, bias=False).to(dtype).requires_grad_(False)  # a bias would round once, fused
+    x = torch.randn(1, 1, 64).to(dtype)
     monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
-    original = bf16_gemv._extension()
+    original = row_kernels._extension()
 
     class Counting:  # the extension, counting its products
         calls = 0
@@ -73,7 +74,7 @@ def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.M
             Counting.calls += 1
             return original.matrix_times_row(weight, row)
 
-    monkeypatch.setattr(bf16_gemv, "_extension", Counting)
+    monkeypatch.setattr(row_kernels, "_extension", Counting)
 
     def step(hidden: torch.Tensor) -> torch.Tensor:
         return lean_llama._linear(hidden, layer, mv=True) * 2  # exact in bf16: the same values compiled
