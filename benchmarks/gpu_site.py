@@ -41,7 +41,7 @@ def wheels_in(
             raise MissingWheel(f"{folder}: two wheels of {name} ({found[name][1].name}, {wheel.name}); keep one")
         if not tags & supported:
             raise MissingWheel(
-                f"{wheel.name} is not built for this Python ({next(iter(supported))}): "
+                f"{wheel.name} is not built for this Python ({sys.version_info.major}.{sys.version_info.minor}): "
                 "download for it (DEVICE_PYTHON=X.Y bash benchmarks/gpu_wheels.sh)"
             )
         found[name] = (wheel_version, wheel)
@@ -69,18 +69,19 @@ def wheels_needed(
     installed: Callable[[str], str | None] = installed_version,
 ) -> dict[NormalizedName, Path]:
     """The carried wheels to install so that `requirements` hold, transitively: a requirement already met by an
-    installed version is left to it (extras are not followed; environment markers are evaluated here)."""
+    installed version is left to it, unless a later one needs the carried wheel, which must then meet both
+    (extras are not followed; environment markers are evaluated here)."""
     chosen: dict[NormalizedName, Path] = {}
+    seen: dict[NormalizedName, list[Requirement]] = {}  # every requirement on each name so far
     queue = list(requirements)
     while queue:
         requirement = queue.pop(0)
         if requirement.marker is not None and not requirement.marker.evaluate({"extra": ""}):
             continue
         name = canonicalize_name(requirement.name)
+        seen.setdefault(name, []).append(requirement)
         if name in chosen:
-            chosen_version = carried[name][0]
-            if not requirement.specifier.contains(chosen_version, prereleases=True):
-                raise MissingWheel(f"{requirement} is needed, but the carried wheel is {name} {chosen_version}")
+            _check_carried(requirement, name, carried[name][0])
             continue
         present = installed(requirement.name)
         if present is not None and requirement.specifier.contains(present, prereleases=True):
@@ -89,11 +90,16 @@ def wheels_needed(
             have = f"this machine has {present}" if present else "this machine has none"
             raise MissingWheel(f"{requirement} is needed ({have}) and no wheel of it was carried")
         wheel_version, wheel = carried[name]
-        if not requirement.specifier.contains(wheel_version, prereleases=True):
-            raise MissingWheel(f"{requirement} is needed, but the carried wheel is {name} {wheel_version}")
+        for earlier in seen[name]:  # the ones the installed version met, too: the carried wheel replaces it
+            _check_carried(earlier, name, wheel_version)
         chosen[name] = wheel
         queue.extend(requirements_of(wheel))
     return chosen
+
+
+def _check_carried(requirement: Requirement, name: NormalizedName, carried_version: Version) -> None:
+    if not requirement.specifier.contains(carried_version, prereleases=True):
+        raise MissingWheel(f"{requirement} is needed, but the carried wheel is {name} {carried_version}")
 
 
 def main() -> None:

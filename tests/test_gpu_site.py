@@ -86,6 +86,18 @@ def test_a_requirement_nobody_meets_is_named(tmp_path):
         needed(tmp_path, ["transformers==5.27.1"], kernels="0.17.0")
 
 
+def test_a_carried_wheel_must_meet_what_the_installed_version_met_before_it(tmp_path):
+    """One package asks for idna below 3.15 (the machine's 3.10 meets it), another for 3.18 or later: the carried
+    3.22 would replace 3.10 for both, and meets only the second."""
+    wheel(tmp_path, "top", "1.0", "old-user", "new-user")
+    wheel(tmp_path, "old_user", "1.0", "idna<3.15")
+    wheel(tmp_path, "new_user", "1.0", "idna>=3.18")
+    wheel(tmp_path, "idna", "3.22")
+    with pytest.raises(gpu_site.MissingWheel, match=r"idna<3.15 is needed, but the carried wheel is idna 3\.22"):
+        needed(tmp_path, ["top"], idna="3.10")
+    assert needed(tmp_path, ["new-user"], idna="3.10") == [f"idna-3.22-{PURE}.whl", f"new_user-1.0-{PURE}.whl"]
+
+
 def test_wheels_for_another_python_or_twice_the_same_package_are_refused(tmp_path):
     wheel(tmp_path, "kernels", "0.19.1", tag="cp312-cp312-manylinux2014_x86_64")
     cp311 = frozenset({Tag("cp311", "cp311", "manylinux2014_x86_64"), Tag("py3", "none", "any")})
