@@ -143,9 +143,9 @@ def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
 
 # A CPU without bf16 units (no AMX, no AVX512-BF16) multiplies one bf16 row by a large matrix 1.4-1.9x faster
 # through torch.mv than through F.linear, and small ones 0.4-0.8x as fast (benchmarks/bench_paper_decode.py,
-# README): from about a million weights on, a single row goes through mv there, or through our AVX2 kernel
-# (models/row_kernels.py, 1.4-1.6x torch.mv) where it builds. One fp32 row goes through the fp32 kernel there at
-# every size (1.5-2.7x F.linear from 40 x 64 up).
+# README): without our AVX2 kernels (models/row_kernels.py), a single row goes through mv there from about a
+# million weights on. Where they build, every single row goes through them, bf16 or fp32: 1.0-2.7x F.linear at
+# every size measured, from 256 x 256 (bf16) and 40 x 64 (fp32) to 4096 x 4096.
 MV_MIN_WEIGHTS = 1 << 20
 
 
@@ -160,11 +160,10 @@ def _single_row_mv(hidden: torch.Tensor) -> bool:
 
 
 def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:
-    if mv and (layer.weight.dtype == torch.float32 or layer.weight.numel() >= MV_MIN_WEIGHTS):
+    kernels = mv and row_kernels.available()
+    if kernels or (mv and layer.weight.numel() >= MV_MIN_WEIGHTS):
         row = x.reshape(-1)
-        product = (
-            row_kernels.matrix_times_row(layer.weight, row) if row_kernels.available() else torch.mv(layer.weight, row)
-        )
+        product = row_kernels.matrix_times_row(layer.weight, row) if kernels else torch.mv(layer.weight, row)
         out = product.view(*x.shape[:-1], -1)
         return out if layer.bias is None else out + layer.bias
     return F.linear(x, layer.weight, layer.bias)
