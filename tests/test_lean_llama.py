@@ -238,6 +238,25 @@ def test_single_fp32_rows_through_the_kernel_give_f_linear_logits_and_tokens(mon
     assert torch.equal(outputs["kernel"][1], outputs["linear"][1])
 
 
+def test_single_bf16_rows_of_small_matrices_go_through_the_kernel_too(monkeypatch):
+    """The million-weight threshold is torch.mv's: with the kernels every matrix of a decoding step takes them."""
+    if not row_kernels.available():
+        pytest.skip("the AVX2 kernels do not build here")
+    monkeypatch.setattr(bf16_products, "cpu_without_bf16_units", lambda: True)
+    model = _model().to(torch.bfloat16)
+    lm = model.language_model
+    assert max(p.numel() for p in lm.parameters()) < lean_llama.MV_MIN_WEIGHTS
+    embeds, _ = _prompt(model, 1, 6, False)
+    calls = []
+    kernel = row_kernels.matrix_times_row
+    monkeypatch.setattr(row_kernels, "matrix_times_row", lambda w, r: calls.append(w.dtype) or kernel(w, r))
+    with torch.inference_mode():
+        cache = DynamicCache(config=lm.config)
+        lm(inputs_embeds=embeds.bfloat16(), cache=cache, use_cache=True)
+        lean_llama.lean_forward(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache)
+    assert calls == [torch.bfloat16] * (7 * lm.config.num_hidden_layers + 1)
+
+
 def test_the_lean_cache_appends_in_place_and_follows_what_transformers_does_to_it():
     """`_append` keeps each layer's keys and values as views of buffers with room (a step copies only its own
     token) and agrees with DynamicCache.update through growth, a crop, a reorder and a reset."""
