@@ -210,6 +210,14 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
     torch.testing.assert_close(logits["mv"].float(), logits["linear"].float(), rtol=2e-2, atol=2e-2)
 
 
+def _counting_kernel(monkeypatch) -> list[torch.dtype]:
+    """The dtype of every weight that goes through row_kernels.matrix_times_row from now on."""
+    calls: list[torch.dtype] = []
+    kernel = row_kernels.matrix_times_row
+    monkeypatch.setattr(row_kernels, "matrix_times_row", lambda w, r: calls.append(w.dtype) or kernel(w, r))
+    return calls
+
+
 def test_single_fp32_rows_through_the_kernel_give_f_linear_logits_and_tokens(monkeypatch):
     """One fp32 row goes through the fp32 kernel (models/row_kernels.py) where it builds: the decoding step's logits
     are F.linear's up to the order of summation, and greedy decoding picks the same tokens."""
@@ -219,9 +227,7 @@ def test_single_fp32_rows_through_the_kernel_give_f_linear_logits_and_tokens(mon
     lm = model.language_model
     embeds, mask = _prompt(model, 1, 6, False)
     assert lean_llama._single_row_mv(embeds[:, :1]) and not lean_llama._single_row_mv(embeds[:, :2])
-    calls = []
-    kernel = row_kernels.matrix_times_row
-    monkeypatch.setattr(row_kernels, "matrix_times_row", lambda w, r: calls.append(w.shape) or kernel(w, r))
+    calls = _counting_kernel(monkeypatch)
     outputs = {}
     with torch.inference_mode(), lean_llama.lean_inference(lm, model.adapter):
         for path in ("kernel", "linear"):
@@ -233,7 +239,7 @@ def test_single_fp32_rows_through_the_kernel_give_f_linear_logits_and_tokens(mon
             tokens = decode(lm, embeds, mask, max_new_tokens=12, processors=LogitsProcessorList())
             outputs[path] = step.logits, tokens
     per_step = 7 * lm.config.num_hidden_layers + 1  # q, k, v, o, gate, up, down in every layer, and the head
-    assert len(calls) == per_step * 12  # the step above, then 11 steps of the 12-token decode
+    assert calls == [torch.float32] * per_step * 12  # the step above, then 11 steps of the 12-token decode
     torch.testing.assert_close(outputs["kernel"][0], outputs["linear"][0], rtol=1e-5, atol=1e-5)
     assert torch.equal(outputs["kernel"][1], outputs["linear"][1])
 
@@ -247,9 +253,7 @@ def test_single_bf16_rows_of_small_matrices_go_through_the_kernel_too(monkeypatc
     lm = model.language_model
     assert max(p.numel() for p in lm.parameters()) < lean_llama.MV_MIN_WEIGHTS
     embeds, _ = _prompt(model, 1, 6, False)
-    calls = []
-    kernel = row_kernels.matrix_times_row
-    monkeypatch.setattr(row_kernels, "matrix_times_row", lambda w, r: calls.append(w.dtype) or kernel(w, r))
+    calls = _counting_kernel(monkeypatch)
     with torch.inference_mode():
         cache = DynamicCache(config=lm.config)
         lm(inputs_embeds=embeds.bfloat16(), cache=cache, use_cache=True)

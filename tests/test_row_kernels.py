@@ -64,7 +64,6 @@ def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.M
     """fullgraph=True fails on any graph break: the availability check and the kernel both trace."""
     layer = nn.Linear(64, 40, bias=False).to(dtype).requires_grad_(False)  # a bias would round once, fused
     x = torch.randn(1, 1, 64).to(dtype)
-    monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
     original = row_kernels._extension()
 
     class Counting:  # the extension, counting its products

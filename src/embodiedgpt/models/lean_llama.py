@@ -156,7 +156,7 @@ def _single_row_mv(hidden: torch.Tensor) -> bool:
         return False
     if hidden.dtype == torch.float32:
         return row_kernels.available()
-    return bf16_on_cpu(hidden) and bf16_products.cpu_without_bf16_units()
+    return hidden.dtype == torch.bfloat16 and bf16_products.cpu_without_bf16_units()
 
 
 def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:

@@ -44,57 +44,57 @@ static inline float widen_one(uint16_t bits) {
   std::memcpy(&value, &wide, 4);
   return value;
 }
-// N consecutive rows of W (bf16 bits, `width` columns) times x into y. Each 32-bit lane of a 256-bit load holds
-// an even column's bf16 in its low half and the next odd column's in its high half: a shift widens the evens and
-// a mask the odds, no shuffles; `split` is x with each block of 16 columns reordered evens first, then odds, to
-// meet them. N is a compile-time constant so that the accumulators stay in registers.
-template <int N>
-static inline void rows_times(const uint16_t* W, int64_t width, const float* x, const float* split, float* y) {
-  __m256 even[N], odd[N];
-  for (int r = 0; r < N; ++r) { even[r] = _mm256_setzero_ps(); odd[r] = _mm256_setzero_ps(); }
-  const __m256i high_half = _mm256_set1_epi32(int(0xFFFF0000u));
+// 16 weights of a row as two vectors of 8 floats. bf16: each 32-bit lane of a 256-bit load holds an even column's
+// bf16 in its low half and the next odd column's in its high half, so a shift widens the evens and a mask the
+// odds, no shuffles (the row then meets them reordered: `body_x` below). fp32: the two halves, loaded.
+static inline void sixteen(const uint16_t* w16, __m256& first, __m256& second) {
+  const __m256i w = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(w16));
+  first = _mm256_castsi256_ps(_mm256_slli_epi32(w, 16));
+  second = _mm256_castsi256_ps(_mm256_and_si256(w, _mm256_set1_epi32(int(0xFFFF0000u))));
+}
+static inline void sixteen(const float* w32, __m256& first, __m256& second) {
+  first = _mm256_loadu_ps(w32);
+  second = _mm256_loadu_ps(w32 + 8);
+}
+static inline float one(uint16_t w) { return widen_one(w); }
+static inline float one(float w) { return w; }
+// N consecutive rows of W (`width` columns) times x into y: fp32 FMAs, summed in fp32. `body_x` is x as the
+// weights' blocks of 16 come out of `sixteen` (bf16: each block's evens, then its odds; fp32: x itself). N is a
+// compile-time constant so that the accumulators stay in registers.
+template <int N, typename Weight>
+static inline void rows_times(const Weight* W, int64_t width, const float* x, const float* body_x, float* y) {
+  __m256 first[N], second[N];
+  for (int r = 0; r < N; ++r) { first[r] = _mm256_setzero_ps(); second[r] = _mm256_setzero_ps(); }
   const int64_t body = width - width % 16;
   for (int64_t i = 0; i < body; i += 16) {
-    const __m256 x_even = _mm256_loadu_ps(split + i), x_odd = _mm256_loadu_ps(split + i + 8);
+    const __m256 x_first = _mm256_loadu_ps(body_x + i), x_second = _mm256_loadu_ps(body_x + i + 8);
 #pragma GCC unroll 8
     for (int r = 0; r < N; ++r) {
-      const __m256i w = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(W + r * width + i));
-      even[r] = _mm256_fmadd_ps(_mm256_castsi256_ps(_mm256_slli_epi32(w, 16)), x_even, even[r]);
-      odd[r] = _mm256_fmadd_ps(_mm256_castsi256_ps(_mm256_and_si256(w, high_half)), x_odd, odd[r]);
+      __m256 w_first, w_second;
+      sixteen(W + r * width + i, w_first, w_second);
+      first[r] = _mm256_fmadd_ps(w_first, x_first, first[r]);
+      second[r] = _mm256_fmadd_ps(w_second, x_second, second[r]);
     }
   }
   for (int r = 0; r < N; ++r) {
-    float sum = total(_mm256_add_ps(even[r], odd[r]));
-    for (int64_t i = body; i < width; ++i) sum += widen_one(W[r * width + i]) * x[i];
+    float sum = total(_mm256_add_ps(first[r], second[r]));
+    for (int64_t i = body; i < width; ++i) sum += one(W[r * width + i]) * x[i];
     y[r] = sum;
   }
 }
-// The same for fp32 weights: two blocks of 8 columns a step, no widening.
-template <int N>
-static inline void f32_rows_times(const float* W, int64_t width, const float* x, float* y) {
-  __m256 low[N], high[N];
-  for (int r = 0; r < N; ++r) { low[r] = _mm256_setzero_ps(); high[r] = _mm256_setzero_ps(); }
-  const int64_t body = width - width % 16;
-  for (int64_t i = 0; i < body; i += 16) {
-    const __m256 x_low = _mm256_loadu_ps(x + i), x_high = _mm256_loadu_ps(x + i + 8);
-#pragma GCC unroll 8
-    for (int r = 0; r < N; ++r) {
-      low[r] = _mm256_fmadd_ps(_mm256_loadu_ps(W + r * width + i), x_low, low[r]);
-      high[r] = _mm256_fmadd_ps(_mm256_loadu_ps(W + r * width + i + 8), x_high, high[r]);
-    }
-  }
-  for (int r = 0; r < N; ++r) {
-    float sum = total(_mm256_add_ps(low[r], high[r]));
-    for (int64_t i = body; i < width; ++i) sum += W[r * width + i] * x[i];
-    y[r] = sum;
-  }
-}
-// Groups of ROWS rows over the threads; `group(first row, count)` multiplies one group (count < ROWS: the last).
-template <typename Group>
-static void over_row_groups(int64_t rows, const Group& group) {
+// All rows, in groups of ROWS over the threads (the last rows one at a time).
+template <typename Weight>
+static void matrix_rows(const Weight* W, int64_t rows, int64_t width, const float* x, const float* body_x, float* y) {
   const int64_t groups = (rows + ROWS - 1) / ROWS;
   at::parallel_for(0, groups, 8, [&](int64_t begin, int64_t end) {
-    for (int64_t g = begin; g < end; ++g) group(ROWS * g, std::min<int64_t>(ROWS, rows - ROWS * g));
+    for (int64_t g = begin; g < end; ++g) {
+      const int64_t first = ROWS * g, count = std::min<int64_t>(ROWS, rows - first);
+      if (count == ROWS) {
+        rows_times<ROWS>(W + first * width, width, x, body_x, y + first);
+      } else {
+        for (int64_t r = first; r < first + count; ++r) rows_times<1>(W + r * width, width, x, body_x, y + r);
+      }
+    }
   });
 }
 // weight (O, I) bf16 or fp32, row (I,) fp32 -> (O,) fp32, summed in fp32.
@@ -108,21 +108,13 @@ torch::Tensor matrix_times_row(torch::Tensor weight, torch::Tensor row) {
   const float* x = row.data_ptr<float>();
   float* y = out.data_ptr<float>();
   if (!bf16) {
-    const float* W = weight.data_ptr<float>();
-    over_row_groups(rows, [&](int64_t first, int64_t count) {
-      if (count == ROWS) f32_rows_times<ROWS>(W + first * width, width, x, y + first);
-      else for (int64_t r = first; r < first + count; ++r) f32_rows_times<1>(W + r * width, width, x, y + r);
-    });
+    matrix_rows(weight.data_ptr<float>(), rows, width, x, x, y);
     return out;
   }
-  const uint16_t* W = reinterpret_cast<const uint16_t*>(weight.data_ptr<at::BFloat16>());
-  std::vector<float> split(width);
+  std::vector<float> split(width);  // each block of 16 columns: its evens, then its odds
   for (int64_t i = 0; i + 16 <= width; i += 16)
     for (int j = 0; j < 8; ++j) { split[i + j] = x[i + 2 * j]; split[i + 8 + j] = x[i + 2 * j + 1]; }
-  over_row_groups(rows, [&](int64_t first, int64_t count) {
-    if (count == ROWS) rows_times<ROWS>(W + first * width, width, x, split.data(), y + first);
-    else for (int64_t r = first; r < first + count; ++r) rows_times<1>(W + r * width, width, x, split.data(), y + r);
-  });
+  matrix_rows(reinterpret_cast<const uint16_t*>(weight.data_ptr<at::BFloat16>()), rows, width, x, split.data(), y);
   return out;
 }
 """
