@@ -3,7 +3,7 @@ the same sizes, in the same process, fp32 and bf16, on this CPU. Prints a Markdo
 
     python benchmarks/bench_generate.py [--preset demo] [--new-tokens 32] [--repeats 5]
 
-Our model runs five ways in the same run: "lean passes" runs transformers' `generate` over the LLM's prompt
+Our model runs seven ways in the same run: "lean passes" runs transformers' `generate` over the LLM's prompt
 passes and decoding steps without gradients through models/lean_llama.py; "own loop" replaces `generate` by
 models/decoding_loop.py (what `EmbodiedGPT.generate` runs by default); "compiled steps" adds the opt-in compiled
 single-row steps of models/static_decoding.py (`model.compiled_decoding = True`; their compilation is timed apart
@@ -12,6 +12,8 @@ LlamaForCausalLM.forward with the adapter's hooks (`model.lean_inference = False
 path with the adapter also recomputing its prompts' keys and values at every step (`adapter.cache_prompts =
 False`), the path before issue 21; these two also keep bf16's own kernels for products of many rows
 (`model.fp32_products = False`; models/bf16_products.py, which changes nothing on a CPU with bf16 units).
+"gates open" runs the adapter's prompt attention, as a trained model does: a fresh model's gates are zero, and
+the lean passes leave out what then adds exactly nothing (InstructBLIP has no adapter at all).
 Every candidate makes exactly `--new-tokens` tokens (InstructBLIP and the `generate` rows by `min_new_tokens`,
 the loop with the same logits processor).
 """
@@ -37,6 +39,9 @@ from embodiedgpt.models.lean_llama import lean_inference
 from embodiedgpt.models.vision import hf_vision_config
 
 EOS = 2  # the LLaMA config's end token (models/language.py)
+# A trained adapter's gates are not zero, so its prompt attention runs (a fresh model's, at zero, adds exactly
+# nothing and is left out): rows marked "gates open" set every gate to this. InstructBLIP has no adapter at all.
+OPEN_GATE = 0.1
 
 
 def reference_model(config: EmbodiedGPTConfig) -> InstructBlipForConditionalGeneration:
@@ -89,17 +94,20 @@ def main() -> None:
     rows = []
     compile_seconds: dict[torch.dtype, float] = {}
     assert ours.adapter is not None
-    paths = {
-        "prompts recomputed": (False, False, False),
-        "transformers' passes": (True, False, False),
-        "lean passes": (True, True, False),
-        "lean passes, own loop": (True, True, False),
-        "lean passes, own loop, compiled steps": (True, True, True),
+    paths = {  # (prompt cache, lean passes, compiled steps, gates open)
+        "prompts recomputed": (False, False, False, False),
+        "transformers' passes": (True, False, False, False),
+        "lean passes": (True, True, False, False),
+        "lean passes, own loop": (True, True, False, False),
+        "lean passes, own loop, compiled steps": (True, True, True, False),
+        "lean passes, own loop, gates open": (True, True, False, True),
+        "lean passes, own loop, compiled steps, gates open": (True, True, True, True),
     }
 
     def in_path(path: str, fn: Callable[[], object]) -> Callable[[], object]:
         def run() -> object:
-            ours.adapter.cache_prompts, ours.lean_inference, ours.compiled_decoding = paths[path]  # type: ignore[union-attr]
+            ours.adapter.cache_prompts, ours.lean_inference, ours.compiled_decoding, gates_open = paths[path]  # type: ignore[union-attr]
+            ours.adapter.gates.data.fill_(OPEN_GATE if gates_open else 0.0)  # type: ignore[union-attr]
             ours.fp32_products = ours.lean_inference  # the visual prompts' bf16 products (the lean passes' always)
             lean = lean_inference(ours.language_model, ours.adapter, ours.lean_inference, ours.compiled_decoding)
             with lean:  # as ours.generate() runs it

@@ -130,6 +130,8 @@ def test_zero_gates_that_train_keep_the_prompt_attention_and_get_its_gradient(mo
     batch = _batch(model)
     apply_stage(model, 2)  # the adapter trains: a zero gate's gradient needs the prompt attention
     assert not model.adapter.adds_nothing()
+    with torch.no_grad():
+        assert model.adapter.adds_nothing()  # no gradient is taken there: zero gates add nothing
     parameters = [p for p in model.parameters() if p.requires_grad]
     expected = _loss_and_grads(_full_logits_loss(model, batch), parameters)
     got = _loss_and_grads(model(**batch, answer_loss_only=True).loss, parameters)

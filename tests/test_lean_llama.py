@@ -57,6 +57,36 @@ def test_a_lean_step_gives_transformers_logits_and_cache(kv_heads, padded, adapt
             torch.testing.assert_close(mine.values, reference.values)
 
 
+def test_zero_gates_are_left_out_of_inference_and_change_nothing(monkeypatch):
+    """A fresh model's gates are zero (tanh(0) = 0): without autograd its prompt attention adds exactly nothing, even
+    where the gates would train, so the lean passes leave it out; the logits are those of computing it."""
+    model = new_model(EmbodiedGPTConfig.from_preset("tiny"), seed=0)
+    lm = model.language_model
+    assert model.adapter.gates.requires_grad and not bool(model.adapter.gates.any())
+    embeds, mask = _prompt(model, 2, 7, True)
+    logits = {}
+    with torch.inference_mode():
+        for path in ("computed", "left out"):
+            if path == "left out":
+                monkeypatch.undo()
+                monkeypatch.setattr(model.adapter, "prompt_attention", _refuse)
+            else:
+                monkeypatch.setattr(model.adapter, "adds_nothing", lambda: False)
+            cache = DynamicCache(config=lm.config)
+            prompt = lean_llama.lean_forward(lm, model.adapter, inputs_embeds=embeds, attention_mask=mask, cache=cache)
+            step_mask = torch.cat([mask, torch.ones(2, 1, dtype=torch.long)], dim=1)
+            step = lean_llama.lean_forward(
+                lm, model.adapter, input_ids=torch.tensor([[5], [9]]), attention_mask=step_mask, cache=cache
+            )
+            logits[path] = prompt.logits, step.logits
+    for computed, left_out in zip(logits["computed"], logits["left out"], strict=True):
+        assert torch.equal(computed, left_out)
+
+
+def _refuse(*args, **kwargs):
+    raise AssertionError("this path must not run")
+
+
 @pytest.mark.parametrize("kv_heads", [1, 2])
 @pytest.mark.parametrize("adapter_on", [True, False])
 @pytest.mark.parametrize("as_ids", [True, False])
@@ -211,10 +241,10 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
 
 
 def _counting_kernel(monkeypatch) -> list[torch.dtype]:
-    """The dtype of every weight that goes through row_kernels.matrix_times_row from now on."""
+    """The dtype of every weight that goes through row_kernels.linear_row from now on."""
     calls: list[torch.dtype] = []
-    kernel = row_kernels.matrix_times_row
-    monkeypatch.setattr(row_kernels, "matrix_times_row", lambda w, r: calls.append(w.dtype) or kernel(w, r))
+    kernel = row_kernels.linear_row
+    monkeypatch.setattr(row_kernels, "linear_row", lambda x, w, b: calls.append(w.dtype) or kernel(x, w, b))
     return calls
 
 

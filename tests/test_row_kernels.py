@@ -1,4 +1,6 @@
-"""The AVX2 kernels for one row times a bf16 or fp32 matrix (models/row_kernels.py) against fp64 arithmetic."""
+"""The row kernels of a decoding step (models/row_kernels.py): one row times a bf16 or fp32 matrix against fp64
+arithmetic, with its bias as F.linear adds it; RMSNorm and the adapter's prompt attention of one row against the
+torch operations they replace (LlamaRMSNorm, PrefixAdapter.prompt_attention)."""
 
 from __future__ import annotations
 
@@ -7,8 +9,12 @@ import shutil
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
+from transformers.models.llama.modeling_llama import LlamaRMSNorm
 
+from embodiedgpt import EmbodiedGPTConfig
+from embodiedgpt.from_scratch import new_model
 from embodiedgpt.models import lean_llama, row_kernels
 
 X86 = platform.machine().lower() in ("x86_64", "amd64")
@@ -30,7 +36,7 @@ def test_a_row_times_a_matrix_is_the_fp32_product_rounded_to_bf16(rows: int, wid
     weight = torch.randn(rows, width, generator=generator).bfloat16()
     row = torch.randn(width, generator=generator).bfloat16()
     exact = weight.double() @ row.double()
-    got = row_kernels.matrix_times_row(weight, row)
+    got = row_kernels.linear_row(row, weight)
     assert got.dtype == torch.bfloat16 and got.shape == (rows,)
     scale = weight.double().abs() @ row.double().abs()  # what fp32 rounding in the sum is relative to
     assert torch.all((got.double() - exact).abs() <= exact.abs() * 2**-8 + scale * 1e-6)
@@ -42,7 +48,7 @@ def test_an_fp32_row_times_an_fp32_matrix_is_the_product_up_to_summation_order(r
     generator = torch.Generator().manual_seed(rows + width)
     weight, row = torch.randn(rows, width, generator=generator), torch.randn(width, generator=generator)
     exact = weight.double() @ row.double()
-    got = row_kernels.matrix_times_row(weight, row)
+    got = row_kernels.linear_row(row, weight)
     assert got.dtype == torch.float32 and got.shape == (rows,)
     scale = weight.double().abs() @ row.double().abs()
     assert torch.all((got.double() - exact).abs() <= scale * width * 2**-24)  # fp32 summation's bound
@@ -69,9 +75,9 @@ def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.M
     class Counting:  # the extension, counting its products
         calls = 0
 
-        def matrix_times_row(self, weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+        def linear_row(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
             Counting.calls += 1
-            return original.matrix_times_row(weight, row)
+            return original.linear_row(x, weight, bias)
 
     monkeypatch.setattr(row_kernels, "_extension", Counting)
 
@@ -84,3 +90,65 @@ def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.M
     compiled = torch.compile(step, fullgraph=True)(x)
     assert torch.equal(compiled, eager)
     assert Counting.calls == 2  # the compiled graph ran the kernel once (through its operator), not a fallback
+
+
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_a_row_keeps_its_leading_shape_and_gets_the_bias_as_f_linear_adds_it(dtype) -> None:
+    """The product rounded to the dtype, then the bias added and rounded again: a bf16 F.linear without bias, then
+    `+ bias`, to the bit (the product's own rounding checked above)."""
+    generator = torch.Generator().manual_seed(7)
+    layer = nn.Linear(48, 20, bias=True).to(dtype)
+    x = torch.randn(1, 1, 48, generator=generator).to(dtype)
+    without = row_kernels.linear_row(x, layer.weight)
+    got = row_kernels.linear_row(x, layer.weight, layer.bias)
+    assert got.shape == without.shape == (1, 1, 20) and got.dtype == dtype
+    assert torch.equal(got, without + layer.bias)
+    torch.testing.assert_close(got, F.linear(x, layer.weight, layer.bias), rtol=1e-2, atol=1e-2)
+
+
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_a_row_of_another_dtype_or_more_than_one_row_is_refused_by_name(dtype) -> None:
+    weight = torch.randn(4, 8).to(dtype)
+    other = torch.float32 if dtype == torch.bfloat16 else torch.bfloat16
+    with pytest.raises(RuntimeError, match="a contiguous row of the weight's dtype"):
+        row_kernels.linear_row(torch.randn(8).to(other), weight)
+    with pytest.raises(RuntimeError, match="one row of 8"):
+        row_kernels.linear_row(torch.randn(2, 8).to(dtype), weight)
+
+
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
+@pytest.mark.parametrize("dtype, tolerance", [(torch.bfloat16, 0.0), (torch.float32, 1e-6)])
+@pytest.mark.parametrize("width", [1, 7, 256, 4099])
+def test_rms_norm_of_a_row_is_llama_rms_norm(dtype, tolerance, width) -> None:
+    """bf16: the same bits (the mean square in fp32 differs in its last places only, which bf16 rounds away here);
+    fp32: up to the order of the sum."""
+    norm = LlamaRMSNorm(width, eps=1e-6).to(dtype)
+    generator = torch.Generator().manual_seed(width)
+    with torch.no_grad():
+        norm.weight.copy_(torch.randn(width, generator=generator))
+        row = (3 * torch.randn(width, generator=generator)).to(dtype)
+        got, expected = row_kernels.rms_norm_row(row, norm.weight, norm.variance_epsilon), norm(row)
+    assert got.dtype == dtype and got.shape == (width,)
+    torch.testing.assert_close(got, expected, rtol=tolerance, atol=tolerance)
+
+
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
+@pytest.mark.parametrize("dtype, tolerance", [(torch.bfloat16, 8e-3), (torch.float32, 1e-6)])
+def test_the_prompt_attention_of_a_row_is_the_adapters(dtype, tolerance) -> None:
+    """Against PrefixAdapter.prompt_attention's tensor operations, grouped-query heads and open gates of both signs."""
+    config = EmbodiedGPTConfig.from_preset("tiny", language={"num_key_value_heads": 1})
+    model = new_model(config, seed=3).to(dtype)
+    adapter, lm = model.adapter, model.language_model
+    attention = lm.model.layers[adapter.first_layer].self_attn
+    generator = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        adapter.gates.copy_(torch.randn(adapter.gates.shape, generator=generator))
+        heads, head_dim = lm.config.num_attention_heads, attention.head_dim
+        q = torch.randn(1, heads, 1, head_dim, generator=generator).to(dtype)
+        expected = adapter.prompt_attention(attention, 0, q)
+        got = adapter.prompt_attention(attention, 0, q, single_row=True)
+    assert got.shape == expected.shape == (1, heads, 1, head_dim) and got.dtype == dtype
+    assert not torch.equal(expected, torch.zeros_like(expected))
+    torch.testing.assert_close(got, expected, rtol=tolerance, atol=tolerance)

@@ -25,6 +25,7 @@ from transformers import LlamaConfig, LlamaForCausalLM
 from transformers.models.llama.modeling_llama import rotate_half
 
 from embodiedgpt.configs import AdapterConfig, LanguageConfig
+from embodiedgpt.models import row_kernels
 
 
 def hf_language_config(config: LanguageConfig) -> LlamaConfig:
@@ -113,11 +114,13 @@ class PrefixAdapter(nn.Module):
             self.enabled = previous
 
     def adds_nothing(self) -> bool:
-        """Whether the prompt attention adds exactly nothing: disabled, or gates at zero (tanh(0) = 0) that nothing
-        trains (the gates' and the prompts' gradients would need it)."""
+        """Whether the prompt attention adds exactly nothing: disabled, or gates at zero (tanh(0) = 0) whose
+        gradients nothing takes (autograd off, or neither the gates nor the prompts train: their gradients would
+        need it)."""
         if not self.enabled:
             return True
-        return not (self.gates.requires_grad or self.prompts.requires_grad or bool(self.gates.any()))
+        trains = torch.is_grad_enabled() and (self.gates.requires_grad or self.prompts.requires_grad)
+        return not (trains or bool(self.gates.any()))
 
     def _hook(self, index: int) -> Callable[[nn.Module, tuple, dict, tuple], tuple]:
         def hook(module: nn.Module, args: tuple, kwargs: dict, output: tuple) -> tuple:
@@ -167,12 +170,22 @@ class PrefixAdapter(nn.Module):
         return F.linear(out, attention.o_proj.weight)  # o_proj's bias, if any, is already in the base output
 
     def prompt_attention(
-        self, attention: Any, index: int, q: torch.Tensor, keys_values: tuple[torch.Tensor, torch.Tensor] | None = None
+        self,
+        attention: Any,
+        index: int,
+        q: torch.Tensor,
+        keys_values: tuple[torch.Tensor, torch.Tensor] | None = None,
+        single_row: bool = False,
     ) -> torch.Tensor:
         """tanh(gate) * softmax(Q K_p^T / sqrt(d)) V_p for the rotated queries (B, H, S, d) -> (B, H, S, d), before
         `o_proj` (models/lean_llama.py adds it to the attention's output there); `keys_values`: the layer's
-        `prompt_keys_values`, when the caller has them."""
+        `prompt_keys_values`, when the caller has them. A single query row without autograd (`single_row`, a
+        decoding step) goes through one kernel call where the row kernels build (models/row_kernels.py)."""
         k, v = keys_values or self.prompt_keys_values(attention, index, q.dtype, q.shape[1])  # (H, n, d) each
+        if single_row and row_kernels.available() and not torch.compiler.is_compiling():
+            gates = self.gates[index].float()  # tanh'd in fp32 and rounded to q's dtype, as below
+            out = row_kernels.prompt_attention_row(q.reshape(q.shape[1], -1), k, v, gates, attention.scaling)
+            return out.view(q.shape)
         scores = torch.matmul(q, k.transpose(-1, -2)) * attention.scaling  # (B, H, S, n)
         probs = torch.softmax(scores.float(), dim=-1).to(q.dtype)
         gate = torch.tanh(self.gates[index]).to(q.dtype).view(1, -1, 1, 1)

@@ -32,7 +32,7 @@ from torch import nn
 from transformers import DynamicCache, LlamaForCausalLM
 from transformers.cache_utils import DynamicLayer
 from transformers.modeling_outputs import CausalLMOutputWithPast
-from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm, rotate_half
+from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm
 
 from embodiedgpt.models import bf16_products, row_kernels
 from embodiedgpt.models.bf16_products import MIN_ROWS, bf16_on_cpu, bf16_products_in_fp32
@@ -134,8 +134,11 @@ def _lean_applies(kwargs: dict[str, Any]) -> bool:
     return kwargs.get("cache_position") is None and ((length == 1 and past > 0) or (past == 0 and length >= 1))
 
 
-def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm) -> torch.Tensor:
-    """LlamaRMSNorm.forward, without the module call."""
+def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm, mv: bool = False) -> torch.Tensor:
+    """LlamaRMSNorm.forward, without the module call; a single row (`mv`, `_single_row_mv`) in one kernel call where
+    the kernels build (eager: a compiled step fuses these operations itself)."""
+    if mv and hidden.dtype == norm.weight.dtype and row_kernels.available() and not torch.compiler.is_compiling():
+        return row_kernels.rms_norm_row(hidden.reshape(-1), norm.weight, norm.variance_epsilon).view(hidden.shape)
     x = hidden.float()
     x = x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + norm.variance_epsilon)
     return norm.weight * x.to(hidden.dtype)
@@ -160,11 +163,10 @@ def _single_row_mv(hidden: torch.Tensor) -> bool:
 
 
 def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:
-    kernels = mv and row_kernels.available()
-    if kernels or (mv and layer.weight.numel() >= MV_MIN_WEIGHTS):
-        row = x.reshape(-1)
-        product = row_kernels.matrix_times_row(layer.weight, row) if kernels else torch.mv(layer.weight, row)
-        out = product.view(*x.shape[:-1], -1)
+    if mv and row_kernels.available():
+        return row_kernels.linear_row(x, layer.weight, layer.bias)
+    if mv and layer.weight.numel() >= MV_MIN_WEIGHTS:
+        out = torch.mv(layer.weight, x.reshape(-1)).view(*x.shape[:-1], -1)
         return out if layer.bias is None else out + layer.bias
     return F.linear(x, layer.weight, layer.bias)
 
@@ -295,9 +297,11 @@ def lean_forward(
         logits = static_step(model, adapter, hidden, cache, position_ids, attention_mask)
         if logits is not None:
             return CausalLMOutputWithPast(logits=logits, cache=cache)
+    if adapter is not None and adapter.adds_nothing():
+        adapter = None  # gates at zero (a fresh model's): 15 % of a demo decoding step for exactly nothing
     if position_ids is None:
         position_ids = torch.arange(past, past + length, device=hidden.device).expand(batch, -1)
-    cos, sin = (t.unsqueeze(1) for t in model.model.rotary_emb(hidden, position_ids))  # (B, 1, S, d)
+    cos, sin = rotary_factors(model, hidden, position_ids)
     mask, causal = _attention_mask(attention_mask, length)
     mv = _single_row_mv(hidden)
 
@@ -309,7 +313,7 @@ def lean_forward(
     with bf16_products_in_fp32(bf16_on_cpu(hidden) and batch * length >= MIN_ROWS):  # acts only without bf16 units
         for index, layer in enumerate(model.model.layers):
             hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, mv)
-        hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm)
+        hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm, mv)
         logits = _linear(hidden, model.lm_head, mv)
     return CausalLMOutputWithPast(logits=logits, cache=cache)
 
@@ -338,24 +342,39 @@ def decoder_layer(
     attention, mlp = layer.self_attn, layer.mlp
     d = attention.head_dim
     cos, sin = rotary  # (B or 1, 1, S, d)
-    normed = _rms(hidden, layer.input_layernorm)
+    normed = _rms(hidden, layer.input_layernorm, mv)
     k = _heads(_linear(normed, attention.k_proj, mv), d)  # (B, Hkv, S, d)
     v = _heads(_linear(normed, attention.v_proj, mv), d)
-    k = k * cos + rotate_half(k) * sin
+    k = _rotated(k, cos, sin)
     if at is not None:
         hidden, normed = (_take(t, at, dim=1) for t in (hidden, normed))
         cos, sin = (_take(t.expand(len(at), -1, -1, -1), at, dim=2) for t in (cos, sin))
     q = _heads(_linear(normed, attention.q_proj, mv), d)  # (B, H, Q, d)
-    q = q * cos + rotate_half(q) * sin
+    q = _rotated(q, cos, sin)
     out = attend(index, q, k, v, attention.scaling)
     if adapter is not None and adapter.enabled and index >= adapter.first_layer:
         prompt = index - adapter.first_layer
         given = prompt_keys_values[prompt] if prompt_keys_values is not None else None
-        out = out + adapter.prompt_attention(attention, prompt, q, given)
+        out = out + adapter.prompt_attention(attention, prompt, q, given, single_row=mv)
     hidden = hidden + _linear(out.transpose(1, 2).flatten(2), attention.o_proj, mv)
-    normed = _rms(hidden, layer.post_attention_layernorm)
+    normed = _rms(hidden, layer.post_attention_layernorm, mv)
     gated = mlp.act_fn(_linear(normed, mlp.gate_proj, mv)) * _linear(normed, mlp.up_proj, mv)
     return hidden + _linear(gated, mlp.down_proj, mv)
+
+
+def rotary_factors(
+    model: LlamaForCausalLM, hidden: torch.Tensor, positions: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rotary factors (B or 1, 1, S, d) of `positions` (B or 1, S) for `decoder_layer`: cos, and sin with its
+    first half negated, so that a rotation is `x * cos + x.roll(d // 2, -1) * sin`, transformers' `x * cos +
+    rotate_half(x) * sin` to the bit (-a * b is a * -b) in three operations fewer."""
+    cos, sin = (t.unsqueeze(1) for t in model.model.rotary_emb(hidden, positions))
+    half = sin.shape[-1] // 2
+    return cos, torch.cat([-sin[..., :half], sin[..., half:]], dim=-1)
+
+
+def _rotated(x: torch.Tensor, cos: torch.Tensor, signed_sin: torch.Tensor) -> torch.Tensor:
+    return x * cos + x.roll(x.shape[-1] // 2, -1) * signed_sin
 
 
 def _heads(x: torch.Tensor, head_dim: int) -> torch.Tensor:

@@ -23,7 +23,14 @@ import torch
 import torch.nn.functional as F
 from transformers import LlamaForCausalLM
 
-from embodiedgpt.models.lean_llama import _rms, attention, causal_mask, decoder_layer, supports_lean_inference
+from embodiedgpt.models.lean_llama import (
+    _rms,
+    attention,
+    causal_mask,
+    decoder_layer,
+    rotary_factors,
+    supports_lean_inference,
+)
 
 if TYPE_CHECKING:
     from embodiedgpt.models.language import PrefixAdapter
@@ -55,7 +62,7 @@ def summed_answer_loss(
         adapter = None
     layers = model.model.layers
     positions = torch.arange(length, device=embeds.device)
-    cos, sin = (t.unsqueeze(1) for t in model.model.rotary_emb(embeds, positions[None]))  # (1, 1, S, d)
+    cos, sin = rotary_factors(model, embeds, positions[None])  # (1, 1, S, d)
     prefix: list[tuple[torch.Tensor, torch.Tensor]] = []
     if shared:
 

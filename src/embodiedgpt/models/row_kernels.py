@@ -27,6 +27,8 @@ SOURCE = r"""
 #include <torch/extension.h>
 #include <immintrin.h>
 #include <ATen/Parallel.h>
+#include <algorithm>
+#include <cmath>
 #include <cstring>
 #include <vector>
 
@@ -97,24 +99,112 @@ static void matrix_rows(const Weight* W, int64_t rows, int64_t width, const floa
     }
   });
 }
-// weight (O, I) bf16 or fp32, row (I,) fp32 -> (O,) fp32, summed in fp32.
-torch::Tensor matrix_times_row(torch::Tensor weight, torch::Tensor row) {
-  const bool bf16 = weight.scalar_type() == at::kBFloat16;
-  TORCH_CHECK(weight.dim() == 2 && weight.is_contiguous() && (bf16 || weight.scalar_type() == at::kFloat));
-  TORCH_CHECK(row.dim() == 1 && row.is_contiguous() && row.scalar_type() == at::kFloat);
-  TORCH_CHECK(row.size(0) == weight.size(1));
+// F.linear of one row: x (..., I) holding one row, weight (O, I), bias (O,) or none, all bf16 or all fp32 -> (..., O)
+// in that dtype: the products summed in fp32 and rounded to the dtype, then the bias added (and rounded), as a bf16
+// F.linear without bias, then `+ bias`, rounds.
+torch::Tensor linear_row(torch::Tensor x, torch::Tensor weight, c10::optional<torch::Tensor> bias) {
+  const auto dtype = weight.scalar_type();
+  TORCH_CHECK(dtype == at::kBFloat16 || dtype == at::kFloat, "linear_row: bf16 or fp32 weights, got ", dtype);
+  TORCH_CHECK(weight.dim() == 2 && weight.is_contiguous(), "linear_row: a contiguous (O, I) weight");
+  TORCH_CHECK(x.scalar_type() == dtype && x.is_contiguous(), "linear_row: a contiguous row of the weight's dtype");
   const int64_t rows = weight.size(0), width = weight.size(1);
-  auto out = torch::empty({rows}, row.options());
-  const float* x = row.data_ptr<float>();
-  float* y = out.data_ptr<float>();
-  if (!bf16) {
-    matrix_rows(weight.data_ptr<float>(), rows, width, x, x, y);
+  TORCH_CHECK(x.dim() >= 1 && x.size(-1) == width && x.numel() == width, "linear_row: one row of ", width);
+  std::vector<int64_t> shape = x.sizes().vec();
+  shape.back() = rows;
+  auto out = torch::empty(shape, x.options());
+  if (dtype == at::kFloat) {
+    const float* row = x.data_ptr<float>();
+    float* y = out.data_ptr<float>();
+    matrix_rows(weight.data_ptr<float>(), rows, width, row, row, y);
+    if (bias) {
+      const float* b = bias->contiguous().data_ptr<float>();
+      for (int64_t r = 0; r < rows; ++r) y[r] += b[r];
+    }
     return out;
   }
-  std::vector<float> split(width);  // each block of 16 columns: its evens, then its odds
+  using B = at::BFloat16;
+  const B* bits = x.data_ptr<B>();
+  std::vector<float> row(width), split(width), sums(rows);  // split: each block of 16 columns, evens then odds
+  for (int64_t i = 0; i < width; ++i) row[i] = float(bits[i]);
   for (int64_t i = 0; i + 16 <= width; i += 16)
-    for (int j = 0; j < 8; ++j) { split[i + j] = x[i + 2 * j]; split[i + 8 + j] = x[i + 2 * j + 1]; }
-  matrix_rows(reinterpret_cast<const uint16_t*>(weight.data_ptr<at::BFloat16>()), rows, width, x, split.data(), y);
+    for (int j = 0; j < 8; ++j) { split[i + j] = row[i + 2 * j]; split[i + 8 + j] = row[i + 2 * j + 1]; }
+  matrix_rows(reinterpret_cast<const uint16_t*>(weight.data_ptr<B>()), rows, width, row.data(), split.data(),
+              sums.data());
+  B* y = out.data_ptr<B>();
+  const B* b = bias ? bias->contiguous().data_ptr<B>() : nullptr;
+  for (int64_t r = 0; r < rows; ++r) y[r] = b ? B(float(B(sums[r])) + float(b[r])) : B(sums[r]);
+  return out;
+}
+// LlamaRMSNorm of one row (I,) with its weight (I,), both bf16 or both fp32, in one pass instead of a decoding
+// step's eight tensor operations: the mean square summed in fp32, the row times rsqrt(mean + eps) in fp32, then
+// (bf16: rounded to bf16, as LlamaRMSNorm rounds before it scales) times the weight.
+template <typename T>
+static void rms_norm(const T* x, const T* w, int64_t n, double eps, T* y) {
+  float squares = 0.f;
+  for (int64_t i = 0; i < n; ++i) squares += float(x[i]) * float(x[i]);
+  const float scale = 1.f / std::sqrt(squares / float(n) + float(eps));
+  for (int64_t i = 0; i < n; ++i) y[i] = T(float(w[i]) * float(T(float(x[i]) * scale)));
+}
+torch::Tensor rms_norm_row(torch::Tensor row, torch::Tensor weight, double eps) {
+  TORCH_CHECK(row.dim() == 1 && row.is_contiguous() && weight.dim() == 1 && weight.is_contiguous());
+  TORCH_CHECK(row.size(0) == weight.size(0) && row.scalar_type() == weight.scalar_type());
+  auto out = torch::empty_like(row);
+  if (row.scalar_type() == at::kFloat) {
+    rms_norm(row.data_ptr<float>(), weight.data_ptr<float>(), row.size(0), eps, out.data_ptr<float>());
+  } else {
+    TORCH_CHECK(row.scalar_type() == at::kBFloat16);
+    using B = at::BFloat16;
+    rms_norm(row.data_ptr<B>(), weight.data_ptr<B>(), row.size(0), eps, out.data_ptr<B>());
+  }
+  return out;
+}
+// The prefix adapter's gated prompt attention for one query row: q (H, d), the prompts' keys and values (H, n, d),
+// of one dtype, bf16 or fp32, and the layer's gates (H,) in fp32 -> tanh(gate) * softmax(q K^T * scale) V (H, d), as
+// PrefixAdapter.prompt_attention computes it (each product summed in fp32 and rounded to the dtype, as a bf16
+// matmul rounds; the softmax in fp32), in one call instead of a decoding step's eleven tensor operations a layer.
+template <typename T>
+static void prompt_attention(const T* q, const T* k, const T* v, const float* gates, int64_t heads, int64_t n,
+                             int64_t d, float scale, T* out) {
+  std::vector<float> probs(n);
+  for (int64_t h = 0; h < heads; ++h) {
+    const T* qh = q + h * d;
+    float top = -INFINITY;
+    for (int64_t j = 0; j < n; ++j) {
+      const T* kj = k + (h * n + j) * d;
+      float dot = 0.f;
+      for (int64_t i = 0; i < d; ++i) dot += float(qh[i]) * float(kj[i]);
+      probs[j] = float(T(float(T(dot)) * scale));
+      top = std::max(top, probs[j]);
+    }
+    float sum = 0.f;
+    for (int64_t j = 0; j < n; ++j) sum += probs[j] = std::exp(probs[j] - top);
+    for (int64_t j = 0; j < n; ++j) probs[j] = float(T(probs[j] / sum));
+    const float gate = float(T(std::tanh(gates[h])));  // tanh in fp32, then rounded: tanh(gate).to(q.dtype)
+    for (int64_t i = 0; i < d; ++i) {
+      float acc = 0.f;
+      for (int64_t j = 0; j < n; ++j) acc += probs[j] * float(v[(h * n + j) * d + i]);
+      out[h * d + i] = T(gate * float(T(acc)));
+    }
+  }
+}
+torch::Tensor prompt_attention_row(torch::Tensor q, torch::Tensor k, torch::Tensor v, torch::Tensor gates,
+                                   double scale) {
+  TORCH_CHECK(q.dim() == 2 && k.dim() == 3 && v.sizes() == k.sizes() && gates.dim() == 1);
+  TORCH_CHECK(k.size(0) == q.size(0) && k.size(2) == q.size(1) && gates.size(0) == q.size(0));
+  const auto dtype = q.scalar_type();
+  TORCH_CHECK(k.scalar_type() == dtype && v.scalar_type() == dtype && gates.scalar_type() == at::kFloat);
+  q = q.contiguous(), k = k.contiguous(), v = v.contiguous(), gates = gates.contiguous();
+  auto out = torch::empty_like(q);
+  const int64_t heads = q.size(0), n = k.size(1), d = q.size(1);
+  if (dtype == at::kFloat) {
+    prompt_attention(q.data_ptr<float>(), k.data_ptr<float>(), v.data_ptr<float>(), gates.data_ptr<float>(), heads,
+                     n, d, float(scale), out.data_ptr<float>());
+  } else {
+    TORCH_CHECK(dtype == at::kBFloat16);
+    using B = at::BFloat16;
+    prompt_attention(q.data_ptr<B>(), k.data_ptr<B>(), v.data_ptr<B>(), gates.data_ptr<float>(), heads, n, d,
+                     float(scale), out.data_ptr<B>());
+  }
   return out;
 }
 """
@@ -132,7 +222,7 @@ def _extension() -> Any:
         return load_inline(
             "embodiedgpt_row_kernels",
             cpp_sources=SOURCE,
-            functions=["matrix_times_row"],
+            functions=["linear_row", "rms_norm_row", "prompt_attention_row"],
             extra_cflags=["-O3", "-mavx2", "-mfma", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
         )
@@ -149,23 +239,38 @@ def available() -> bool:
     return _extension() is not None
 
 
-@torch.library.custom_op("embodiedgpt::matrix_times_row", mutates_args=())
-def _operator(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+@torch.library.custom_op("embodiedgpt::linear_row", mutates_args=())
+def _operator(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """The kernels as one of torch's operators, so that a compiled decoding step calls them as one opaque node
     instead of breaking its graph there (eager calls skip it: its dispatch cost 30-140 us a call, measured)."""
-    return _extension().matrix_times_row(weight, row)
+    return _extension().linear_row(x, weight, bias)
 
 
 @_operator.register_fake
-def _(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
-    return row.new_empty(weight.shape[0])
+def _(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    return x.new_empty(*x.shape[:-1], weight.shape[0])
 
 
-def matrix_times_row(weight: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
-    """weight (O, I) bf16 or fp32 @ row (I,) -> (O,) in the weight's dtype, summed in fp32 (call only where
-    `available()`)."""
-    multiply = _operator if torch.compiler.is_compiling() else _extension().matrix_times_row
-    return multiply(weight.contiguous(), row.float().contiguous()).to(weight.dtype)
+def linear_row(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """F.linear(x, weight, bias) of one row x (..., I) -> (..., O), all bf16 or all fp32, the products summed in fp32
+    (call only where `available()`)."""
+    linear = _operator if torch.compiler.is_compiling() else _extension().linear_row
+    return linear(x.contiguous(), weight.contiguous(), bias)
 
 
-__all__ = ["available", "matrix_times_row"]
+def rms_norm_row(row: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor:
+    """LlamaRMSNorm of one row (I,) with its weight (I,) of the same dtype, bf16 or fp32, in one call (eager only:
+    a compiled step fuses the torch operations itself; call only where `available()`)."""
+    return _extension().rms_norm_row(row.contiguous(), weight.contiguous(), eps)
+
+
+def prompt_attention_row(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, gates: torch.Tensor, scale: float
+) -> torch.Tensor:
+    """The adapter's gated prompt attention of one query row: q (H, d) and the prompts' keys and values (H, n, d) of
+    one dtype, bf16 or fp32, the layer's gates (H,) in fp32 before their tanh -> (H, d) in q's dtype (eager only,
+    where `available()`)."""
+    return _extension().prompt_attention_row(q, k, v, gates, scale)
+
+
+__all__ = ["available", "linear_row", "prompt_attention_row", "rms_norm_row"]

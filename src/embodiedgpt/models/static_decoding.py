@@ -33,6 +33,7 @@ from embodiedgpt.models.lean_llama import (
     buffers_with_room,
     decoder_layer,
     hold,
+    rotary_factors,
 )
 
 if TYPE_CHECKING:
@@ -70,7 +71,7 @@ def _step(
     """One token per row (B, 1, D) at `positions` (B, 1) -> logits (B, 1, V); each layer's keys and values are
     written into its buffers at `write_at` (1,), and attention reads the buffers whole where `key_mask` (B, 1, 1,
     capacity) is True; `mv` as in `decoder_layer` (decided outside: the compiled graph cannot ask the CPU)."""
-    cos, sin = (t.unsqueeze(1) for t in model.model.rotary_emb(hidden, positions))
+    cos, sin = rotary_factors(model, hidden, positions)
 
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
         keys, values = buffers[index]
