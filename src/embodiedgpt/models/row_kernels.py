@@ -104,6 +104,7 @@ static void matrix_rows(const Weight* W, int64_t rows, int64_t width, const floa
 // F.linear without bias, then `+ bias`, rounds.
 torch::Tensor linear_row(torch::Tensor x, torch::Tensor weight, c10::optional<torch::Tensor> bias) {
   const auto dtype = weight.scalar_type();
+  TORCH_CHECK(x.is_cpu() && weight.is_cpu() && (!bias || bias->is_cpu()), "linear_row: CPU tensors");
   TORCH_CHECK(dtype == at::kBFloat16 || dtype == at::kFloat, "linear_row: bf16 or fp32 weights, got ", dtype);
   TORCH_CHECK(weight.dim() == 2 && weight.is_contiguous(), "linear_row: a contiguous (O, I) weight");
   TORCH_CHECK(x.scalar_type() == dtype && x.is_contiguous(), "linear_row: a contiguous row of the weight's dtype");
@@ -146,6 +147,7 @@ static void rms_norm(const T* x, const T* w, int64_t n, double eps, T* y) {
   for (int64_t i = 0; i < n; ++i) y[i] = T(float(w[i]) * float(T(float(x[i]) * scale)));
 }
 torch::Tensor rms_norm_row(torch::Tensor row, torch::Tensor weight, double eps) {
+  TORCH_CHECK(row.is_cpu() && weight.is_cpu(), "rms_norm_row: CPU tensors");
   TORCH_CHECK(row.dim() == 1 && row.is_contiguous() && weight.dim() == 1 && weight.is_contiguous());
   TORCH_CHECK(row.size(0) == weight.size(0) && row.scalar_type() == weight.scalar_type());
   auto out = torch::empty_like(row);
@@ -189,6 +191,7 @@ static void prompt_attention(const T* q, const T* k, const T* v, const float* ga
 }
 torch::Tensor prompt_attention_row(torch::Tensor q, torch::Tensor k, torch::Tensor v, torch::Tensor gates,
                                    double scale) {
+  TORCH_CHECK(q.is_cpu() && k.is_cpu() && v.is_cpu() && gates.is_cpu(), "prompt_attention_row: CPU tensors");
   TORCH_CHECK(q.dim() == 2 && k.dim() == 3 && v.sizes() == k.sizes() && gates.dim() == 1);
   TORCH_CHECK(k.size(0) == q.size(0) && k.size(2) == q.size(1) && gates.size(0) == q.size(0));
   const auto dtype = q.scalar_type();
