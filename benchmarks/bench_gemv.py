@@ -32,7 +32,7 @@ def main() -> None:
     generator = torch.Generator().manual_seed(0)
     matrices = [torch.randn(shape, generator=generator).bfloat16() for _ in range(args.layers) for shape in LAYER]
     rows = {width: torch.randn(width, generator=generator).bfloat16() for _, width in LAYER}
-    paths = {"torch.mv": torch.mv, "AVX2 kernel": lambda matrix, row: row_kernels.linear_row(row, matrix)}
+    paths = {"torch.mv": torch.mv, "AVX2 kernel": lambda matrix, row: row_kernels.linear_rows(row, matrix)}
     for matrix in matrices[: len(LAYER)]:  # the same product, up to the order of the sums
         exact = matrix.double() @ rows[matrix.shape[1]].double()
         for multiply in paths.values():

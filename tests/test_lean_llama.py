@@ -223,12 +223,11 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
     here on every matrix of a tiny model, the logits are F.linear's up to bf16 rounding."""
     monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
     monkeypatch.setattr(bf16_products, "cpu_without_bf16_units", lambda: True)
+    monkeypatch.setattr(row_kernels, "available", lambda: False)  # where the row kernels do not build
     model = _model().to(torch.bfloat16)
     lm = model.language_model
     embeds, _ = _prompt(model, 1, 6, False)
-    assert lean_llama._single_row_mv(embeds[:, :1].bfloat16()) and not lean_llama._single_row_mv(
-        embeds[:, :2].bfloat16()
-    )
+    assert lean_llama._few_rows(embeds[:, :1].bfloat16()) and not lean_llama._few_rows(embeds[:, :2].bfloat16())
     logits = {}
     with torch.inference_mode():
         for path in ("mv", "linear"):
@@ -241,22 +240,23 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
 
 
 def _counting_kernel(monkeypatch) -> list[torch.dtype]:
-    """The dtype of every weight that goes through row_kernels.linear_row from now on."""
+    """The dtype of every weight that goes through row_kernels.linear_rows from now on."""
     calls: list[torch.dtype] = []
-    kernel = row_kernels.linear_row
-    monkeypatch.setattr(row_kernels, "linear_row", lambda x, w, b: calls.append(w.dtype) or kernel(x, w, b))
+    kernel = row_kernels.linear_rows
+    monkeypatch.setattr(row_kernels, "linear_rows", lambda x, w, b: calls.append(w.dtype) or kernel(x, w, b))
     return calls
 
 
 def test_single_fp32_rows_through_the_kernel_give_f_linear_logits_and_tokens(monkeypatch):
     """One fp32 row goes through the fp32 kernel (models/row_kernels.py) where it builds: the decoding step's logits
-    are F.linear's up to the order of summation, and greedy decoding picks the same tokens."""
+    are F.linear's up to the order of summation, and greedy decoding picks the same tokens. (The prompt, nine rows,
+    is more than FEW_ROWS: F.linear's.)"""
     if not row_kernels.available():
         pytest.skip("the AVX2 kernels do not build here")
     model = _model()
     lm = model.language_model
-    embeds, mask = _prompt(model, 1, 6, False)
-    assert lean_llama._single_row_mv(embeds[:, :1]) and not lean_llama._single_row_mv(embeds[:, :2])
+    embeds, mask = _prompt(model, 1, lean_llama.FEW_ROWS + 1, False)
+    assert lean_llama._few_rows(embeds[:, : lean_llama.FEW_ROWS]) and not lean_llama._few_rows(embeds)
     calls = _counting_kernel(monkeypatch)
     outputs = {}
     with torch.inference_mode(), lean_llama.lean_inference(lm, model.adapter):

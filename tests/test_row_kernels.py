@@ -36,7 +36,7 @@ def test_a_row_times_a_matrix_is_the_fp32_product_rounded_to_bf16(rows: int, wid
     weight = torch.randn(rows, width, generator=generator).bfloat16()
     row = torch.randn(width, generator=generator).bfloat16()
     exact = weight.double() @ row.double()
-    got = row_kernels.linear_row(row, weight)
+    got = row_kernels.linear_rows(row, weight)
     assert got.dtype == torch.bfloat16 and got.shape == (rows,)
     scale = weight.double().abs() @ row.double().abs()  # what fp32 rounding in the sum is relative to
     assert torch.all((got.double() - exact).abs() <= exact.abs() * 2**-8 + scale * 1e-6)
@@ -48,7 +48,7 @@ def test_an_fp32_row_times_an_fp32_matrix_is_the_product_up_to_summation_order(r
     generator = torch.Generator().manual_seed(rows + width)
     weight, row = torch.randn(rows, width, generator=generator), torch.randn(width, generator=generator)
     exact = weight.double() @ row.double()
-    got = row_kernels.linear_row(row, weight)
+    got = row_kernels.linear_rows(row, weight)
     assert got.dtype == torch.float32 and got.shape == (rows,)
     scale = weight.double().abs() @ row.double().abs()
     assert torch.all((got.double() - exact).abs() <= scale * width * 2**-24)  # fp32 summation's bound
@@ -60,7 +60,7 @@ def test_the_lean_step_falls_back_to_torch_mv(monkeypatch: pytest.MonkeyPatch) -
     x = torch.randn(1, 1, 48).bfloat16()
     monkeypatch.setattr(lean_llama, "MV_MIN_WEIGHTS", 0)
     monkeypatch.setattr(row_kernels, "available", lambda: False)
-    fallback = lean_llama._linear(x, layer, mv=True)
+    fallback = lean_llama._linear(x, layer, few_rows=True)
     assert torch.equal(fallback, (torch.mv(layer.weight, x.reshape(-1)) + layer.bias).view(1, 1, 20))
 
 
@@ -75,14 +75,14 @@ def test_a_compiled_step_calls_the_kernel_inside_one_graph(monkeypatch: pytest.M
     class Counting:  # the extension, counting its products
         calls = 0
 
-        def linear_row(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        def linear_rows(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
             Counting.calls += 1
-            return original.linear_row(x, weight, bias)
+            return original.linear_rows(x, weight, bias)
 
     monkeypatch.setattr(row_kernels, "_extension", Counting)
 
     def step(hidden: torch.Tensor) -> torch.Tensor:
-        return lean_llama._linear(hidden, layer, mv=True) * 2  # exact in bf16: the same values compiled
+        return lean_llama._linear(hidden, layer, few_rows=True) * 2  # exact in bf16: the same values compiled
 
     eager = step(x)
     assert Counting.calls == 1
@@ -100,8 +100,8 @@ def test_a_row_keeps_its_leading_shape_and_gets_the_bias_as_f_linear_adds_it(dty
     generator = torch.Generator().manual_seed(7)
     layer = nn.Linear(48, 20, bias=True).to(dtype)
     x = torch.randn(1, 1, 48, generator=generator).to(dtype)
-    without = row_kernels.linear_row(x, layer.weight)
-    got = row_kernels.linear_row(x, layer.weight, layer.bias)
+    without = row_kernels.linear_rows(x, layer.weight)
+    got = row_kernels.linear_rows(x, layer.weight, layer.bias)
     assert got.shape == without.shape == (1, 1, 20) and got.dtype == dtype
     assert torch.equal(got, without + layer.bias)
     torch.testing.assert_close(got, F.linear(x, layer.weight, layer.bias), rtol=1e-2, atol=1e-2)
@@ -109,13 +109,46 @@ def test_a_row_keeps_its_leading_shape_and_gets_the_bias_as_f_linear_adds_it(dty
 
 @pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
-def test_a_row_of_another_dtype_or_more_than_one_row_is_refused_by_name(dtype) -> None:
+def test_rows_of_another_dtype_or_width_are_refused_by_name(dtype) -> None:
     weight = torch.randn(4, 8).to(dtype)
     other = torch.float32 if dtype == torch.bfloat16 else torch.bfloat16
-    with pytest.raises(RuntimeError, match="a contiguous row of the weight's dtype"):
-        row_kernels.linear_row(torch.randn(8).to(other), weight)
-    with pytest.raises(RuntimeError, match="one row of 8"):
-        row_kernels.linear_row(torch.randn(2, 8).to(dtype), weight)
+    with pytest.raises(RuntimeError, match="contiguous rows of the weight's dtype"):
+        row_kernels.linear_rows(torch.randn(8).to(other), weight)
+    with pytest.raises(RuntimeError, match="rows of 8"):
+        row_kernels.linear_rows(torch.randn(2, 7).to(dtype), weight)
+
+
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+@pytest.mark.parametrize("batch", [2, 5, 8])
+def test_each_row_of_a_batch_gets_the_bits_it_gets_alone(dtype, batch) -> None:
+    """A batch's decoding step and each of its rows on its own: the same products, norms and prompt attention to
+    the bit (widths with a tail past the blocks of 16, a bias, grouped-query prompt heads)."""
+    generator = torch.Generator().manual_seed(batch)
+    layer = nn.Linear(83, 37, bias=True).to(dtype)
+    x = torch.randn(batch, 1, 83, generator=generator).to(dtype)
+    norm = torch.randn(83, generator=generator).to(dtype)
+    q = torch.randn(batch, 4, 16, generator=generator).to(dtype)
+    k, v = torch.randn(2, 4, 5, 16, generator=generator).to(dtype)
+    gates = torch.randn(4, generator=generator)
+    with torch.no_grad():
+        together = (
+            row_kernels.linear_rows(x, layer.weight, layer.bias),
+            row_kernels.rms_norm_rows(x, norm, 1e-6),
+            row_kernels.prompt_attention_rows(q, k, v, gates, 0.25),
+        )
+        alone = [
+            (
+                row_kernels.linear_rows(x[b], layer.weight, layer.bias),
+                row_kernels.rms_norm_rows(x[b], norm, 1e-6),
+                row_kernels.prompt_attention_rows(q[b : b + 1], k, v, gates, 0.25)[0],
+            )
+            for b in range(batch)
+        ]
+    for b, row in enumerate(alone):
+        for whole, single in zip(together, row, strict=True):
+            assert torch.equal(whole[b], single)
+    torch.testing.assert_close(together[0], F.linear(x, layer.weight, layer.bias), rtol=2e-2, atol=2e-2)
 
 
 @pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
@@ -129,7 +162,7 @@ def test_rms_norm_of_a_row_is_llama_rms_norm(dtype, tolerance, width) -> None:
     with torch.no_grad():
         norm.weight.copy_(torch.randn(width, generator=generator))
         row = (3 * torch.randn(width, generator=generator)).to(dtype)
-        got, expected = row_kernels.rms_norm_row(row, norm.weight, norm.variance_epsilon), norm(row)
+        got, expected = row_kernels.rms_norm_rows(row, norm.weight, norm.variance_epsilon), norm(row)
     assert got.dtype == dtype and got.shape == (width,)
     torch.testing.assert_close(got, expected, rtol=tolerance, atol=tolerance)
 
@@ -148,7 +181,7 @@ def test_the_prompt_attention_of_a_row_is_the_adapters(dtype, tolerance) -> None
         heads, head_dim = lm.config.num_attention_heads, attention.head_dim
         q = torch.randn(1, heads, 1, head_dim, generator=generator).to(dtype)
         expected = adapter.prompt_attention(attention, 0, q)
-        got = adapter.prompt_attention(attention, 0, q, single_row=True)
+        got = adapter.prompt_attention(attention, 0, q, few_rows=True)
     assert got.shape == expected.shape == (1, heads, 1, head_dim) and got.dtype == dtype
     assert not torch.equal(expected, torch.zeros_like(expected))
     torch.testing.assert_close(got, expected, rtol=tolerance, atol=tolerance)

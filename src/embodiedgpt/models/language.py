@@ -175,17 +175,19 @@ class PrefixAdapter(nn.Module):
         index: int,
         q: torch.Tensor,
         keys_values: tuple[torch.Tensor, torch.Tensor] | None = None,
-        single_row: bool = False,
+        few_rows: bool = False,
     ) -> torch.Tensor:
         """tanh(gate) * softmax(Q K_p^T / sqrt(d)) V_p for the rotated queries (B, H, S, d) -> (B, H, S, d), before
         `o_proj` (models/lean_llama.py adds it to the attention's output there); `keys_values`: the layer's
-        `prompt_keys_values`, when the caller has them. A single query row without autograd (`single_row`, a
-        decoding step) goes through one kernel call where the row kernels build (models/row_kernels.py)."""
+        `prompt_keys_values`, when the caller has them. A few query rows without autograd (`few_rows`: a decoding
+        step, a short prompt) go through one kernel call where the row kernels build (models/row_kernels.py)."""
         k, v = keys_values or self.prompt_keys_values(attention, index, q.dtype, q.shape[1])  # (H, n, d) each
-        if single_row and row_kernels.available() and not torch.compiler.is_compiling():
+        if few_rows and row_kernels.available() and not torch.compiler.is_compiling():
+            batch, heads, length, head_dim = q.shape
+            rows = q.transpose(1, 2).reshape(batch * length, heads, head_dim)
             gates = self.gates[index].float()  # tanh'd in fp32 and rounded to q's dtype, as below
-            out = row_kernels.prompt_attention_row(q.reshape(q.shape[1], -1), k, v, gates, attention.scaling)
-            return out.view(q.shape)
+            out = row_kernels.prompt_attention_rows(rows, k, v, gates, attention.scaling)
+            return out.view(batch, length, heads, head_dim).transpose(1, 2)
         scores = torch.matmul(q, k.transpose(-1, -2)) * attention.scaling  # (B, H, S, n)
         probs = torch.softmax(scores.float(), dim=-1).to(q.dtype)
         gate = torch.tanh(self.gates[index]).to(q.dtype).view(1, -1, 1, 1)

@@ -134,11 +134,11 @@ def _lean_applies(kwargs: dict[str, Any]) -> bool:
     return kwargs.get("cache_position") is None and ((length == 1 and past > 0) or (past == 0 and length >= 1))
 
 
-def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm, mv: bool = False) -> torch.Tensor:
-    """LlamaRMSNorm.forward, without the module call; a single row (`mv`, `_single_row_mv`) in one kernel call where
-    the kernels build (eager: a compiled step fuses these operations itself)."""
-    if mv and hidden.dtype == norm.weight.dtype and row_kernels.available() and not torch.compiler.is_compiling():
-        return row_kernels.rms_norm_row(hidden.reshape(-1), norm.weight, norm.variance_epsilon).view(hidden.shape)
+def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm, few_rows: bool = False) -> torch.Tensor:
+    """LlamaRMSNorm.forward, without the module call; a few rows (`_few_rows`) in one kernel call where the kernels
+    build (eager: a compiled step fuses these operations itself)."""
+    if few_rows and hidden.dtype == norm.weight.dtype and row_kernels.available() and not torch.compiler.is_compiling():
+        return row_kernels.rms_norm_rows(hidden, norm.weight, norm.variance_epsilon)
     x = hidden.float()
     x = x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + norm.variance_epsilon)
     return norm.weight * x.to(hidden.dtype)
@@ -147,25 +147,29 @@ def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm, mv: bool = False) -> torch.Te
 # A CPU without bf16 units (no AMX, no AVX512-BF16) multiplies one bf16 row by a large matrix 1.4-1.9x faster
 # through torch.mv than through F.linear, and small ones 0.4-0.8x as fast (benchmarks/bench_paper_decode.py,
 # README): without our AVX2 kernels (models/row_kernels.py), a single row goes through mv there from about a
-# million weights on. Where they build, every single row goes through them, bf16 or fp32: 1.0-2.7x F.linear at
-# every size measured, from 256 x 256 (bf16) and 40 x 64 (fp32) to 4096 x 4096.
+# million weights on. Where they build, a pass of up to FEW_ROWS rows (a decoding step of a batch of that many, a
+# short prompt) goes through them, bf16 or fp32: every product, norm and prompt attention in one call each.
 MV_MIN_WEIGHTS = 1 << 20
+FEW_ROWS = 8
 
 
-def _single_row_mv(hidden: torch.Tensor) -> bool:
-    """Whether this step's one row of activations goes through a matrix-vector product: bf16 ones for large
-    matrices where the CPU has no bf16 units, fp32 ones where the AVX2 kernels build."""
-    if hidden.shape[0] * hidden.shape[1] != 1 or hidden.device.type != "cpu":
+def _few_rows(hidden: torch.Tensor) -> bool:
+    """Whether this pass's rows of activations (B, S, D) go through the row kernels: up to FEW_ROWS of them, fp32,
+    or bf16 where the CPU has no bf16 units; without the kernels, a single bf16 row through torch.mv there."""
+    rows = hidden.shape[0] * hidden.shape[1]
+    if rows > FEW_ROWS or hidden.device.type != "cpu":
         return False
     if hidden.dtype == torch.float32:
         return row_kernels.available()
-    return hidden.dtype == torch.bfloat16 and bf16_products.cpu_without_bf16_units()
+    if hidden.dtype != torch.bfloat16 or not bf16_products.cpu_without_bf16_units():
+        return False
+    return row_kernels.available() or rows == 1
 
 
-def _linear(x: torch.Tensor, layer: nn.Linear, mv: bool = False) -> torch.Tensor:
-    if mv and row_kernels.available():
-        return row_kernels.linear_row(x, layer.weight, layer.bias)
-    if mv and layer.weight.numel() >= MV_MIN_WEIGHTS:
+def _linear(x: torch.Tensor, layer: nn.Linear, few_rows: bool = False) -> torch.Tensor:
+    if few_rows and row_kernels.available():
+        return row_kernels.linear_rows(x, layer.weight, layer.bias)
+    if few_rows and layer.weight.numel() >= MV_MIN_WEIGHTS:  # one bf16 row (`_few_rows`)
         out = torch.mv(layer.weight, x.reshape(-1)).view(*x.shape[:-1], -1)
         return out if layer.bias is None else out + layer.bias
     return F.linear(x, layer.weight, layer.bias)
@@ -303,7 +307,7 @@ def lean_forward(
         position_ids = torch.arange(past, past + length, device=hidden.device).expand(batch, -1)
     cos, sin = rotary_factors(model, hidden, position_ids)
     mask, causal = _attention_mask(attention_mask, length)
-    mv = _single_row_mv(hidden)
+    few_rows = _few_rows(hidden)
 
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
         if cache is not None:
@@ -312,9 +316,9 @@ def lean_forward(
 
     with bf16_products_in_fp32(bf16_on_cpu(hidden) and batch * length >= MIN_ROWS):  # acts only without bf16 units
         for index, layer in enumerate(model.model.layers):
-            hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, mv)
-        hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm, mv)
-        logits = _linear(hidden, model.lm_head, mv)
+            hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, few_rows)
+        hidden = _rms(hidden[:, -logits_to_keep:] if logits_to_keep else hidden, model.model.norm, few_rows)
+        logits = _linear(hidden, model.lm_head, few_rows)
     return CausalLMOutputWithPast(logits=logits, cache=cache)
 
 
@@ -328,38 +332,38 @@ def decoder_layer(
     hidden: torch.Tensor,
     rotary: tuple[torch.Tensor, torch.Tensor],
     attend: Attend,
-    mv: bool,
+    few_rows: bool,
     prompt_keys_values: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
     at: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Decoder layer `index` over `hidden` (B, S, D) with the adapter's prompt attention joined before `o_proj`;
     `attend(layer index, q, k, v, scale)` (rotated (B, H, Q, d) queries, (B, Hkv, S, d) keys and values) gives the
-    attention's output and keeps the keys and values where the caller's cache wants them; `mv`: single rows
-    through torch.mv (`_single_row_mv`). `prompt_keys_values`, one pair per adapted layer, saves the adapter's
+    attention's output and keeps the keys and values where the caller's cache wants them; `few_rows`: the rows
+    through the row kernels (`_few_rows`). `prompt_keys_values`, one pair per adapted layer, saves the adapter's
     cache lookup (a compiled step cannot trace it). With `at` (B, Q) positions, the queries, `o_proj` and the MLP
     run there alone (the keys and values everywhere) and the layer gives (B, Q, D): the last layer of a loss that
     reads a few positions."""
     attention, mlp = layer.self_attn, layer.mlp
     d = attention.head_dim
     cos, sin = rotary  # (B or 1, 1, S, d)
-    normed = _rms(hidden, layer.input_layernorm, mv)
-    k = _heads(_linear(normed, attention.k_proj, mv), d)  # (B, Hkv, S, d)
-    v = _heads(_linear(normed, attention.v_proj, mv), d)
+    normed = _rms(hidden, layer.input_layernorm, few_rows)
+    k = _heads(_linear(normed, attention.k_proj, few_rows), d)  # (B, Hkv, S, d)
+    v = _heads(_linear(normed, attention.v_proj, few_rows), d)
     k = _rotated(k, cos, sin)
     if at is not None:
         hidden, normed = (_take(t, at, dim=1) for t in (hidden, normed))
         cos, sin = (_take(t.expand(len(at), -1, -1, -1), at, dim=2) for t in (cos, sin))
-    q = _heads(_linear(normed, attention.q_proj, mv), d)  # (B, H, Q, d)
+    q = _heads(_linear(normed, attention.q_proj, few_rows), d)  # (B, H, Q, d)
     q = _rotated(q, cos, sin)
     out = attend(index, q, k, v, attention.scaling)
     if adapter is not None and adapter.enabled and index >= adapter.first_layer:
         prompt = index - adapter.first_layer
         given = prompt_keys_values[prompt] if prompt_keys_values is not None else None
-        out = out + adapter.prompt_attention(attention, prompt, q, given, single_row=mv)
-    hidden = hidden + _linear(out.transpose(1, 2).flatten(2), attention.o_proj, mv)
-    normed = _rms(hidden, layer.post_attention_layernorm, mv)
-    gated = mlp.act_fn(_linear(normed, mlp.gate_proj, mv)) * _linear(normed, mlp.up_proj, mv)
-    return hidden + _linear(gated, mlp.down_proj, mv)
+        out = out + adapter.prompt_attention(attention, prompt, q, given, few_rows=few_rows)
+    hidden = hidden + _linear(out.transpose(1, 2).flatten(2), attention.o_proj, few_rows)
+    normed = _rms(hidden, layer.post_attention_layernorm, few_rows)
+    gated = mlp.act_fn(_linear(normed, mlp.gate_proj, few_rows)) * _linear(normed, mlp.up_proj, few_rows)
+    return hidden + _linear(gated, mlp.down_proj, few_rows)
 
 
 def rotary_factors(

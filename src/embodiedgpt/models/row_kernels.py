@@ -84,61 +84,77 @@ static inline void rows_times(const Weight* W, int64_t width, const float* x, co
     y[r] = sum;
   }
 }
-// All rows, in groups of ROWS over the threads (the last rows one at a time).
+// All rows of W times each of `inputs` rows x (inputs, width) into y (inputs, rows): W in groups of ROWS rows over
+// the threads (the last rows one at a time), each group times every input in turn, so that a group is read from
+// memory once and from the core's cache for the inputs after the first. Every input's products are those of
+// multiplying it alone: a row of a batch gets the same bits as the same row on its own.
 template <typename Weight>
-static void matrix_rows(const Weight* W, int64_t rows, int64_t width, const float* x, const float* body_x, float* y) {
+static void matrix_rows(const Weight* W, int64_t rows, int64_t width, int64_t inputs, const float* x,
+                        const float* body_x, float* y) {
   const int64_t groups = (rows + ROWS - 1) / ROWS;
   at::parallel_for(0, groups, 8, [&](int64_t begin, int64_t end) {
     for (int64_t g = begin; g < end; ++g) {
       const int64_t first = ROWS * g, count = std::min<int64_t>(ROWS, rows - first);
-      if (count == ROWS) {
-        rows_times<ROWS>(W + first * width, width, x, body_x, y + first);
-      } else {
-        for (int64_t r = first; r < first + count; ++r) rows_times<1>(W + r * width, width, x, body_x, y + r);
+      for (int64_t m = 0; m < inputs; ++m) {
+        const float *xm = x + m * width, *bm = body_x + m * width;
+        float* ym = y + m * rows + first;
+        if (count == ROWS) {
+          rows_times<ROWS>(W + first * width, width, xm, bm, ym);
+        } else {
+          for (int64_t r = 0; r < count; ++r) rows_times<1>(W + (first + r) * width, width, xm, bm, ym + r);
+        }
       }
     }
   });
 }
-// F.linear of one row: x (..., I) holding one row, weight (O, I), bias (O,) or none, all bf16 or all fp32 -> (..., O)
-// in that dtype: the products summed in fp32 and rounded to the dtype, then the bias added (and rounded), as a bf16
+// F.linear of a few rows: x (..., I), weight (O, I), bias (O,) or none, all bf16 or all fp32 -> (..., O) in that
+// dtype: the products summed in fp32 and rounded to the dtype, then the bias added (and rounded), as a bf16
 // F.linear without bias, then `+ bias`, rounds.
-torch::Tensor linear_row(torch::Tensor x, torch::Tensor weight, c10::optional<torch::Tensor> bias) {
+torch::Tensor linear_rows(torch::Tensor x, torch::Tensor weight, c10::optional<torch::Tensor> bias) {
   const auto dtype = weight.scalar_type();
-  TORCH_CHECK(x.is_cpu() && weight.is_cpu() && (!bias || bias->is_cpu()), "linear_row: CPU tensors");
-  TORCH_CHECK(dtype == at::kBFloat16 || dtype == at::kFloat, "linear_row: bf16 or fp32 weights, got ", dtype);
-  TORCH_CHECK(weight.dim() == 2 && weight.is_contiguous(), "linear_row: a contiguous (O, I) weight");
-  TORCH_CHECK(x.scalar_type() == dtype && x.is_contiguous(), "linear_row: a contiguous row of the weight's dtype");
+  TORCH_CHECK(x.is_cpu() && weight.is_cpu() && (!bias || bias->is_cpu()), "linear_rows: CPU tensors");
+  TORCH_CHECK(dtype == at::kBFloat16 || dtype == at::kFloat, "linear_rows: bf16 or fp32 weights, got ", dtype);
+  TORCH_CHECK(weight.dim() == 2 && weight.is_contiguous(), "linear_rows: a contiguous (O, I) weight");
+  TORCH_CHECK(x.scalar_type() == dtype && x.is_contiguous(), "linear_rows: contiguous rows of the weight's dtype");
   const int64_t rows = weight.size(0), width = weight.size(1);
-  TORCH_CHECK(x.dim() >= 1 && x.size(-1) == width && x.numel() == width, "linear_row: one row of ", width);
+  TORCH_CHECK(x.dim() >= 1 && x.size(-1) == width, "linear_rows: rows of ", width, ", got ", x.sizes());
+  const int64_t inputs = x.numel() / width;
   std::vector<int64_t> shape = x.sizes().vec();
   shape.back() = rows;
   auto out = torch::empty(shape, x.options());
   if (dtype == at::kFloat) {
-    const float* row = x.data_ptr<float>();
+    const float* in = x.data_ptr<float>();
     float* y = out.data_ptr<float>();
-    matrix_rows(weight.data_ptr<float>(), rows, width, row, row, y);
+    matrix_rows(weight.data_ptr<float>(), rows, width, inputs, in, in, y);
     if (bias) {
       const float* b = bias->contiguous().data_ptr<float>();
-      for (int64_t r = 0; r < rows; ++r) y[r] += b[r];
+      for (int64_t m = 0; m < inputs; ++m)
+        for (int64_t r = 0; r < rows; ++r) y[m * rows + r] += b[r];
     }
     return out;
   }
   using B = at::BFloat16;
   const B* bits = x.data_ptr<B>();
-  std::vector<float> row(width), split(width), sums(rows);  // split: each block of 16 columns, evens then odds
-  for (int64_t i = 0; i < width; ++i) row[i] = float(bits[i]);
-  for (int64_t i = 0; i + 16 <= width; i += 16)
-    for (int j = 0; j < 8; ++j) { split[i + j] = row[i + 2 * j]; split[i + 8 + j] = row[i + 2 * j + 1]; }
-  matrix_rows(reinterpret_cast<const uint16_t*>(weight.data_ptr<B>()), rows, width, row.data(), split.data(),
+  const int64_t count = inputs * width;
+  // split: each block of 16 columns of a row, its evens then its odds (the bf16 weights' order in `sixteen`)
+  std::vector<float> in(count), split(count), sums(inputs * rows);
+  for (int64_t i = 0; i < count; ++i) in[i] = float(bits[i]);
+  for (int64_t m = 0; m < inputs; ++m) {
+    const float* row = in.data() + m * width;
+    float* to = split.data() + m * width;
+    for (int64_t i = 0; i + 16 <= width; i += 16)
+      for (int j = 0; j < 8; ++j) { to[i + j] = row[i + 2 * j]; to[i + 8 + j] = row[i + 2 * j + 1]; }
+  }
+  matrix_rows(reinterpret_cast<const uint16_t*>(weight.data_ptr<B>()), rows, width, inputs, in.data(), split.data(),
               sums.data());
   B* y = out.data_ptr<B>();
   const B* b = bias ? bias->contiguous().data_ptr<B>() : nullptr;
-  for (int64_t r = 0; r < rows; ++r) y[r] = b ? B(float(B(sums[r])) + float(b[r])) : B(sums[r]);
+  for (int64_t i = 0; i < inputs * rows; ++i) y[i] = b ? B(float(B(sums[i])) + float(b[i % rows])) : B(sums[i]);
   return out;
 }
-// LlamaRMSNorm of one row (I,) with its weight (I,), both bf16 or both fp32, in one pass instead of a decoding
-// step's eight tensor operations: the mean square summed in fp32, the row times rsqrt(mean + eps) in fp32, then
-// (bf16: rounded to bf16, as LlamaRMSNorm rounds before it scales) times the weight.
+// LlamaRMSNorm of a few rows (..., I) with the weight (I,), both bf16 or both fp32, in one pass instead of eight
+// tensor operations: each row's mean square summed in fp32, the row times rsqrt(mean + eps) in fp32, then (bf16:
+// rounded to bf16, as LlamaRMSNorm rounds before it scales) times the weight.
 template <typename T>
 static void rms_norm(const T* x, const T* w, int64_t n, double eps, T* y) {
   float squares = 0.f;
@@ -146,21 +162,26 @@ static void rms_norm(const T* x, const T* w, int64_t n, double eps, T* y) {
   const float scale = 1.f / std::sqrt(squares / float(n) + float(eps));
   for (int64_t i = 0; i < n; ++i) y[i] = T(float(w[i]) * float(T(float(x[i]) * scale)));
 }
-torch::Tensor rms_norm_row(torch::Tensor row, torch::Tensor weight, double eps) {
-  TORCH_CHECK(row.is_cpu() && weight.is_cpu(), "rms_norm_row: CPU tensors");
-  TORCH_CHECK(row.dim() == 1 && row.is_contiguous() && weight.dim() == 1 && weight.is_contiguous());
-  TORCH_CHECK(row.size(0) == weight.size(0) && row.scalar_type() == weight.scalar_type());
-  auto out = torch::empty_like(row);
-  if (row.scalar_type() == at::kFloat) {
-    rms_norm(row.data_ptr<float>(), weight.data_ptr<float>(), row.size(0), eps, out.data_ptr<float>());
-  } else {
-    TORCH_CHECK(row.scalar_type() == at::kBFloat16);
-    using B = at::BFloat16;
-    rms_norm(row.data_ptr<B>(), weight.data_ptr<B>(), row.size(0), eps, out.data_ptr<B>());
+torch::Tensor rms_norm_rows(torch::Tensor x, torch::Tensor weight, double eps) {
+  TORCH_CHECK(x.is_cpu() && weight.is_cpu(), "rms_norm_rows: CPU tensors");
+  TORCH_CHECK(weight.dim() == 1 && x.dim() >= 1 && x.size(-1) == weight.size(0),
+              "rms_norm_rows: rows of the weight's width");
+  TORCH_CHECK(x.scalar_type() == weight.scalar_type(), "rms_norm_rows: rows of the weight's dtype");
+  x = x.contiguous(), weight = weight.contiguous();
+  auto out = torch::empty_like(x);
+  const int64_t n = weight.size(0), inputs = x.numel() / n;
+  for (int64_t m = 0; m < inputs; ++m) {
+    if (x.scalar_type() == at::kFloat) {
+      rms_norm(x.data_ptr<float>() + m * n, weight.data_ptr<float>(), n, eps, out.data_ptr<float>() + m * n);
+    } else {
+      TORCH_CHECK(x.scalar_type() == at::kBFloat16, "rms_norm_rows: bf16 or fp32");
+      using B = at::BFloat16;
+      rms_norm(x.data_ptr<B>() + m * n, weight.data_ptr<B>(), n, eps, out.data_ptr<B>() + m * n);
+    }
   }
   return out;
 }
-// The prefix adapter's gated prompt attention for one query row: q (H, d), the prompts' keys and values (H, n, d),
+// The prefix adapter's gated prompt attention of one query row: q (H, d), the prompts' keys and values (H, n, d),
 // of one dtype, bf16 or fp32, and the layer's gates (H,) in fp32 -> tanh(gate) * softmax(q K^T * scale) V (H, d), as
 // PrefixAdapter.prompt_attention computes it (each product summed in fp32 and rounded to the dtype, as a bf16
 // matmul rounds; the softmax in fp32), in one call instead of a decoding step's eleven tensor operations a layer.
@@ -189,24 +210,29 @@ static void prompt_attention(const T* q, const T* k, const T* v, const float* ga
     }
   }
 }
-torch::Tensor prompt_attention_row(torch::Tensor q, torch::Tensor k, torch::Tensor v, torch::Tensor gates,
-                                   double scale) {
-  TORCH_CHECK(q.is_cpu() && k.is_cpu() && v.is_cpu() && gates.is_cpu(), "prompt_attention_row: CPU tensors");
-  TORCH_CHECK(q.dim() == 2 && k.dim() == 3 && v.sizes() == k.sizes() && gates.dim() == 1);
-  TORCH_CHECK(k.size(0) == q.size(0) && k.size(2) == q.size(1) && gates.size(0) == q.size(0));
+torch::Tensor prompt_attention_rows(torch::Tensor q, torch::Tensor k, torch::Tensor v, torch::Tensor gates,
+                                    double scale) {
+  TORCH_CHECK(q.is_cpu() && k.is_cpu() && v.is_cpu() && gates.is_cpu(), "prompt_attention_rows: CPU tensors");
+  TORCH_CHECK(q.dim() == 3 && k.dim() == 3 && v.sizes() == k.sizes() && gates.dim() == 1,
+              "prompt_attention_rows: q (R, H, d), k and v (H, n, d), gates (H,)");
+  TORCH_CHECK(k.size(0) == q.size(1) && k.size(2) == q.size(2) && gates.size(0) == q.size(1),
+              "prompt_attention_rows: q ", q.sizes(), " against k ", k.sizes(), " and gates ", gates.sizes());
   const auto dtype = q.scalar_type();
-  TORCH_CHECK(k.scalar_type() == dtype && v.scalar_type() == dtype && gates.scalar_type() == at::kFloat);
+  TORCH_CHECK(k.scalar_type() == dtype && v.scalar_type() == dtype && gates.scalar_type() == at::kFloat,
+              "prompt_attention_rows: q, k and v of one dtype, the gates in fp32");
   q = q.contiguous(), k = k.contiguous(), v = v.contiguous(), gates = gates.contiguous();
   auto out = torch::empty_like(q);
-  const int64_t heads = q.size(0), n = k.size(1), d = q.size(1);
-  if (dtype == at::kFloat) {
-    prompt_attention(q.data_ptr<float>(), k.data_ptr<float>(), v.data_ptr<float>(), gates.data_ptr<float>(), heads,
-                     n, d, float(scale), out.data_ptr<float>());
-  } else {
-    TORCH_CHECK(dtype == at::kBFloat16);
-    using B = at::BFloat16;
-    prompt_attention(q.data_ptr<B>(), k.data_ptr<B>(), v.data_ptr<B>(), gates.data_ptr<float>(), heads, n, d,
-                     float(scale), out.data_ptr<B>());
+  const int64_t rows = q.size(0), heads = q.size(1), n = k.size(1), d = q.size(2);
+  for (int64_t r = 0; r < rows; ++r) {
+    if (dtype == at::kFloat) {
+      prompt_attention(q.data_ptr<float>() + r * heads * d, k.data_ptr<float>(), v.data_ptr<float>(),
+                       gates.data_ptr<float>(), heads, n, d, float(scale), out.data_ptr<float>() + r * heads * d);
+    } else {
+      TORCH_CHECK(dtype == at::kBFloat16, "prompt_attention_rows: bf16 or fp32");
+      using B = at::BFloat16;
+      prompt_attention(q.data_ptr<B>() + r * heads * d, k.data_ptr<B>(), v.data_ptr<B>(), gates.data_ptr<float>(),
+                       heads, n, d, float(scale), out.data_ptr<B>() + r * heads * d);
+    }
   }
   return out;
 }
@@ -225,7 +251,7 @@ def _extension() -> Any:
         return load_inline(
             "embodiedgpt_row_kernels",
             cpp_sources=SOURCE,
-            functions=["linear_row", "rms_norm_row", "prompt_attention_row"],
+            functions=["linear_rows", "rms_norm_rows", "prompt_attention_rows"],
             extra_cflags=["-O3", "-mavx2", "-mfma", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
         )
@@ -242,11 +268,11 @@ def available() -> bool:
     return _extension() is not None
 
 
-@torch.library.custom_op("embodiedgpt::linear_row", mutates_args=())
+@torch.library.custom_op("embodiedgpt::linear_rows", mutates_args=())
 def _operator(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """The kernels as one of torch's operators, so that a compiled decoding step calls them as one opaque node
     instead of breaking its graph there (eager calls skip it: its dispatch cost 30-140 us a call, measured)."""
-    return _extension().linear_row(x, weight, bias)
+    return _extension().linear_rows(x, weight, bias)
 
 
 @_operator.register_fake
@@ -254,26 +280,26 @@ def _(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch
     return x.new_empty(*x.shape[:-1], weight.shape[0])
 
 
-def linear_row(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """F.linear(x, weight, bias) of one row x (..., I) -> (..., O), all bf16 or all fp32, the products summed in fp32
-    (call only where `available()`)."""
-    linear = _operator if torch.compiler.is_compiling() else _extension().linear_row
+def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """F.linear(x, weight, bias) of a few rows x (..., I) -> (..., O), all bf16 or all fp32, the products summed in
+    fp32, each row's the same bits as on its own (call only where `available()`)."""
+    linear = _operator if torch.compiler.is_compiling() else _extension().linear_rows
     return linear(x.contiguous(), weight.contiguous(), bias)
 
 
-def rms_norm_row(row: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor:
-    """LlamaRMSNorm of one row (I,) with its weight (I,) of the same dtype, bf16 or fp32, in one call (eager only:
-    a compiled step fuses the torch operations itself; call only where `available()`)."""
-    return _extension().rms_norm_row(row.contiguous(), weight.contiguous(), eps)
+def rms_norm_rows(x: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor:
+    """LlamaRMSNorm of a few rows x (..., I) with its weight (I,) of the same dtype, bf16 or fp32, in one call (eager
+    only: a compiled step fuses the torch operations itself; call only where `available()`)."""
+    return _extension().rms_norm_rows(x, weight, eps)
 
 
-def prompt_attention_row(
+def prompt_attention_rows(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, gates: torch.Tensor, scale: float
 ) -> torch.Tensor:
-    """The adapter's gated prompt attention of one query row: q (H, d) and the prompts' keys and values (H, n, d) of
-    one dtype, bf16 or fp32, the layer's gates (H,) in fp32 before their tanh -> (H, d) in q's dtype (eager only,
-    where `available()`)."""
-    return _extension().prompt_attention_row(q, k, v, gates, scale)
+    """The adapter's gated prompt attention of a few query rows: q (R, H, d) and the prompts' keys and values (H, n,
+    d) of one dtype, bf16 or fp32, the layer's gates (H,) in fp32 before their tanh -> (R, H, d) in q's dtype (eager
+    only, where `available()`)."""
+    return _extension().prompt_attention_rows(q, k, v, gates, scale)
 
 
-__all__ = ["available", "linear_row", "prompt_attention_row", "rms_norm_row"]
+__all__ = ["available", "linear_rows", "prompt_attention_rows", "rms_norm_rows"]

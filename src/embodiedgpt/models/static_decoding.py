@@ -25,10 +25,10 @@ from transformers import DynamicCache, LlamaForCausalLM
 from transformers.cache_utils import DynamicLayer
 
 from embodiedgpt.models.lean_llama import (
+    _few_rows,
     _growable,
     _linear,
     _rms,
-    _single_row_mv,
     attention,
     buffers_with_room,
     decoder_layer,
@@ -66,11 +66,11 @@ def _step(
     key_mask: torch.Tensor,
     buffers: list[tuple[torch.Tensor, torch.Tensor]],
     prompt_keys_values: list[tuple[torch.Tensor, torch.Tensor]] | None,
-    mv: bool,
+    few_rows: bool,
 ) -> torch.Tensor:
     """One token per row (B, 1, D) at `positions` (B, 1) -> logits (B, 1, V); each layer's keys and values are
     written into its buffers at `write_at` (1,), and attention reads the buffers whole where `key_mask` (B, 1, 1,
-    capacity) is True; `mv` as in `decoder_layer` (decided outside: the compiled graph cannot ask the CPU)."""
+    capacity) is True; `few_rows` as in `decoder_layer` (decided outside: the compiled graph cannot ask the CPU)."""
     cos, sin = rotary_factors(model, hidden, positions)
 
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
@@ -80,8 +80,8 @@ def _step(
         return attention(q, keys, values, scale, key_mask)
 
     for index, layer in enumerate(model.model.layers):
-        hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, mv, prompt_keys_values)
-    return _linear(_rms(hidden, model.model.norm), model.lm_head, mv)
+        hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, few_rows, prompt_keys_values)
+    return _linear(_rms(hidden, model.model.norm), model.lm_head, few_rows)
 
 
 def static_step(
@@ -121,7 +121,7 @@ def static_step(
         heads = model.config.num_attention_heads
         prompt_keys_values = [adapter.prompt_keys_values(a, i, hidden.dtype, heads) for i, a in enumerate(attentions)]
     step = _compiled_step(model, adapter)
-    logits = step(hidden, position_ids, write_at, key_mask, buffers, prompt_keys_values, _single_row_mv(hidden))
+    logits = step(hidden, position_ids, write_at, key_mask, buffers, prompt_keys_values, _few_rows(hidden))
     for layer, pair in zip(plain, buffers, strict=True):
         hold(layer, pair, end)
     return logits
