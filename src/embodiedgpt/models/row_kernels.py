@@ -1,4 +1,5 @@
-"""One row times a large bf16 or fp32 matrix on x86 CPUs: small AVX2 kernels of our own, for decoding steps.
+"""A decoding step's few rows on x86 CPUs: small AVX2 kernels of our own for its products, norms and prompt
+attention.
 
 Decoding at paper size multiplies one row by every weight matrix at every token, so it should run at the memory's
 speed. On a CPU without AMX or AVX512-BF16 it does not: PyTorch's bf16 matrix-vector product widens each weight to
@@ -9,9 +10,12 @@ it, which widened four rows by shuffles, in two runs taking turns), then the res
 product is: the same values up to the order of summation. One fp32 row fares no better through PyTorch: F.linear
 on it read the demo preset's 29 decoding matrices at 14-18 GB/s (its own many-row kernels at one row), the fp32
 kernel here, the same loop without the widening, at 40 GB/s (1.5-2.7x F.linear on every shape from 40 x 64 to
-4096 x 4096, one run). Both are compiled with the host's C++ compiler at first use (torch.utils.cpp_extension,
-cached on disk); where that fails, or off x86, `available()` is False and callers keep torch.mv (bf16) or
-F.linear (fp32).
+4096 x 4096, one run). At the demo's sizes a step is bound by dispatch instead, some 400 small tensor operations of
+3-7 us each: so LlamaRMSNorm and the adapter's prompt attention of a row are one call each here too (eight and
+eleven operations before), with the roundings of the operations they replace. Up to a few rows (a batch's step)
+share each call, every row getting the bits it gets alone. All are compiled with the host's C++ compiler at first
+use (torch.utils.cpp_extension, cached on disk); where that fails, or off x86, `available()` is False and callers
+keep torch's operations (torch.mv for a single bf16 row).
 """
 
 from __future__ import annotations
