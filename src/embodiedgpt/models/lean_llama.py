@@ -167,9 +167,10 @@ def _few_rows(hidden: torch.Tensor) -> bool:
 
 
 def _linear(x: torch.Tensor, layer: nn.Linear, few_rows: bool = False) -> torch.Tensor:
+    few_rows = few_rows and x.dtype == layer.weight.dtype  # mixed dtypes: F.linear (and its error), as before
     if few_rows and row_kernels.available():
         return row_kernels.linear_rows(x, layer.weight, layer.bias)
-    if few_rows and layer.weight.numel() >= MV_MIN_WEIGHTS:  # one bf16 row (`_few_rows`)
+    if few_rows and x.numel() == x.shape[-1] and layer.weight.numel() >= MV_MIN_WEIGHTS:  # one bf16 row, no kernels
         out = torch.mv(layer.weight, x.reshape(-1)).view(*x.shape[:-1], -1)
         return out if layer.bias is None else out + layer.bias
     return F.linear(x, layer.weight, layer.bias)
