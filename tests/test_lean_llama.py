@@ -227,7 +227,8 @@ def test_single_bf16_rows_through_mv_give_the_same_logits(monkeypatch):
     model = _model().to(torch.bfloat16)
     lm = model.language_model
     embeds, _ = _prompt(model, 1, 6, False)
-    assert lean_llama._few_rows(embeds[:, :1].bfloat16()) and not lean_llama._few_rows(embeds[:, :2].bfloat16())
+    with torch.no_grad():
+        assert lean_llama._few_rows(embeds[:, :1].bfloat16()) and not lean_llama._few_rows(embeds[:, :2].bfloat16())
     logits = {}
     with torch.inference_mode():
         for path in ("mv", "linear"):
@@ -256,7 +257,9 @@ def test_single_fp32_rows_through_the_kernel_give_f_linear_logits_and_tokens(mon
     model = _model()
     lm = model.language_model
     embeds, mask = _prompt(model, 1, lean_llama.FEW_ROWS + 1, False)
-    assert lean_llama._few_rows(embeds[:, : lean_llama.FEW_ROWS]) and not lean_llama._few_rows(embeds)
+    with torch.no_grad():
+        assert lean_llama._few_rows(embeds[:, : lean_llama.FEW_ROWS]) and not lean_llama._few_rows(embeds)
+    assert not lean_llama._few_rows(embeds[:, :1])  # under autograd: the kernels have no backward
     calls = _counting_kernel(monkeypatch)
     outputs = {}
     with torch.inference_mode(), lean_llama.lean_inference(lm, model.adapter):

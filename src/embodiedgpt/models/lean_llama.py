@@ -155,9 +155,10 @@ FEW_ROWS = 8
 
 def _few_rows(hidden: torch.Tensor) -> bool:
     """Whether this pass's rows of activations (B, S, D) go through the row kernels: up to FEW_ROWS of them, fp32,
-    or bf16 where the CPU has no bf16 units; without the kernels, a single bf16 row through torch.mv there."""
+    or bf16 where the CPU has no bf16 units, without autograd (the kernels have no backward); without the kernels,
+    a single bf16 row through torch.mv there."""
     rows = hidden.shape[0] * hidden.shape[1]
-    if rows > FEW_ROWS or hidden.device.type != "cpu":
+    if rows > FEW_ROWS or hidden.device.type != "cpu" or torch.is_grad_enabled():
         return False
     if hidden.dtype == torch.float32:
         return row_kernels.available()
