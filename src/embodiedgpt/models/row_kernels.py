@@ -160,44 +160,46 @@ torch::Tensor linear_rows(torch::Tensor x, torch::Tensor weight, c10::optional<t
 // tensor operations: each row's mean square summed in fp32, the row times rsqrt(mean + eps) in fp32, then (bf16:
 // rounded to bf16, as LlamaRMSNorm rounds before it scales) times the weight.
 template <typename T>
-static void rms_norm(const T* x, const T* w, int64_t n, double eps, T* y) {
-  float squares = 0.f;
-  for (int64_t i = 0; i < n; ++i) squares += float(x[i]) * float(x[i]);
-  const float scale = 1.f / std::sqrt(squares / float(n) + float(eps));
-  for (int64_t i = 0; i < n; ++i) y[i] = T(float(w[i]) * float(T(float(x[i]) * scale)));
+static void rms_norm(const T* x, const T* w, int64_t inputs, int64_t n, double eps, T* y) {
+  for (int64_t m = 0; m < inputs; ++m, x += n, y += n) {
+    float squares = 0.f;
+    for (int64_t i = 0; i < n; ++i) squares += float(x[i]) * float(x[i]);
+    const float scale = 1.f / std::sqrt(squares / float(n) + float(eps));
+    for (int64_t i = 0; i < n; ++i) y[i] = T(float(w[i]) * float(T(float(x[i]) * scale)));
+  }
 }
 torch::Tensor rms_norm_rows(torch::Tensor x, torch::Tensor weight, double eps) {
   TORCH_CHECK(x.is_cpu() && weight.is_cpu(), "rms_norm_rows: CPU tensors");
   TORCH_CHECK(weight.dim() == 1 && x.dim() >= 1 && x.size(-1) == weight.size(0),
               "rms_norm_rows: rows of the weight's width");
-  TORCH_CHECK(x.scalar_type() == weight.scalar_type(), "rms_norm_rows: rows of the weight's dtype");
+  const auto dtype = x.scalar_type();
+  TORCH_CHECK(weight.scalar_type() == dtype, "rms_norm_rows: rows of the weight's dtype");
+  TORCH_CHECK(dtype == at::kFloat || dtype == at::kBFloat16, "rms_norm_rows: bf16 or fp32");
   x = x.contiguous(), weight = weight.contiguous();
   auto out = torch::empty_like(x);
   const int64_t n = weight.size(0), inputs = x.numel() / n;
-  for (int64_t m = 0; m < inputs; ++m) {
-    if (x.scalar_type() == at::kFloat) {
-      rms_norm(x.data_ptr<float>() + m * n, weight.data_ptr<float>(), n, eps, out.data_ptr<float>() + m * n);
-    } else {
-      TORCH_CHECK(x.scalar_type() == at::kBFloat16, "rms_norm_rows: bf16 or fp32");
-      using B = at::BFloat16;
-      rms_norm(x.data_ptr<B>() + m * n, weight.data_ptr<B>(), n, eps, out.data_ptr<B>() + m * n);
-    }
+  if (dtype == at::kFloat) {
+    rms_norm(x.data_ptr<float>(), weight.data_ptr<float>(), inputs, n, eps, out.data_ptr<float>());
+  } else {
+    using B = at::BFloat16;
+    rms_norm(x.data_ptr<B>(), weight.data_ptr<B>(), inputs, n, eps, out.data_ptr<B>());
   }
   return out;
 }
-// The prefix adapter's gated prompt attention of one query row: q (H, d), the prompts' keys and values (H, n, d),
-// of one dtype, bf16 or fp32, and the layer's gates (H,) in fp32 -> tanh(gate) * softmax(q K^T * scale) V (H, d), as
+// The prefix adapter's gated prompt attention of query rows: q (R, H, d), the prompts' keys and values (H, n, d),
+// of one dtype, bf16 or fp32, and the layer's gates (H,) in fp32 -> tanh(gate) * softmax(q K^T * scale) V (R, H, d), as
 // PrefixAdapter.prompt_attention computes it (each product summed in fp32 and rounded to the dtype, as a bf16
 // matmul rounds; the softmax in fp32), in one call instead of a decoding step's eleven tensor operations a layer.
 template <typename T>
-static void prompt_attention(const T* q, const T* k, const T* v, const float* gates, int64_t heads, int64_t n,
-                             int64_t d, float scale, T* out) {
+static void prompt_attention(const T* q, const T* k, const T* v, const float* gates, int64_t rows, int64_t heads,
+                             int64_t n, int64_t d, float scale, T* out) {
   std::vector<float> probs(n);
-  for (int64_t h = 0; h < heads; ++h) {
+  for (int64_t h = 0; h < heads * rows; ++h) {  // (row, head) pairs; the keys and values are the head's
+    const int64_t head = h % heads;
     const T* qh = q + h * d;
     float top = -INFINITY;
     for (int64_t j = 0; j < n; ++j) {
-      const T* kj = k + (h * n + j) * d;
+      const T* kj = k + (head * n + j) * d;
       float dot = 0.f;
       for (int64_t i = 0; i < d; ++i) dot += float(qh[i]) * float(kj[i]);
       probs[j] = float(T(float(T(dot)) * scale));
@@ -206,10 +208,10 @@ static void prompt_attention(const T* q, const T* k, const T* v, const float* ga
     float sum = 0.f;
     for (int64_t j = 0; j < n; ++j) sum += probs[j] = std::exp(probs[j] - top);
     for (int64_t j = 0; j < n; ++j) probs[j] = float(T(probs[j] / sum));
-    const float gate = float(T(std::tanh(gates[h])));  // tanh in fp32, then rounded: tanh(gate).to(q.dtype)
+    const float gate = float(T(std::tanh(gates[head])));  // tanh in fp32, then rounded: tanh(gate).to(q.dtype)
     for (int64_t i = 0; i < d; ++i) {
       float acc = 0.f;
-      for (int64_t j = 0; j < n; ++j) acc += probs[j] * float(v[(h * n + j) * d + i]);
+      for (int64_t j = 0; j < n; ++j) acc += probs[j] * float(v[(head * n + j) * d + i]);
       out[h * d + i] = T(gate * float(T(acc)));
     }
   }
@@ -224,19 +226,17 @@ torch::Tensor prompt_attention_rows(torch::Tensor q, torch::Tensor k, torch::Ten
   const auto dtype = q.scalar_type();
   TORCH_CHECK(k.scalar_type() == dtype && v.scalar_type() == dtype && gates.scalar_type() == at::kFloat,
               "prompt_attention_rows: q, k and v of one dtype, the gates in fp32");
+  TORCH_CHECK(dtype == at::kFloat || dtype == at::kBFloat16, "prompt_attention_rows: bf16 or fp32");
   q = q.contiguous(), k = k.contiguous(), v = v.contiguous(), gates = gates.contiguous();
   auto out = torch::empty_like(q);
   const int64_t rows = q.size(0), heads = q.size(1), n = k.size(1), d = q.size(2);
-  for (int64_t r = 0; r < rows; ++r) {
-    if (dtype == at::kFloat) {
-      prompt_attention(q.data_ptr<float>() + r * heads * d, k.data_ptr<float>(), v.data_ptr<float>(),
-                       gates.data_ptr<float>(), heads, n, d, float(scale), out.data_ptr<float>() + r * heads * d);
-    } else {
-      TORCH_CHECK(dtype == at::kBFloat16, "prompt_attention_rows: bf16 or fp32");
-      using B = at::BFloat16;
-      prompt_attention(q.data_ptr<B>() + r * heads * d, k.data_ptr<B>(), v.data_ptr<B>(), gates.data_ptr<float>(),
-                       heads, n, d, float(scale), out.data_ptr<B>() + r * heads * d);
-    }
+  if (dtype == at::kFloat) {
+    prompt_attention(q.data_ptr<float>(), k.data_ptr<float>(), v.data_ptr<float>(), gates.data_ptr<float>(), rows,
+                     heads, n, d, float(scale), out.data_ptr<float>());
+  } else {
+    using B = at::BFloat16;
+    prompt_attention(q.data_ptr<B>(), k.data_ptr<B>(), v.data_ptr<B>(), gates.data_ptr<float>(), rows, heads, n, d,
+                     float(scale), out.data_ptr<B>());
   }
   return out;
 }
