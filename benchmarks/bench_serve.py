@@ -48,11 +48,13 @@ def serve(model: str, policy: str, port: int, max_batch: int, http: str = "auto"
     import torch
     import uvicorn
 
+    from embodiedgpt.heap import retain_freed_memory
     from embodiedgpt.serving.actions import ActionServer
     from embodiedgpt.serving.app import create_app
     from embodiedgpt.serving.engine import Engine
 
     torch.set_num_threads(1)  # the clients need the other core
+    retain_freed_memory()  # as `embodiedgpt serve` does (EMBODIEDGPT_RETAIN_FREED_MEMORY=0: glibc's own)
     engine = Engine.from_folder(model, max_batch=max_batch, max_waiting=64)
     app = create_app(engine, actions=ActionServer(engine, policy, max_batch=max_batch, queue_size=256))
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="error", http=http)
@@ -84,6 +86,7 @@ def _client(url: str, index: int, endpoint: str, seconds: float, ready: Any, res
                        {"type": "image_url", "image_url": {"url": _png_url(image)}}]  # fmt: skip
             path = "/v1/chat/completions"
             body: dict = {"model": "model", "messages": [{"role": "user", "content": content}], "max_tokens": 24}
+            client.post(path, json=body).raise_for_status()  # unclocked: a first reply loads (or builds) the kernels
         else:
             from embodiedgpt.serving.inputs import array_to_json  # torch with it: seconds a process
 

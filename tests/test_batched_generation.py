@@ -8,7 +8,15 @@ import threading
 import pytest
 import torch
 
-from embodiedgpt.inference import GenerationOptions, Visual, generate_batch, generate_from_inputs, prepare_inputs
+from embodiedgpt.inference import (
+    GenerationOptions,
+    Visual,
+    _padded,
+    generate_batch,
+    generate_from_inputs,
+    prepare_inputs,
+)
+from embodiedgpt.models import lean_llama
 from embodiedgpt.processing.processor import Message
 from embodiedgpt.serving.engine import Engine
 
@@ -43,6 +51,40 @@ def test_a_padded_batch_gives_each_request_its_one_at_a_time_reply(model, open_g
     text_only = prepare_inputs(model.processor, [Message("human", "Hi")], None)
     with pytest.raises(ValueError, match="the same inputs"):
         generate_batch(model, [prepared[0], text_only], [GenerationOptions()] * 2)
+
+
+def test_a_batch_runs_its_system_prompt_once_and_pads_after_it(model, open_gates, monkeypatch):
+    """Requests begin with the same system prompt: the batch is padded after it (not on the left), and the prompt
+    pass runs it once, for one row; each reply is still its one-at-a-time reply, padded or not."""
+    open_gates(model)
+    prepared = _prepared(model)
+    system = _padded(model.processor, prepared)
+    first_image = int((prepared[0]["input_ids"][0] == model.processor.image_token_id).nonzero()[0])
+    shared = model._shared_prefix(system["input_ids"], system["attention_mask"])
+    assert shared == first_image > 8  # the whole system prompt, up to the image
+    width = system["input_ids"].shape[1]
+    for row, alone in zip(system["input_ids"], prepared, strict=True):
+        own = alone["input_ids"][0]
+        gap = width - len(own)
+        assert torch.equal(row[:shared], own[:shared]) and torch.equal(row[shared + gap :], own[shared:])
+        assert (row[shared : shared + gap] == model.processor.tokenizer.pad_token_id).all()
+    passes = []
+    lean = lean_llama.lean_forward
+
+    def counting(*args, **kwargs):
+        tokens = kwargs.get("input_ids")
+        passes.append(tuple((tokens if tokens is not None else kwargs["inputs_embeds"]).shape))
+        return lean(*args, **kwargs)
+
+    monkeypatch.setattr(lean_llama, "lean_forward", counting)
+    options = [GenerationOptions(max_new_tokens=6)] * 2
+    for pair in (prepared[:2], [prepared[1], prepared[1]]):  # padded; of one length (no padding after a cache)
+        alone = [generate_from_inputs(model, p, o) for p, o in zip(pair, options, strict=True)]
+        passes.clear()
+        assert generate_batch(model, pair, options) == alone
+        assert passes[0][:2] == (1, shared) and passes[1][0] == 2  # the prefix for one row, then the rows' own
+    without = model._shared_prefix(system["input_ids"][:1], system["attention_mask"][:1])
+    assert without == 0  # one row: nothing to share
 
 
 def test_concurrent_requests_share_forward_passes_and_get_their_own_replies(model, open_gates):

@@ -114,6 +114,33 @@ def test_a_prompt_gives_transformers_logits_and_cache(kv_heads, adapter_on, as_i
         assert lean_llama.lean_forward(lm, model.adapter, **prompt, use_cache=False).cache is None
 
 
+@pytest.mark.parametrize("padded", [False, True])
+def test_a_prompt_after_cached_tokens_gives_the_logits_of_the_whole_prompt(padded):
+    """A batch's shared prefix: its tokens run once, for one row, the cache repeated over the rows, then the rows'
+    own tokens (padded after the prefix, or not at all: several new tokens after a cache need a mask of their
+    own, SDPA's is_causal aligning them with the first keys) give the logits of the whole prompt in one pass."""
+    model = _model(2)
+    lm = model.language_model
+    embeds, mask = _prompt(model, 2, 9, False)
+    embeds[1, :4] = embeds[0, :4]  # the shared tokens
+    if padded:
+        mask[0, 4:6] = 0  # the first row's own tokens are two fewer: padding after the prefix
+    position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
+    own = mask[:, 4:].bool()
+    with torch.inference_mode():
+        expected = lm(inputs_embeds=embeds, attention_mask=mask, position_ids=position).logits[:, 4:]
+        cache = DynamicCache(config=lm.config)
+        lean_llama.lean_forward(lm, model.adapter, inputs_embeds=embeds[:1, :4], position_ids=position[:1, :4],
+                                cache=cache)  # fmt: skip
+        cache.batch_repeat_interleave(2)
+        got = lean_llama.lean_forward(
+            lm, model.adapter, inputs_embeds=embeds[:, 4:], attention_mask=mask, position_ids=position[:, 4:],
+            cache=cache,
+        ).logits  # fmt: skip
+    assert cache.get_seq_length() == 9
+    torch.testing.assert_close(got[own], expected[own], rtol=1e-5, atol=1e-5)
+
+
 @pytest.fixture
 def lean_lengths(monkeypatch):
     """The sequence length of every call that took the lean path."""

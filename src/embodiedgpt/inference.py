@@ -175,9 +175,10 @@ def generate_batch(
     options: list[GenerationOptions],
 ) -> list[Reply]:
     """Greedy replies to several prepared requests (`prepare_inputs`, one conversation each, the same visual
-    shape and stop strings) in shared forward passes: prompts left-padded into one batch, decoded to the longest
-    `max_new_tokens`, and each row cut where its own generation would have ended (its end token, a stop string, or
-    its own token limit), so every reply equals its `generate_from_inputs`."""
+    shape and stop strings) in shared forward passes: prompts padded into one batch after the system prompt they
+    share (which the prompt pass then runs once, for one row), decoded to the longest `max_new_tokens`, and each
+    row cut where its own generation would have ended (its end token, a stop string, or its own token limit), so
+    every reply equals its `generate_from_inputs`."""
     processor = model.processor
     assert processor is not None
     if len({batchable(o) for o in options}) != 1 or batchable(options[0]) is None:
@@ -219,27 +220,45 @@ def _stop_criteria(tokenizer: Any, stops: tuple[str, ...]) -> Any:
 
 
 def _padded(processor: EmbodiedGPTProcessor, prepared: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-    """One-conversation inputs as one batch: prompts padded on the left (as for generation), the former's text on
-    the right (its mask says where), visual inputs stacked."""
+    """One-conversation inputs as one batch: prompts padded after the text they all begin with (the system prompt:
+    left padding where they share none), so that generation computes that text once for the batch (`decode`'s
+    shared prefix; the positions count valid tokens only, so each row's are its own), the former's text on the
+    right (its mask says where), visual inputs stacked."""
     keys = {frozenset(p) for p in prepared}
     shapes = {tuple(p["pixel_values"].shape) for p in prepared if "pixel_values" in p}
     if len(keys) != 1 or len(shapes) > 1:
         raise ValueError("a batch needs requests with the same inputs: all with a visual of one shape, or none")
 
-    def pad(key: str, fill: int, left: bool) -> torch.Tensor:
+    def pad(key: str, fill: int, at: int | None) -> torch.Tensor:
+        """Rows padded to one width at column `at` (None: on the right)."""
         width = max(p[key].shape[1] for p in prepared)
         rows = [p[key] for p in prepared]
-        gaps = [(width - r.shape[1], 0) if left else (0, width - r.shape[1]) for r in rows]
-        return torch.cat([torch.nn.functional.pad(r, gap, value=fill) for r, gap in zip(rows, gaps, strict=True)])
+        return torch.cat(
+            [torch.cat([r[:, :at], r.new_full((1, width - r.shape[1]), fill), r[:, at:]], dim=1) for r in rows]
+            if at is not None
+            else [torch.nn.functional.pad(r, (0, width - r.shape[1]), value=fill) for r in rows]
+        )
 
-    batch = {"input_ids": pad("input_ids", processor.tokenizer.pad_token_id, True),
-             "attention_mask": pad("attention_mask", 0, True)}  # fmt: skip
+    shared = _common_text(processor, [p["input_ids"] for p in prepared], [p["attention_mask"] for p in prepared])
+    batch = {"input_ids": pad("input_ids", processor.tokenizer.pad_token_id, shared),
+             "attention_mask": pad("attention_mask", 0, shared)}  # fmt: skip
     if "pixel_values" in prepared[0]:
         batch["pixel_values"] = torch.cat([p["pixel_values"] for p in prepared])
     if "former_input_ids" in prepared[0]:
-        batch["former_input_ids"] = pad("former_input_ids", processor.former_tokenizer.pad_token_id, False)
-        batch["former_attention_mask"] = pad("former_attention_mask", 0, False)
+        batch["former_input_ids"] = pad("former_input_ids", processor.former_tokenizer.pad_token_id, None)
+        batch["former_attention_mask"] = pad("former_attention_mask", 0, None)
     return batch
+
+
+def _common_text(processor: EmbodiedGPTProcessor, ids: list[torch.Tensor], masks: list[torch.Tensor]) -> int:
+    """How many leading tokens every prompt (1, S) has in common, valid and before any visual placeholder; each
+    row keeps at least its last token as its own (the logits of the first new token come from there)."""
+    width = min(r.shape[1] for r in ids) - 1
+    first = ids[0][0, :width]
+    same = torch.stack([(r[0, :width] == first) & m[0, :width].bool() for r, m in zip(ids, masks, strict=True)])
+    same = same.all(0) & (first != processor.image_token_id) & (first != processor.video_token_id)
+    breaks = (~same).nonzero()
+    return int(breaks[0]) if len(breaks) else max(width, 0)
 
 
 @torch.no_grad()

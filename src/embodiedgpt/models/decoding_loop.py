@@ -70,10 +70,13 @@ def decode(
     stop_strings: Sequence[str] | None = None,
     tokenizer: Any = None,
     streamer: Any = None,
+    shared: int = 0,
 ) -> torch.Tensor:
-    """New token ids (B, <= max_new_tokens) after the prompt `inputs_embeds` (B, S, D), left-padded where
-    `attention_mask` (B, S) is 0. `processors` turn each step's float32 logits into scores (the caller's, then the
-    sampling warpers); rows that have ended get `pad_token_id` until every row has."""
+    """New token ids (B, <= max_new_tokens) after the prompt `inputs_embeds` (B, S, D), padded where
+    `attention_mask` (B, S) is 0 (on the left, or after the shared tokens). `processors` turn each step's float32
+    logits into scores (the caller's, then the sampling warpers); rows that have ended get `pad_token_id` until
+    every row has. `shared`: the leading tokens are the same in every row (and not padding), so the prompt pass
+    runs them once, for one row, and repeats their keys and values over the batch (a batch's system prompt)."""
     batch = inputs_embeds.shape[0]
     device = inputs_embeds.device
     criteria = StoppingCriteriaList()
@@ -88,9 +91,13 @@ def decode(
     mask = attention_mask
     position = (mask.long().cumsum(-1) - 1).masked_fill(mask == 0, 0)
     cache = DynamicCache(config=model.config)
+    if shared:
+        prefix = inputs_embeds[:1, :shared]
+        model(inputs_embeds=prefix, position_ids=position[:1, :shared], cache=cache, use_cache=True, logits_to_keep=1)
+        cache.batch_repeat_interleave(batch)
     outputs = model(
-        inputs_embeds=inputs_embeds, attention_mask=mask, position_ids=position, cache=cache,
-        use_cache=True, logits_to_keep=1,
+        inputs_embeds=inputs_embeds[:, shared:], attention_mask=mask, position_ids=position[:, shared:],
+        cache=cache, use_cache=True, logits_to_keep=1,
     )  # fmt: skip
     position = position[:, -1:]
     for step in range(max_new_tokens):

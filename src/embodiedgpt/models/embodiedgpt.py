@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from embodiedgpt.processing.processor import EmbodiedGPTProcessor
 
 CONFIG_NAME = "config.json"
-SHARED_PREFIX_MIN = 8  # tokens: a shorter prefix common to a training batch's rows is not worth a pass of its own
+SHARED_PREFIX_MIN = 8  # tokens: a shorter prefix common to a batch's rows is not worth a pass of its own
 
 
 class FiniteLogits(LogitsProcessor):
@@ -272,18 +272,21 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         logits = llm.lm_head(hidden[:, :-1][predicting])
         return nn.functional.cross_entropy(logits.float(), targets[predicting], reduction="sum")
 
-    def _shared_prefix(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None, labels: torch.Tensor) -> int:
-        """How many leading tokens the loss may run once for the whole batch: the same text in every row, before
-        any visual prompt, padding or labelled token (0 when that is under SHARED_PREFIX_MIN tokens or for one
-        row)."""
+    def _shared_prefix(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None, labels: torch.Tensor | None = None
+    ) -> int:
+        """How many leading tokens a pass may run once for the whole batch: the same text in every row, before any
+        visual prompt, padding or labelled token, and before the last position (whose logits are each row's own)
+        (0 when that is under SHARED_PREFIX_MIN tokens or for one row)."""
         if input_ids.shape[0] < 2:
             return 0
         plain = (input_ids == input_ids[:1]).all(0) & ~self._placeholder_mask(input_ids).any(0)
         if attention_mask is not None:
             plain &= attention_mask.bool().all(0)
-        labelled = (labels != -100).any(0).nonzero()
-        limit = int(labelled[0]) - 1 if len(labelled) else input_ids.shape[1] - 1  # the prediction of the first
-        # labelled token comes from the position before it, which must be the rows' own
+        limit = input_ids.shape[1] - 1
+        if labels is not None and bool((labels != -100).any()):
+            limit = int((labels != -100).any(0).nonzero()[0]) - 1  # the prediction of the first
+        # labelled token (or of the first new one) comes from the position before it, which must be the rows' own
         breaks = (~plain).nonzero()
         shared = min(int(breaks[0]) if len(breaks) else input_ids.shape[1], limit)
         return shared if shared >= SHARED_PREFIX_MIN else 0
@@ -342,7 +345,8 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
                 warpers = sampling_warpers(temperature, top_p, top_k) if do_sample else []
                 processors = LogitsProcessorList([*kwargs["logits_processor"], *warpers])
                 same = {name: kwargs[name] for name in _DECODE_ARGUMENTS if name in kwargs}
-                return decode(self.language_model, embeds, attention_mask, processors=processors, **same)
+                shared = self._shared_prefix(input_ids, attention_mask)
+                return decode(self.language_model, embeds, attention_mask, processors=processors, shared=shared, **same)
             return self.language_model.generate(inputs_embeds=embeds, attention_mask=attention_mask, **kwargs)
 
     def _own_decoding_loop(self, kwargs: dict[str, Any]) -> bool:

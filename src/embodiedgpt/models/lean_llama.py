@@ -244,15 +244,21 @@ def _prefix_views(layer: DynamicLayer, buffers: tuple[torch.Tensor, torch.Tensor
     )
 
 
-def _attention_mask(attention_mask: torch.Tensor | None, length: int) -> tuple[torch.Tensor | None, bool]:
-    """(SDPA's boolean mask or None, is_causal) for `length` new tokens; a padded prompt is on an empty cache."""
+def _attention_mask(
+    attention_mask: torch.Tensor | None, length: int, past: int, device: torch.device
+) -> tuple[torch.Tensor | None, bool]:
+    """(SDPA's boolean mask or None, is_causal) for `length` new tokens after `past` cached ones (SDPA's is_causal
+    aligns the queries with the first keys, so several new tokens after a cache get a mask of their own)."""
     padded = attention_mask is not None and not bool(attention_mask.all())
-    if not padded:
+    if not padded and (length == 1 or past == 0):
         return None, length > 1
-    valid = attention_mask.bool()  # type: ignore[union-attr]  # (B, T)
+    if attention_mask is None:
+        attention_mask = torch.ones(1, past + length, dtype=torch.bool, device=device)
+    valid = attention_mask.bool()
     if length == 1:
-        return valid[:, None, None, :], False  # a decoding step's left padding
-    return causal_mask(torch.arange(length, device=valid.device).expand(len(valid), -1), valid), False
+        return valid[:, None, None, :], False  # a decoding step's padding
+    queries = torch.arange(past, past + length, device=device).expand(len(valid), -1)
+    return causal_mask(queries, valid), False
 
 
 def causal_mask(queries: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -308,7 +314,7 @@ def lean_forward(
     if position_ids is None:
         position_ids = torch.arange(past, past + length, device=hidden.device).expand(batch, -1)
     cos, sin = rotary_factors(model, hidden, position_ids)
-    mask, causal = _attention_mask(attention_mask, length)
+    mask, causal = _attention_mask(attention_mask, length, past, hidden.device)
     few_rows = _few_rows(hidden)
 
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:

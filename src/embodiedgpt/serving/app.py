@@ -145,7 +145,7 @@ def create_app(
         return error_response(500, f"internal error ({type(error).__name__}); the server's log has it as {reference}",
                               "server_error")  # fmt: skip
 
-    def authorised(request: Request) -> None:
+    async def authorised(request: Request) -> None:  # async: a header check needs no worker thread
         if token is None:
             return
         given = request.headers.get("authorization", "")
@@ -224,8 +224,8 @@ def create_app(
     def _choice(delta: dict[str, Any], finish: str | None = None) -> list[dict[str, Any]]:
         return [{"index": 0, "delta": delta, "logprobs": None, "finish_reason": finish}]
 
-    @app.post("/v1/chat/completions", dependencies=guarded)
-    def chat(body: ChatRequest) -> Any:
+    @app.post("/v1/chat/completions", dependencies=guarded, response_model=None)  # no response validation (a
+    def chat(body: ChatRequest) -> Any:  # worker thread's turn per reply): the body is built here, in OpenAI's shape
         _check_model(body.model)
         request_id = f"chatcmpl-{uuid.uuid4().hex[:24]}"
         place = ExitStack()
@@ -235,7 +235,7 @@ def create_app(
             if not body.stream:
                 with place:
                     reply = engine.reply(given.conversation, given.visual, given.options, given.system)
-                return _completion(reply, request_id)
+                return JSONResponse(_completion(reply, request_id))  # plain JSON: no jsonable_encoder walk
             pieces = engine.stream(given.conversation, given.visual, given.options, given.system)
         except BaseException:
             place.close()
