@@ -82,7 +82,8 @@ def test_a_batch_runs_its_system_prompt_once_and_pads_after_it(model, open_gates
         alone = [generate_from_inputs(model, p, o) for p, o in zip(pair, options, strict=True)]
         passes.clear()
         assert generate_batch(model, pair, options) == alone
-        assert passes[0][:2] == (1, shared) and passes[1][0] == 2  # the prefix for one row, then the rows' own
+        assert passes[0][:2] == (1, shared) and passes[1][0] == 2 and passes[1][1] > 1  # the prefix for one row,
+        # then the rows' own tokens in one lean pass
     without = model._shared_prefix(system["input_ids"][:1], system["attention_mask"][:1])
     assert without == 0  # one row: nothing to share
 

@@ -214,11 +214,11 @@ def test_everything_else_is_transformers_own(lean_lengths):
             lm.train()
             lm(inputs_embeds=embeds[:1])  # attention dropout, in training mode
             lm.eval()
-            lm(input_ids=torch.tensor([[5, 6]]), cache=cache)  # two tokens on a filled cache
             assert lean_lengths == []
+            lm(input_ids=torch.tensor([[5, 6]]), cache=cache)  # two tokens on a filled cache (a batch's own tokens)
             lm(input_ids=torch.tensor([[5]]), past_key_values=cache)  # a step, by the argument's old name
             lm(inputs_embeds=embeds[1:])  # an unpadded prompt
-    assert lean_lengths == [1, 5] and "forward" not in vars(lm)
+    assert lean_lengths == [2, 1, 5] and "forward" not in vars(lm)
 
 
 def test_a_sharded_llama_is_left_to_transformers():

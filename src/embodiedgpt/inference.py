@@ -253,12 +253,12 @@ def _padded(processor: EmbodiedGPTProcessor, prepared: list[dict[str, torch.Tens
 def _common_text(processor: EmbodiedGPTProcessor, ids: list[torch.Tensor], masks: list[torch.Tensor]) -> int:
     """How many leading tokens every prompt (1, S) has in common, valid and before any visual placeholder; each
     row keeps at least its last token as its own (the logits of the first new token come from there)."""
-    width = min(r.shape[1] for r in ids) - 1
+    width = max(min(r.shape[1] for r in ids) - 1, 0)
     first = ids[0][0, :width]
     same = torch.stack([(r[0, :width] == first) & m[0, :width].bool() for r, m in zip(ids, masks, strict=True)])
     same = same.all(0) & (first != processor.image_token_id) & (first != processor.video_token_id)
     breaks = (~same).nonzero()
-    return int(breaks[0]) if len(breaks) else max(width, 0)
+    return int(breaks[0]) if len(breaks) else width
 
 
 @torch.no_grad()

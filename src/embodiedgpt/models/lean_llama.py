@@ -110,8 +110,8 @@ def lean_inference(
 
 
 def _lean_applies(kwargs: dict[str, Any]) -> bool:
-    """A decoding step (one token per row on a filled DynamicCache) or a prompt on an empty one (or on none),
-    without gradients, labels or extra outputs."""
+    """Tokens on a DynamicCache, empty or not (a prompt, a decoding step, a batch's own tokens after its shared
+    prefix), or on none, without gradients, labels or extra outputs."""
     ids, embeds = kwargs.get("input_ids"), kwargs.get("inputs_embeds")
     cache = kwargs.get("cache", kwargs.get("past_key_values"))
     mask, keep = kwargs.get("attention_mask"), kwargs.get("logits_to_keep", 0)
@@ -131,7 +131,7 @@ def _lean_applies(kwargs: dict[str, Any]) -> bool:
     past = cache.get_seq_length() if cache is not None else 0
     if mask is not None and (mask.dim() != 2 or mask.shape[1] != past + length):
         return False
-    return kwargs.get("cache_position") is None and ((length == 1 and past > 0) or (past == 0 and length >= 1))
+    return kwargs.get("cache_position") is None and length >= 1
 
 
 def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm, few_rows: bool = False) -> torch.Tensor:
