@@ -5,7 +5,8 @@
 The server runs in its own process on loopback (uvicorn); each client is a process of its own (`--client-threads`:
 a thread of this process) with its own HTTP connection (and session) and image, sending json-numpy images (chat: a
 PNG data URL) at the demo's 112 px for `--seconds`; requests per second count the requests completed over the time
-from the start to the last completion.
+from the start to the last completion. Both servers live at once and are measured in turns (`--rounds`): the
+table gives each one's medians, and each round's ratio is of two measurements seconds apart.
 Run: python benchmarks/bench_serve.py [--endpoint chat]
 """
 
@@ -17,6 +18,7 @@ import io
 import multiprocessing as mp
 import queue
 import socket
+import statistics
 import tempfile
 import threading
 import time
@@ -126,9 +128,25 @@ def measure(
     return len(done) / (max(t for _, t in done) - start), 1000 * p50, 1000 * p99
 
 
+def start_server(model: Path, policy: Path, max_batch: int, http: str) -> tuple[Any, str]:
+    """A server process on a free port, once it answers /healthz: (process, url)."""
+    port = free_port()
+    process = mp.get_context("spawn").Process(target=serve, args=(str(model), str(policy), port, max_batch, http))
+    process.start()
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(600):
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                break
+        except httpx.TransportError:
+            time.sleep(0.1)
+    return process, url
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--seconds", type=float, default=6.0)
+    parser.add_argument("--seconds", type=float, default=4.0, help="of each measurement")
+    parser.add_argument("--rounds", type=int, default=4, help="measurements of each server, in turns")
     parser.add_argument("--clients", help="concurrent clients, comma-separated (default 1,4,16; chat 1,8)")
     parser.add_argument("--endpoint", choices=["act", "chat"], default="act")
     parser.add_argument(
@@ -138,39 +156,37 @@ def main() -> None:
     parser.add_argument("--client-threads", action="store_true", help="clients as threads of one process")
     args = parser.parse_args()
     counts = [int(c) for c in (args.clients or ("1,8" if args.endpoint == "chat" else "1,4,16")).split(",")]
-    batched = 8 if args.endpoint == "chat" else 16
-    rows = []
+    size = 8 if args.endpoint == "chat" else 16
+    batched = f"batched ({size})"
+    runs: dict[tuple[str, int], list[tuple[float, float, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         model, policy = build(Path(tmp))
-        for label, max_batch in ((f"batched ({batched})", batched), ("unbatched", 1)):
-            port = free_port()
-            arguments = (str(model), str(policy), port, max_batch, args.http)
-            process = mp.get_context("spawn").Process(target=serve, args=arguments)
-            process.start()
-            url = f"http://127.0.0.1:{port}"
-            try:
-                for _ in range(600):
-                    try:
-                        if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                            break
-                    except httpx.TransportError:
-                        time.sleep(0.1)
+        servers = {
+            batched: start_server(model, policy, size, args.http),
+            "unbatched": start_server(model, policy, 1, args.http),
+        }  # both live at once: their measurements take turns, seconds apart, so that the machine's drift
+        # (20-40 % within minutes) meets both alike
+        try:
+            for _ in range(args.rounds):
                 for clients in counts:
-                    rows.append(
-                        (label, clients, *measure(url, clients, args.seconds, args.endpoint, not args.client_threads))
-                    )
-            finally:
+                    for label, (_, url) in servers.items():
+                        measured = measure(url, clients, args.seconds, args.endpoint, not args.client_threads)
+                        runs.setdefault((label, clients), []).append(measured)
+        finally:
+            for process, _ in servers.values():
                 process.terminate()
                 process.join()
     clients_as = "threads of one process" if args.client_threads else "processes"
-    print(f"{args.endpoint}, uvicorn's HTTP parser {args.http}, clients as {clients_as}:")
-    print("| server | clients | requests/s | p50 (ms) | p99 (ms) |\n|---|---:|---:|---:|---:|")
-    for label, clients, rate, p50, p99 in rows:
+    rounds = f"{args.rounds} rounds in turns"
+    print(f"{args.endpoint}, uvicorn's HTTP parser {args.http}, clients as {clients_as}, {rounds}:")
+    print("| server | clients | requests/s (median) | p50 (ms) | p99 (ms) |\n|---|---:|---:|---:|---:|")
+    for (label, clients), measured in runs.items():
+        rate, p50, p99 = (statistics.median(m[i] for m in measured) for i in range(3))
         print(f"| {label} | {clients} | {rate:.1f} | {p50:.1f} | {p99:.1f} |")
-    unbatched = {c: r for label, c, r, _, _ in rows if label == "unbatched"}
-    for label, clients, rate, _, _ in rows:
-        if label != "unbatched":
-            print(f"batched / unbatched at {clients} clients: {rate / unbatched[clients]:.2f}x requests/s")
+    for clients in counts:
+        ratios = [b[0] / u[0] for b, u in zip(runs[(batched, clients)], runs[("unbatched", clients)], strict=True)]
+        each = ", ".join(f"{r:.2f}x" for r in ratios)
+        print(f"batched / unbatched at {clients} clients: rounds {each}; median {statistics.median(ratios):.2f}x")
 
 
 if __name__ == "__main__":
