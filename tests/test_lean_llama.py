@@ -128,7 +128,8 @@ def test_a_prompt_after_cached_tokens_gives_the_logits_of_the_whole_prompt(padde
     position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
     own = mask[:, 4:].bool()
     with torch.inference_mode():
-        expected = lm(inputs_embeds=embeds, attention_mask=mask, position_ids=position).logits[:, 4:]
+        whole = lm(inputs_embeds=embeds, attention_mask=mask, position_ids=position, use_cache=True)
+        expected = whole.logits[:, 4:]
         cache = DynamicCache(config=lm.config)
         lean_llama.lean_forward(lm, model.adapter, inputs_embeds=embeds[:1, :4], position_ids=position[:1, :4],
                                 cache=cache)  # fmt: skip
@@ -139,6 +140,10 @@ def test_a_prompt_after_cached_tokens_gives_the_logits_of_the_whole_prompt(padde
         ).logits  # fmt: skip
     assert cache.get_seq_length() == 9
     torch.testing.assert_close(got[own], expected[own], rtol=1e-5, atol=1e-5)
+    valid = mask.bool()
+    for mine, reference in zip(cache.layers, whole.past_key_values.layers, strict=True):  # the repeated prefix too
+        torch.testing.assert_close(mine.keys.transpose(1, 2)[valid], reference.keys.transpose(1, 2)[valid])
+        torch.testing.assert_close(mine.values.transpose(1, 2)[valid], reference.values.transpose(1, 2)[valid])
 
 
 @pytest.fixture
