@@ -16,6 +16,7 @@ import torch
 from safetensors.torch import load_file
 
 from embodiedgpt.cli import main
+from embodiedgpt.data import examples as examples_module
 from embodiedgpt.data.examples import ExampleError
 from embodiedgpt.models import embodiedgpt as embodiedgpt_module
 from embodiedgpt.training import trainer as trainer_module
@@ -263,3 +264,20 @@ def test_training_batches_are_collated_in_the_data_thread_and_validation_inputs_
     assert validation and all(validation)
     assert len(validation) == len(trainer.val_inputs)  # once, for the validations at steps 2 and 4 alike
     assert len(result.history["val"]) == 2
+
+
+def test_the_frame_cache_decodes_each_file_once_and_trains_the_same(world, tmp_path, monkeypatch):
+    """Later epochs read the kept frames: the same losses to the bit, each image decoded once with the cache on."""
+    decode, decoded = examples_module._decode, []
+
+    def counting(record, num_frames):
+        decoded.append(record.image)
+        return decode(record, num_frames)
+
+    monkeypatch.setattr(examples_module, "_decode", counting)
+    settings = {"stage": 1, "data": [world["1"]], "steps": 8, "eval_every": 100, "save_every": 100}
+    kept = Trainer(_config(world, tmp_path / "kept", **settings), progress=False).run()
+    reads_kept, decoded[:] = list(decoded), []
+    fresh = Trainer(_config(world, tmp_path / "fresh", frame_cache_mib=0, **settings), progress=False).run()
+    assert _losses(kept) == _losses(fresh)
+    assert len(reads_kept) == len(set(reads_kept)) < len(decoded)  # 32 examples of fewer files

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 
+from embodiedgpt.data.frame_cache import FrameCache
 from embodiedgpt.data.records import Record, TarMember
 from embodiedgpt.processing.processor import PLACEHOLDER, EmbodiedGPTProcessor, Message, instruction
 from embodiedgpt.processing.prompts import (
@@ -114,8 +115,22 @@ def _image(source: Path | TarMember, where: str) -> np.ndarray:
         raise ExampleError(f"{where}: cannot read image {source.name} in {source.shard}: {error}") from error
 
 
-def load_frames(record: Record, num_frames: int) -> tuple[torch.Tensor, Modality] | None:
-    """(T, 3, H, W) uint8 (T = 1 for an image), or None for a text-only record."""
+def load_frames(
+    record: Record, num_frames: int, cache: FrameCache | None = None
+) -> tuple[torch.Tensor, Modality] | None:
+    """(T, 3, H, W) uint8 (T = 1 for an image), or None for a text-only record; from `cache` when it holds them
+    (the tensor is then shared: read it, never write to it)."""
+    key = FrameCache.key(record, num_frames)
+    kept = cache.get(key) if cache is not None and key is not None else None
+    if kept is not None:
+        return kept, "video" if record.video is not None else "image"
+    loaded = _decode(record, num_frames)
+    if cache is not None and key is not None and loaded is not None:
+        cache.offer(key, loaded[0])
+    return loaded
+
+
+def _decode(record: Record, num_frames: int) -> tuple[torch.Tensor, Modality] | None:
     try:
         if record.video is not None:
             frames, modality = read_video(record.video, num_frames), "video"
@@ -159,15 +174,17 @@ def encode_example(
     augmentation: Augmentation | None,
     seed: int,
     former_only: float = 0.0,
+    cache: FrameCache | None = None,
 ) -> Example:
     """One record -> token ids with answer-only labels and its pixels; `augmentation` None for validation.
     A question of the record's own (not a caption or plan prompt) goes to the Embodied-former alone with
-    probability `former_only`, drawn from (`seed`, `index`) apart from the augmentation's draws."""
+    probability `former_only`, drawn from (`seed`, `index`) apart from the augmentation's draws. `cache` keeps
+    decoded images and clips for the next read of the same file."""
     conversation = conversation_for(record, index)
     former_text = instruction(conversation)
     asks = record.conversation[0].role == "human" and bool(former_text)  # a question of the record's own
     hidden = asks and former_only > 0 and np.random.default_rng([seed, index, 3]).random() < former_only
-    loaded = load_frames(record, processor.num_frames)
+    loaded = load_frames(record, processor.num_frames, cache)
     pixels, modality = None, None
     if loaded is not None:
         frames, modality = loaded

@@ -50,6 +50,7 @@ class TrainConfig(Config):
     strategy: str = "ddp"  # with several processes: "ddp" (whole model per rank) or "fsdp" (sharded, e.g. 7B)
     inflate_video_patch: bool = True  # stage 3: inflate the Conv3D from the 2D patch weights, unless it was trained
     extra_trainable: list[str] = field(default_factory=list)  # module prefixes trained beyond the stage's own
+    frame_cache_mib: int = 2048  # decoded images / clips kept for later epochs, per process (0: decode every read)
     lean_loss: bool = True  # the answer loss through models/lean_training.py (false: full logits, as before)
 
     def problems(self) -> list[str]:
@@ -59,7 +60,8 @@ class TrainConfig(Config):
         if self.init is not None and self.model:
             problems.append("model overrides apply to a fresh preset; a model from init keeps its saved config")
         counts = ("steps", "batch_size", "micro_batch_size", "save_every", "keep_last", "log_every", "eval_every")
-        problems += at_least(self, 1, *counts) + at_least(self, 0, "max_grad_norm", "val_max_examples")
+        problems += at_least(self, 1, *counts)
+        problems += at_least(self, 0, "max_grad_norm", "val_max_examples", "frame_cache_mib")
         problems += seed_range(self)
         problems += one_of(self, "strategy", ("ddp", "fsdp")) + one_of(self, "on_bad_record", ("raise", "skip"))
         if self.strategy == "fsdp" and self.on_bad_record == "skip":

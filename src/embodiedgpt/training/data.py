@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from embodiedgpt.data.examples import Augmentation, Example, ExampleError, encode_example
+from embodiedgpt.data.frame_cache import FrameCache
 from embodiedgpt.data.mixture import WeightedMixture
 from embodiedgpt.data.records import Record
 from embodiedgpt.data.sources import DataSource
@@ -49,6 +50,7 @@ class StageData:
         val_fraction: float,
         augmentation: Augmentation | None,
         skip_bad_records: bool = False,
+        frame_cache_mib: int = 0,
     ) -> None:
         self.sources = list(sources)
         self.processor = processor
@@ -56,6 +58,7 @@ class StageData:
         self.augmentation = augmentation
         self.skip_bad_records = skip_bad_records
         self.records = records
+        self.frames = FrameCache(frame_cache_mib)
         splits = [split_records(r, val_fraction, seed, i) for i, r in enumerate(self.records)]
         self.train_indices = [train for train, _ in splits]
         self.val_indices = [val for _, val in splits]
@@ -66,7 +69,7 @@ class StageData:
         try:
             return encode_example(
                 record, index, self.processor, augmentation=self.augmentation if augment else None, seed=seed,
-                former_only=self.sources[source].former_only,
+                former_only=self.sources[source].former_only, cache=self.frames,
             )  # fmt: skip
         except ExampleError as error:
             if not self.skip_bad_records:

@@ -131,6 +131,7 @@ class Trainer:
             val_fraction=config.val_fraction,
             augmentation=Augmentation() if config.augment else None,
             skip_bad_records=config.on_bad_record == "skip",
+            frame_cache_mib=config.frame_cache_mib,
         )
         if config.stage == 3 and config.inflate_video_patch and checkpoint is None:
             if model.config.vision.video_patch_trained:
