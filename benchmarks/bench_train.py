@@ -2,7 +2,7 @@
 FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak measured in the same run.
 
     python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32] [--width 768] [--rounds 8]
-        [--turn 3] [--precisions fp32,bf16]
+        [--turn 3] [--precisions fp32,bf16] [--data-bound]
 
 `--width N` widens every tower of the preset to hidden size N (feed-forward 4N, heads of 64), the layer counts
 kept: matrices large enough for the matrix units to matter, unlike the demo's 192-256.
@@ -11,6 +11,10 @@ Then whole fp32 iterations of this working tree against the training code that i
 the last commit before its first change, read from this repository's git history): a run of each, in a process of
 its own with that code's package first on the path, both started at once; they take turns of `--turn` steps,
 `--rounds` times, so that the two codes' steps are seconds apart and this machine's drift moves both alike.
+
+`--data-bound` then runs this working tree against itself with every step's batch prepared once and reused
+(the first `REUSED` steps' batches, in turn), in turns the same way: what data preparation still costs the step,
+the most that making it cheaper could give.
 
 FLOPs per step are counted by torch's FlopCounterMode on a real training step (forward and backward of the frozen
 and the trained parts, as they run), not estimated from the parameter count.
@@ -59,13 +63,22 @@ class Turn(TypedDict):
 
 
 WARM_UP_STEPS = 2  # left out of every rate: the first steps allocate and warm the caches
+REUSED = 4  # batches prepared, then reused in turn, by a run that leaves data preparation out (--data-bound)
 # A training run that stops after its warm-up steps and after every `turn` steps, reports those steps on stdout
-# and waits for a line on stdin before it goes on: two such runs take turns step by step.
+# and waits for a line on stdin before it goes on: two such runs take turns step by step. With "reuse" as its
+# third argument, each step takes the batch of step % REUSED, prepared once.
 TAKING_TURNS = f"""
 import json, resource, sys, time
 from embodiedgpt.training.config import TrainConfig
 from embodiedgpt.training.trainer import Trainer
 config, turn = json.loads(sys.argv[1]), int(sys.argv[2])
+if sys.argv[3:] == ["reuse"]:
+    prepared, prepare = {{}}, Trainer._batch_of
+    def reused(self, data, step, processor):
+        if step % {REUSED} not in prepared:
+            prepared[step % {REUSED}] = prepare(self, data, step, processor)
+        return prepared[step % {REUSED}]
+    Trainer._batch_of = reused
 marks, faults = [time.perf_counter()], [0]
 def take_turns(info):
     marks.append(time.perf_counter())
@@ -138,13 +151,18 @@ def sources_at(revision: str, into: Path) -> Path:
     return into / "src"
 
 
-def in_turns(code: dict[str, Path], config: dict, rounds: int, turn: int) -> dict[str, list[Turn]]:
+def in_turns(
+    code: dict[str, Path], config: dict, rounds: int, turn: int, reusing: frozenset[str] = frozenset()
+) -> dict[str, list[Turn]]:
     """Runs of `config` by each package of `code` at once, which take turns of `turn` steps, `rounds` times: a
     turn of one, then of the other, a few seconds apart, so that this machine's drift (20-100 % within minutes)
-    moves both alike. While one computes, the other waits in its callback, its next batch already prepared."""
+    moves both alike. While one computes, the other waits in its callback, its next batch already prepared. The
+    runs named in `reusing` prepare REUSED batches and reuse them."""
     steps = WARM_UP_STEPS + rounds * turn
-    workers = {name: start_run(sources, config | {"steps": steps, "out": f"{config['out']}-{name}"}, turn)
-               for name, sources in code.items()}  # fmt: skip
+    workers = {
+        name: start_run(sources, config | {"steps": steps, "out": f"{config['out']}-{name}"}, turn, name in reusing)
+        for name, sources in code.items()
+    }
     turns: dict[str, list[Turn]] = {name: [] for name in code}
     try:
         for worker in workers.values():
@@ -163,9 +181,10 @@ def in_turns(code: dict[str, Path], config: dict, rounds: int, turn: int) -> dic
     return turns
 
 
-def start_run(sources: Path, config: dict, turn: int) -> subprocess.Popen:
-    """A run of `config` by the package in `sources` that takes turns of `turn` steps (TAKING_TURNS)."""
-    command = [sys.executable, "-c", TAKING_TURNS, json.dumps(config), str(turn)]
+def start_run(sources: Path, config: dict, turn: int, reuse: bool = False) -> subprocess.Popen:
+    """A run of `config` by the package in `sources` that takes turns of `turn` steps (TAKING_TURNS), reusing
+    REUSED prepared batches with `reuse`."""
+    command = [sys.executable, "-c", TAKING_TURNS, json.dumps(config), str(turn), *(["reuse"] if reuse else [])]
     environ = os.environ | {"PYTHONPATH": str(sources)}
     return subprocess.Popen(command, env=environ, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
@@ -207,6 +226,9 @@ def main() -> None:
     parser.add_argument("--turn", type=int, default=3, help="steps of a run's turn")
     parser.add_argument("--baseline", default=FILED_AT, help="the git revision whose training code is 'before'")
     parser.add_argument("--precisions", default="fp32,bf16", help="fp32 alone where bf16 has no hardware support")
+    parser.add_argument(
+        "--data-bound", action="store_true", help="also this tree against itself with its batches prepared once"
+    )
     args = parser.parse_args()
     if "fp32" not in args.precisions.split(","):
         parser.error(f"--precisions {args.precisions}: fp32 is the baseline of every ratio; give fp32 or fp32,bf16")
@@ -230,6 +252,9 @@ def main() -> None:
             rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
         code = {"before": sources_at(args.baseline, Path(tmp) / "before"), "now": ROOT / "src"}
         turns = in_turns(code, base | {"out": str(Path(tmp) / "turns")}, args.rounds, args.turn)
+        if args.data_bound:
+            same = {"before": ROOT / "src", "now": ROOT / "src"}
+            bound = in_turns(same, base | {"out": str(Path(tmp) / "bound")}, args.rounds, args.turn, frozenset({"now"}))
     width = f", every tower {args.width} wide" if args.width else ""
     print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(
@@ -247,19 +272,18 @@ def main() -> None:
             f"| {precision} | {samples:.2f} | {samples / rows[0][1]:.2f}x | {tokens:.0f} | {achieved / 1e12:.3f} | "
             f"{against_bf16} | {100 * mfu_own:.1f} % |"
         )
-    print_against_before(turns, args.batch, args.baseline)
+    label = "at issue 21's filing" if args.baseline == FILED_AT else "before"
+    print_in_turns(turns, args.batch, f"{label} ({args.baseline})", "now (this working tree)")
+    if args.data_bound:
+        print_in_turns(bound, args.batch, "this working tree", f"its first {REUSED} batches reused (no data work)")
 
 
-def print_against_before(turns: dict[str, list[Turn]], batch: int, baseline: str) -> None:
+def print_in_turns(turns: dict[str, list[Turn]], batch: int, before_label: str, now_label: str) -> None:
     """Each round's two turns side by side with their page faults per step, then the median over the pooled steps
-    of each code and the median of the rounds' ratios."""
+    of each run and the median of the rounds' ratios."""
     rounds, steps = len(turns["now"]), len(turns["now"][0]["seconds"])
     print(f"\nfp32, whole iterations, {rounds} rounds of {steps} steps of each run in turns (after two warm-ups):\n")
-    label = "at issue 21's filing" if baseline == FILED_AT else "before"
-    print(
-        f"| round | {label} ({baseline}), samples/s | now (this working tree), samples/s | ratio "
-        "| page faults / step, before / now |"
-    )
+    print(f"| round | {before_label}, samples/s | {now_label}, samples/s | ratio | page faults / step, before / now |")
     print("|---|---|---|---|---|")
     ratios = []
     for round_, (before, now) in enumerate(zip(turns["before"], turns["now"], strict=True), start=1):
