@@ -31,7 +31,7 @@ def test_cached_examples_equal_fresh_ones_and_leave_the_kept_frames_unchanged(tm
     ]
     cache = FrameCache(budget_mib=16)
     for record in records:
-        decoded, _ = load_frames(record, processor.num_frames)
+        decoded, modality = load_frames(record, processor.num_frames)
         for seed in (0, 1, 2):  # the first read fills the cache, the later ones read from it
             kept = encode_example(record, seed, processor, augmentation=Augmentation(), seed=seed, cache=cache)
             fresh = encode_example(record, seed, processor, augmentation=Augmentation(), seed=seed)
@@ -39,7 +39,8 @@ def test_cached_examples_equal_fresh_ones_and_leave_the_kept_frames_unchanged(tm
             plain = encode_example(record, seed, processor, augmentation=None, seed=seed, cache=cache)
             unkept = encode_example(record, seed, processor, augmentation=None, seed=seed)
             assert torch.equal(plain.pixels, unkept.pixels)
-        assert torch.equal(cache.get(FrameCache.key(record, processor.num_frames)), decoded)  # never written to
+        kept_frames, kept_modality = cache.get(FrameCache.key(record, processor.num_frames))
+        assert torch.equal(kept_frames, decoded) and kept_modality == modality  # never written to
     assert len(cache) == 2
 
 

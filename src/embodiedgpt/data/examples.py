@@ -120,14 +120,15 @@ def load_frames(
 ) -> tuple[torch.Tensor, Modality] | None:
     """(T, 3, H, W) uint8 (T = 1 for an image), or None for a text-only record; from `cache` when it holds them
     (the tensor is then shared: read it, never write to it)."""
-    key = FrameCache.key(record, num_frames)
-    kept = cache.get(key) if cache is not None and key is not None else None
-    if kept is not None:
-        return kept, "video" if record.video is not None else "image"
-    loaded = _decode(record, num_frames)
-    if cache is not None and key is not None and loaded is not None:
-        cache.offer(key, loaded[0])
-    return loaded
+    key = FrameCache.key(record, num_frames) if cache is not None else None
+    if cache is None or key is None:
+        return _decode(record, num_frames)
+    kept = cache.get(key)
+    if kept is None:
+        kept = _decode(record, num_frames)
+        assert kept is not None  # a record with a file to key has frames
+        cache.offer(key, kept)
+    return kept  # type: ignore[return-value]  # the modality that _decode gave
 
 
 def _decode(record: Record, num_frames: int) -> tuple[torch.Tensor, Modality] | None:

@@ -25,7 +25,7 @@ class FrameCache:
             raise ValueError(f"frame cache budget {budget_mib} MiB: expected 0 (off) or more")
         self.budget_bytes = budget_mib * MIB
         self.used_bytes = 0
-        self._frames: dict[Hashable, torch.Tensor] = {}
+        self._frames: dict[Hashable, tuple[torch.Tensor, str]] = {}  # the frames and their modality
         self._lock = threading.Lock()  # the data thread fills it; validation reads it from the main thread
 
     @staticmethod
@@ -35,16 +35,16 @@ class FrameCache:
             return ("video", record.video, num_frames)
         return ("image", record.image) if record.image is not None else None
 
-    def get(self, key: Hashable) -> torch.Tensor | None:
+    def get(self, key: Hashable) -> tuple[torch.Tensor, str] | None:
         with self._lock:
             return self._frames.get(key)
 
-    def offer(self, key: Hashable, frames: torch.Tensor) -> None:
-        """Keeps `frames` if the budget still has room for them."""
-        size = frames.numel() * frames.element_size()
+    def offer(self, key: Hashable, loaded: tuple[torch.Tensor, str]) -> None:
+        """Keeps `loaded` (frames, modality) if the budget still has room for the frames."""
+        size = loaded[0].numel() * loaded[0].element_size()
         with self._lock:
             if key not in self._frames and self.used_bytes + size <= self.budget_bytes:
-                self._frames[key] = frames
+                self._frames[key] = loaded
                 self.used_bytes += size
 
     def __len__(self) -> int:
