@@ -20,7 +20,7 @@ from training_world import CAPTIONS, PLANS, QUESTION, TAGS, scene, write_world
 
 SETTINGS = {  # stage: (steps, lr, batch): stage 0 takes the full batch of its 30 texts
     0: (250, 1e-2, 30),
-    1: (200, 1e-2, 4),  # 150 overfit or stalled at 0.3 by float rounding alone (summation order)
+    1: (300, 1e-2, 4),  # at 150 or 200 steps it overfit or stalled at 0.2-0.3 by float rounding alone (CPUs, seeds)
     2: (250, 1e-2, 4),
     3: (80, 1e-2, 2),
 }
