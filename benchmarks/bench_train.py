@@ -2,15 +2,16 @@
 FLOPs utilisation against the machine's bf16 (and fp32) matrix-multiply peak measured in the same run.
 
     python benchmarks/bench_train.py [--preset demo] [--stage 1] [--steps 8] [--batch 32] [--width 768] [--rounds 8]
-        [--turn 3] [--precisions fp32,bf16] [--data-bound]
+        [--turn 3] [--precisions fp32,bf16] [--turns fp32] [--data-bound]
 
 `--width N` widens every tower of the preset to hidden size N (feed-forward 4N, heads of 64), the layer counts
 kept: matrices large enough for the matrix units to matter, unlike the demo's 192-256.
 
-Then whole fp32 iterations of this working tree against the training code that issue 21 measured (`--baseline`,
-the last commit before its first change, read from this repository's git history): a run of each, in a process of
-its own with that code's package first on the path, both started at once; they take turns of `--turn` steps,
-`--rounds` times, so that the two codes' steps are seconds apart and this machine's drift moves both alike.
+Then whole iterations (fp32, or `--turns bf16` / `bf16+frozen`) of this working tree against the training code
+that issue 21 measured (`--baseline`, the last commit before its first change, read from this repository's git
+history): a run of each, in a process of its own with that code's package first on the path, both started at
+once; they take turns of `--turn` steps, `--rounds` times, so that the two codes' steps are seconds apart and this
+machine's drift moves both alike.
 
 `--data-bound` then runs this working tree against itself with every step's batch prepared once and reused
 (the first `REUSED` steps' batches, in turn), in turns the same way: what data preparation still costs the step,
@@ -63,6 +64,13 @@ class Turn(TypedDict):
 
 
 WARM_UP_STEPS = 2  # left out of every rate: the first steps allocate and warm the caches
+# name -> (the training precision, the model's overrides): the frozen towers stored in bf16 ("bf16+frozen") need
+# no per-step casts
+VARIANTS = {
+    "fp32": ("fp32", {}),
+    "bf16": ("bf16", {}),
+    "bf16+frozen": ("bf16", {"vision.dtype": "bfloat16", "language.dtype": "bfloat16"}),
+}
 REUSED = 4  # batches prepared, then reused in turn, by a run that leaves data preparation out (--data-bound)
 # A training run that stops after its warm-up steps and after every `turn` steps, reports those steps on stdout
 # and waits for a line on stdin before it goes on: two such runs take turns step by step. With "reuse" as its
@@ -227,6 +235,12 @@ def main() -> None:
     parser.add_argument("--baseline", default=FILED_AT, help="the git revision whose training code is 'before'")
     parser.add_argument("--precisions", default="fp32,bf16", help="fp32 alone where bf16 has no hardware support")
     parser.add_argument(
+        "--turns",
+        default="fp32",
+        choices=sorted(VARIANTS),
+        help="the precision of the runs in turns (bf16+frozen: bf16 autocast, the frozen towers stored in bf16)",
+    )
+    parser.add_argument(
         "--data-bound", action="store_true", help="also this tree against itself with its batches prepared once"
     )
     args = parser.parse_args()
@@ -241,20 +255,21 @@ def main() -> None:
         base |= {"batch_size": args.batch, "micro_batch_size": args.batch, "val_fraction": 0.0, "log_every": 1}
         base |= {"tensorboard": False, "save_every": 10_000, "model": wide}
         flops = flops_per_step(TrainConfig(**base, out=str(Path(tmp) / "count")))
-        frozen_bf16 = {"vision.dtype": "bfloat16", "language.dtype": "bfloat16"}
-        variants = [("fp32", "fp32", {}), ("bf16", "bf16", {}), ("bf16", "bf16 + frozen bf16", frozen_bf16)]
-        for precision, name, model in [v for v in variants if v[0] in args.precisions.split(",")]:
+        for name, (precision, model) in [(n, v) for n, v in VARIANTS.items() if v[0] in args.precisions.split(",")]:
             config = TrainConfig(**base | {"model": wide | model}, precision=precision, out=str(Path(tmp) / name))
             history = steady_steps(config)
             samples = statistics.median(r["samples_per_s"] for r in history)
             tokens = statistics.median(r["tokens_per_s"] for r in history)
             achieved = flops * samples / args.batch
             rows.append((name, samples, tokens, achieved, achieved / peaks["bf16"], achieved / peaks[precision]))
+        precision, model = VARIANTS[args.turns]
+        taking_turns = base | {"precision": precision, "model": wide | model}
         code = {"before": sources_at(args.baseline, Path(tmp) / "before"), "now": ROOT / "src"}
-        turns = in_turns(code, base | {"out": str(Path(tmp) / "turns")}, args.rounds, args.turn)
+        turns = in_turns(code, taking_turns | {"out": str(Path(tmp) / "turns")}, args.rounds, args.turn)
         if args.data_bound:
             same = {"before": ROOT / "src", "now": ROOT / "src"}
-            bound = in_turns(same, base | {"out": str(Path(tmp) / "bound")}, args.rounds, args.turn, frozenset({"now"}))
+            bound_config = taking_turns | {"out": str(Path(tmp) / "bound")}
+            bound = in_turns(same, bound_config, args.rounds, args.turn, frozenset({"now"}))
     width = f", every tower {args.width} wide" if args.width else ""
     print(f"stage {args.stage} of the {args.preset!r} preset{width}, batch {args.batch}, {args.steps} steps, this CPU")
     print(
@@ -273,16 +288,19 @@ def main() -> None:
             f"{against_bf16} | {100 * mfu_own:.1f} % |"
         )
     label = "at issue 21's filing" if args.baseline == FILED_AT else "before"
-    print_in_turns(turns, args.batch, f"{label} ({args.baseline})", "now (this working tree)")
+    print_in_turns(turns, args.batch, args.turns, f"{label} ({args.baseline})", "now (this working tree)")
     if args.data_bound:
-        print_in_turns(bound, args.batch, "this working tree", f"its first {REUSED} batches reused (no data work)")
+        reused = f"its first {REUSED} batches reused (no data work)"
+        print_in_turns(bound, args.batch, args.turns, "this working tree", reused)
 
 
-def print_in_turns(turns: dict[str, list[Turn]], batch: int, before_label: str, now_label: str) -> None:
+def print_in_turns(turns: dict[str, list[Turn]], batch: int, variant: str, before_label: str, now_label: str) -> None:
     """Each round's two turns side by side with their page faults per step, then the median over the pooled steps
     of each run and the median of the rounds' ratios."""
     rounds, steps = len(turns["now"]), len(turns["now"][0]["seconds"])
-    print(f"\nfp32, whole iterations, {rounds} rounds of {steps} steps of each run in turns (after two warm-ups):\n")
+    print(
+        f"\n{variant}, whole iterations, {rounds} rounds of {steps} steps of each run in turns (after two warm-ups):\n"
+    )
     print(f"| round | {before_label}, samples/s | {now_label}, samples/s | ratio | page faults / step, before / now |")
     print("|---|---|---|---|---|")
     ratios = []

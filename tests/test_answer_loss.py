@@ -8,8 +8,9 @@ import torch
 
 from embodiedgpt.models import embodiedgpt as embodiedgpt_module
 from embodiedgpt.models import lean_training
+from embodiedgpt.models.attention import attention
 from embodiedgpt.models.embodiedgpt import SHARED_PREFIX_MIN
-from embodiedgpt.models.lean_llama import attention, causal_mask, decoder_layer
+from embodiedgpt.models.lean_llama import causal_mask, decoder_layer
 from embodiedgpt.models.lean_training import summed_answer_loss, supports_lean_training
 from embodiedgpt.processing.processor import Message
 from embodiedgpt.training.stages import apply_stage
@@ -152,7 +153,7 @@ def test_the_last_layer_at_some_positions_gives_the_whole_layers_rows_there(mode
     masks = {9: causal_mask(torch.arange(9).expand(2, -1), valid), 3: causal_mask(at, valid)}
 
     def attend(index, q, k, v, scale):
-        return attention(q, k, v, scale, masks[q.shape[2]])
+        return attention(q, k, v, scale=scale, mask=masks[q.shape[2]])
 
     with torch.no_grad():
         whole = decoder_layer(layer, index, model.adapter, hidden, (cos, sin), attend, False)

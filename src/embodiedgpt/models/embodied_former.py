@@ -16,6 +16,7 @@ from torch import nn
 from transformers import InstructBlipQFormerConfig, InstructBlipQFormerModel
 
 from embodiedgpt.configs import FormerConfig
+from embodiedgpt.models.attention import IMPLEMENTATION
 
 
 def hf_former_config(config: FormerConfig, encoder_hidden_size: int) -> InstructBlipQFormerConfig:
@@ -41,6 +42,7 @@ class EmbodiedFormer(nn.Module):
         self.config = config
         self.query_tokens = nn.Parameter(torch.randn(1, config.num_query_tokens, config.hidden_size) * 0.02)
         self.qformer = InstructBlipQFormerModel(hf_former_config(config, visual_hidden_size))
+        self.qformer.set_attn_implementation(IMPLEMENTATION)  # SDPA but where half-precision training pays
 
     def forward(
         self,

@@ -35,6 +35,7 @@ from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm
 
 from embodiedgpt.models import bf16_products, row_kernels
+from embodiedgpt.models.attention import attention
 from embodiedgpt.models.bf16_products import MIN_ROWS, bf16_on_cpu, bf16_products_in_fp32
 
 if TYPE_CHECKING:
@@ -271,14 +272,6 @@ def causal_mask(queries: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return ((causal & valid[:, None, :]) | (keys[None, None, :] == queries[:, :, None])).unsqueeze(1)
 
 
-def attention(
-    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, mask: torch.Tensor | None, causal: bool = False
-) -> torch.Tensor:
-    """SDPA of rotated queries (B, H, Q, d) over keys and values (B, Hkv, S, d), grouped-query where Hkv < H."""
-    gqa = q.shape[1] != k.shape[1]
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal, scale=scale, enable_gqa=gqa)
-
-
 def lean_forward(
     model: LlamaForCausalLM,
     adapter: PrefixAdapter | None,
@@ -320,7 +313,7 @@ def lean_forward(
     def attend(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
         if cache is not None:
             k, v = _append(cache, index, k, v)
-        return attention(q, k, v, scale, mask, causal)
+        return attention(q, k, v, scale=scale, mask=mask, causal=causal)
 
     with bf16_products_in_fp32(bf16_on_cpu(hidden) and batch * length >= MIN_ROWS):  # acts only without bf16 units
         for index, layer in enumerate(model.model.layers):

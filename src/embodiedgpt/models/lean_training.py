@@ -23,9 +23,9 @@ import torch
 import torch.nn.functional as F
 from transformers import LlamaForCausalLM
 
+from embodiedgpt.models.attention import attention
 from embodiedgpt.models.lean_llama import (
     _rms,
-    attention,
     causal_mask,
     decoder_layer,
     rotary_factors,
@@ -68,7 +68,7 @@ def summed_answer_loss(
 
         def keep(index: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
             prefix.append((k, v))
-            return attention(q, k, v, scale, None, causal=True)
+            return attention(q, k, v, scale=scale, causal=True)
 
         hidden = embeds[:1, :shared]
         if not model.get_input_embeddings().weight.requires_grad:
@@ -93,7 +93,7 @@ def summed_answer_loss(
             past_k, past_v = prefix[index]
             k = torch.cat([past_k.expand(batch, -1, -1, -1), k], dim=2)
             v = torch.cat([past_v.expand(batch, -1, -1, -1), v], dim=2)
-        return attention(q, k, v, scale, masks[index == len(layers) - 1])
+        return attention(q, k, v, scale=scale, mask=masks[index == len(layers) - 1])
 
     rotary = (cos[..., shared:end, :], sin[..., shared:end, :])
     hidden = embeds[:, shared:end]

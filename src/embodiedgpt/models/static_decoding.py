@@ -24,12 +24,12 @@ import torch
 from transformers import DynamicCache, LlamaForCausalLM
 from transformers.cache_utils import DynamicLayer
 
+from embodiedgpt.models.attention import attention
 from embodiedgpt.models.lean_llama import (
     _few_rows,
     _growable,
     _linear,
     _rms,
-    attention,
     buffers_with_room,
     decoder_layer,
     hold,
@@ -77,7 +77,7 @@ def _step(
         keys, values = buffers[index]
         keys.index_copy_(2, write_at, k)
         values.index_copy_(2, write_at, v)
-        return attention(q, keys, values, scale, key_mask)
+        return attention(q, keys, values, scale=scale, mask=key_mask)
 
     for index, layer in enumerate(model.model.layers):
         hidden = decoder_layer(layer, index, adapter, hidden, (cos, sin), attend, few_rows, prompt_keys_values)

@@ -16,6 +16,7 @@ from transformers import Blip2VisionConfig, Blip2VisionModel
 from transformers.models.blip_2.modeling_blip_2 import Blip2VisionEmbeddings
 
 from embodiedgpt.configs import VisionConfig
+from embodiedgpt.models.attention import IMPLEMENTATION
 
 
 def hf_vision_config(config: VisionConfig) -> Blip2VisionConfig:
@@ -103,6 +104,7 @@ class VisionEncoder(nn.Module):
         super().__init__()
         self.config = config
         self.vit = Blip2VisionModel._from_config(hf_vision_config(config), dtype=getattr(torch, config.dtype))
+        self.vit.set_attn_implementation(IMPLEMENTATION)  # SDPA but where half-precision training pays for products
         self.video_patch_embedding = VIDEO_EMBEDDINGS[config.video_embedding](config)
         self.video_patch_embedding.inflate_from(self.vit.embeddings)
 
