@@ -326,6 +326,32 @@ def test_single_bf16_rows_of_small_matrices_go_through_the_kernel_too(monkeypatc
     assert calls == [torch.bfloat16] * (7 * lm.config.num_hidden_layers + 1)
 
 
+def test_with_bf16_units_one_or_two_bf16_rows_take_the_kernel_and_more_take_f_linear(monkeypatch):
+    """With AVX512-BF16 or AMX, F.linear reads one bf16 row's weights 2-5x slower than the kernel and wins from about
+    four rows: up to FEW_BF16_ROWS rows take the kernel, the logits F.linear's up to the order of summation."""
+    if not row_kernels.available():
+        pytest.skip("the AVX2 kernels do not build here")
+    monkeypatch.setattr(bf16_products, "cpu_without_bf16_units", lambda: False)
+    model = _model().to(torch.bfloat16)
+    lm = model.language_model
+    embeds, _ = _prompt(model, 1, 6, False)
+    embeds = embeds.bfloat16()
+    with torch.no_grad():
+        takes = [lean_llama._few_rows(embeds[:, :rows]) for rows in range(1, 5)]
+    assert takes == [rows <= lean_llama.FEW_BF16_ROWS for rows in range(1, 5)] and lean_llama.FEW_BF16_ROWS >= 1
+    calls = _counting_kernel(monkeypatch)
+    logits = {}
+    with torch.inference_mode():
+        for path in ("kernel", "linear"):
+            if path == "linear":
+                monkeypatch.setattr(lean_llama, "FEW_BF16_ROWS", 0)
+            cache = DynamicCache(config=lm.config)
+            lm(inputs_embeds=embeds, cache=cache, use_cache=True)
+            logits[path] = lean_llama.lean_forward(lm, model.adapter, input_ids=torch.tensor([[5]]), cache=cache).logits
+    assert calls == [torch.bfloat16] * (7 * lm.config.num_hidden_layers + 1)  # the kernel's step alone
+    torch.testing.assert_close(logits["kernel"].float(), logits["linear"].float(), rtol=2e-2, atol=2e-2)
+
+
 def test_the_lean_cache_appends_in_place_and_follows_what_transformers_does_to_it():
     """`_append` keeps each layer's keys and values as views of buffers with room (a step copies only its own
     token) and agrees with DynamicCache.update through growth, a crop, a reorder and a reset."""

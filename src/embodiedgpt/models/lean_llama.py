@@ -149,22 +149,27 @@ def _rms(hidden: torch.Tensor, norm: LlamaRMSNorm, few_rows: bool = False) -> to
 # through torch.mv than through F.linear, and small ones 0.4-0.8x as fast (benchmarks/bench_paper_decode.py,
 # README): without our AVX2 kernels (models/row_kernels.py), a single row goes through mv there from about a
 # million weights on. Where they build, a pass of up to FEW_ROWS rows (a decoding step of a batch of that many, a
-# short prompt) goes through them, bf16 or fp32: every product, norm and prompt attention in one call each.
+# short prompt) goes through them, bf16 or fp32: every product, norm and prompt attention in one call each. With
+# AVX512-BF16 F.linear still reads one or two bf16 rows' weights at 4-26 GB/s against the kernels' 18-46 (2-5x
+# slower for one row, from 256 x 256 to 32000 x 4096) and wins from about four rows: there up to FEW_BF16_ROWS.
 MV_MIN_WEIGHTS = 1 << 20
 FEW_ROWS = 8
+FEW_BF16_ROWS = 2
 
 
 def _few_rows(hidden: torch.Tensor) -> bool:
     """Whether this pass's rows of activations (B, S, D) go through the row kernels: up to FEW_ROWS of them, fp32,
-    or bf16 where the CPU has no bf16 units, without autograd (the kernels have no backward); without the kernels,
-    a single bf16 row through torch.mv there."""
+    or bf16 where the CPU has no bf16 units (up to FEW_BF16_ROWS where it has), without autograd (the kernels have
+    no backward); without the kernels, a single bf16 row through torch.mv on a CPU without bf16 units."""
     rows = hidden.shape[0] * hidden.shape[1]
     if rows > FEW_ROWS or hidden.device.type != "cpu" or torch.is_grad_enabled():
         return False
     if hidden.dtype == torch.float32:
         return row_kernels.available()
-    if hidden.dtype != torch.bfloat16 or not bf16_products.cpu_without_bf16_units():
+    if hidden.dtype != torch.bfloat16:
         return False
+    if not bf16_products.cpu_without_bf16_units():
+        return rows <= FEW_BF16_ROWS and row_kernels.available()
     return row_kernels.available() or rows == 1
 
 
