@@ -27,11 +27,19 @@ def test_the_kernel_builds_here() -> None:
 
 
 @pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
+def test_the_dot_product_instruction_is_built_in_where_the_cpu_has_it() -> None:
+    built = row_kernels._extension().__name__
+    assert built.endswith("_avx512bf16") == torch.cpu._is_avx512_bf16_supported()
+
+
+@pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
 @pytest.mark.parametrize(
-    "rows, width", [(1, 1), (3, 17), (5, 33), (7, 16), (9, 48), (15, 31), (64, 4096), (11, 4099), (4097, 40)]
+    "rows, width",
+    [(1, 1), (3, 17), (5, 33), (7, 16), (9, 48), (15, 31), (64, 4096), (11, 4099), (4097, 40), (13, 64), (4105, 32)],
 )
 def test_a_row_times_a_matrix_is_the_fp32_product_rounded_to_bf16(rows: int, width: int) -> None:
-    """Every shape's tails (rows past a group of eight, columns past a block of 16) and the threads' groups."""
+    """Every shape's tails (rows past a group of eight, columns past a block of 16) and the threads' groups; widths
+    of a multiple of 32 take the dot-product instruction where the CPU has AVX512-BF16."""
     generator = torch.Generator().manual_seed(rows * width)
     weight = torch.randn(rows, width, generator=generator).bfloat16()
     row = torch.randn(width, generator=generator).bfloat16()

@@ -88,24 +88,52 @@ static inline void rows_times(const Weight* W, int64_t width, const float* x, co
     y[r] = sum;
   }
 }
-// All rows of W times each of `inputs` rows x (inputs, width) into y (inputs, rows): W in groups of ROWS rows over
-// the threads (the last rows one at a time), each group times every input in turn, so that a group is read from
-// memory once and from the core's cache for the inputs after the first. Every input's products are those of
-// multiplying it alone: a row of a batch gets the same bits as the same row on its own.
-template <typename Weight>
-static void matrix_rows(const Weight* W, int64_t rows, int64_t width, int64_t inputs, const float* x,
-                        const float* body_x, float* y) {
+// The widening kernel above as a policy of `matrix_rows`.
+struct Widened {
+  template <int N, typename Weight>
+  static void rows(const Weight* W, int64_t width, const float* x, const float* body_x, float* y) {
+    rows_times<N>(W, width, x, body_x, y);
+  }
+};
+#ifdef __AVX512BF16__
+// Where the CPU has AVX512-BF16 (built only there): VDPBF16PS multiplies 32 bf16 weights of a row by 32 bf16
+// inputs and adds each pair of (exact) products into 16 fp32 sums, one instruction for the widening kernel's
+// loads, shifts, masks and FMAs: 1.28x its rate on the paper's large matrices (38-40 GB/s against 30-31, one run).
+// The same values up to the order of summation (and denormals flushed, as the instruction does); rows of a width
+// that is a multiple of 32 only.
+struct DotBf16 {
+  template <int N>
+  static void rows(const uint16_t* W, int64_t width, const uint16_t* x, const uint16_t*, float* y) {
+    __m512 sums[N];
+    for (int r = 0; r < N; ++r) sums[r] = _mm512_setzero_ps();
+    for (int64_t i = 0; i < width; i += 32) {
+      const __m512bh xv = (__m512bh)_mm512_loadu_si512(x + i);
+#pragma GCC unroll 8
+      for (int r = 0; r < N; ++r)
+        sums[r] = _mm512_dpbf16_ps(sums[r], (__m512bh)_mm512_loadu_si512(W + r * width + i), xv);
+    }
+    for (int r = 0; r < N; ++r) y[r] = _mm512_reduce_add_ps(sums[r]);
+  }
+};
+#endif
+// All rows of W times each of `inputs` rows x (inputs, width) into y (inputs, rows), by the `Dot` policy's kernel:
+// W in groups of ROWS rows over the threads (the last rows one at a time), each group times every input in turn,
+// so that a group is read from memory once and from the core's cache for the inputs after the first. Every input's
+// products are those of multiplying it alone: a row of a batch gets the same bits as the same row on its own.
+template <typename Dot, typename Weight, typename Input>
+static void matrix_rows(const Weight* W, int64_t rows, int64_t width, int64_t inputs, const Input* x,
+                        const Input* body_x, float* y) {
   const int64_t groups = (rows + ROWS - 1) / ROWS;
   at::parallel_for(0, groups, 8, [&](int64_t begin, int64_t end) {
     for (int64_t g = begin; g < end; ++g) {
       const int64_t first = ROWS * g, count = std::min<int64_t>(ROWS, rows - first);
       for (int64_t m = 0; m < inputs; ++m) {
-        const float *xm = x + m * width, *bm = body_x + m * width;
+        const Input *xm = x + m * width, *bm = body_x + m * width;
         float* ym = y + m * rows + first;
         if (count == ROWS) {
-          rows_times<ROWS>(W + first * width, width, xm, bm, ym);
+          Dot::template rows<ROWS>(W + first * width, width, xm, bm, ym);
         } else {
-          for (int64_t r = 0; r < count; ++r) rows_times<1>(W + (first + r) * width, width, xm, bm, ym + r);
+          for (int64_t r = 0; r < count; ++r) Dot::template rows<1>(W + (first + r) * width, width, xm, bm, ym + r);
         }
       }
     }
@@ -129,7 +157,7 @@ torch::Tensor linear_rows(torch::Tensor x, torch::Tensor weight, c10::optional<t
   if (dtype == at::kFloat) {
     const float* in = x.data_ptr<float>();
     float* y = out.data_ptr<float>();
-    matrix_rows(weight.data_ptr<float>(), rows, width, inputs, in, in, y);
+    matrix_rows<Widened>(weight.data_ptr<float>(), rows, width, inputs, in, in, y);
     if (bias) {
       const float* b = bias->contiguous().data_ptr<float>();
       for (int64_t m = 0; m < inputs; ++m)
@@ -139,18 +167,31 @@ torch::Tensor linear_rows(torch::Tensor x, torch::Tensor weight, c10::optional<t
   }
   using B = at::BFloat16;
   const B* bits = x.data_ptr<B>();
-  const int64_t count = inputs * width;
-  // split: each block of 16 columns of a row, its evens then its odds (the bf16 weights' order in `sixteen`)
-  std::vector<float> in(count), split(count), sums(inputs * rows);
-  for (int64_t i = 0; i < count; ++i) in[i] = float(bits[i]);
-  for (int64_t m = 0; m < inputs; ++m) {
-    const float* row = in.data() + m * width;
-    float* to = split.data() + m * width;
-    for (int64_t i = 0; i + 16 <= width; i += 16)
-      for (int j = 0; j < 8; ++j) { to[i + j] = row[i + 2 * j]; to[i + 8 + j] = row[i + 2 * j + 1]; }
+  const uint16_t* W = reinterpret_cast<const uint16_t*>(weight.data_ptr<B>());
+  std::vector<float> sums(inputs * rows);
+#ifdef __AVX512BF16__
+  const bool dot_bf16 = width % 32 == 0;
+#else
+  const bool dot_bf16 = false;
+#endif
+  if (dot_bf16) {
+#ifdef __AVX512BF16__
+    const uint16_t* in = reinterpret_cast<const uint16_t*>(bits);
+    matrix_rows<DotBf16>(W, rows, width, inputs, in, in, sums.data());
+#endif
+  } else {
+    const int64_t count = inputs * width;
+    // split: each block of 16 columns of a row, its evens then its odds (the bf16 weights' order in `sixteen`)
+    std::vector<float> in(count), split(count);
+    for (int64_t i = 0; i < count; ++i) in[i] = float(bits[i]);
+    for (int64_t m = 0; m < inputs; ++m) {
+      const float* row = in.data() + m * width;
+      float* to = split.data() + m * width;
+      for (int64_t i = 0; i + 16 <= width; i += 16)
+        for (int j = 0; j < 8; ++j) { to[i + j] = row[i + 2 * j]; to[i + 8 + j] = row[i + 2 * j + 1]; }
+    }
+    matrix_rows<Widened>(W, rows, width, inputs, in.data(), split.data(), sums.data());
   }
-  matrix_rows(reinterpret_cast<const uint16_t*>(weight.data_ptr<B>()), rows, width, inputs, in.data(), split.data(),
-              sums.data());
   B* y = out.data_ptr<B>();
   const B* b = bias ? bias->contiguous().data_ptr<B>() : nullptr;
   for (int64_t i = 0; i < inputs * rows; ++i) y[i] = b ? B(float(B(sums[i])) + float(b[i % rows])) : B(sums[i]);
@@ -251,12 +292,13 @@ def _extension() -> Any:
         return None
     from torch.utils.cpp_extension import load_inline
 
+    dot_bf16 = torch.cpu._is_avx512_bf16_supported()  # the bf16 products' dot-product instruction (DotBf16)
     try:
         return load_inline(
-            "embodiedgpt_row_kernels",
+            "embodiedgpt_row_kernels" + ("_avx512bf16" if dot_bf16 else ""),
             cpp_sources=SOURCE,
             functions=["linear_rows", "rms_norm_rows", "prompt_attention_rows"],
-            extra_cflags=["-O3", "-mavx2", "-mfma", "-fopenmp"],
+            extra_cflags=["-O3", "-mavx2", "-mfma", "-fopenmp", *(["-mavx512f", "-mavx512bf16"] if dot_bf16 else [])],
             extra_ldflags=["-fopenmp"],
         )
     except Exception as error:  # a missing compiler or ninja: torch.mv or F.linear serve instead
