@@ -7,7 +7,8 @@ fp32 in a loop that is slower than the memory (the 2-core AMD EPYC: torch.mv 18-
 36; inductor's fused product 15-19). The bf16 kernel widens 16 weights of eight rows at a time (a shift or a mask of
 their bits, no shuffles), multiplies them with fp32 FMAs and sums in fp32 (1.10x and 1.31x the first version of
 it, which widened four rows by shuffles, in two runs taking turns), then the result is rounded to bf16, as a bf16
-product is: the same values up to the order of summation. One fp32 row fares no better through PyTorch: F.linear
+product is: the same values up to the order of summation (where the CPU has AVX512-BF16, VDPBF16PS does the
+widening and the FMAs of 32 weights in one instruction: 1.2-1.3x on the paper's matrices). One fp32 row fares no better through PyTorch: F.linear
 on it read the demo preset's 29 decoding matrices at 14-18 GB/s (its own many-row kernels at one row), the fp32
 kernel here, the same loop without the widening, at 40 GB/s (1.5-2.7x F.linear on every shape from 40 x 64 to
 4096 x 4096, one run). At the demo's sizes a step is bound by dispatch instead, some 400 small tensor operations of
