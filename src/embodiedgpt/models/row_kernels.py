@@ -1,22 +1,21 @@
-"""A decoding step's few rows on x86 CPUs: small AVX2 kernels of our own for its products, norms and prompt
-attention.
+"""A decoding step's few rows on x86 CPUs: small AVX2 kernels of our own for its products, norms and prompt attention.
 
 Decoding at paper size multiplies one row by every weight matrix at every token, so it should run at the memory's
 speed. On a CPU without AMX or AVX512-BF16 it does not: PyTorch's bf16 matrix-vector product widens each weight to
-fp32 in a loop that is slower than the memory (the 2-core AMD EPYC: torch.mv 18-21 GB/s where an fp32 sum reads
-36; inductor's fused product 15-19). The bf16 kernel widens 16 weights of eight rows at a time (a shift or a mask of
-their bits, no shuffles), multiplies them with fp32 FMAs and sums in fp32 (1.10x and 1.31x the first version of
-it, which widened four rows by shuffles, in two runs taking turns), then the result is rounded to bf16, as a bf16
-product is: the same values up to the order of summation (where the CPU has AVX512-BF16, VDPBF16PS does the
-widening and the FMAs of 32 weights in one instruction: 1.2-1.3x on the paper's matrices). One fp32 row fares no better through PyTorch: F.linear
-on it read the demo preset's 29 decoding matrices at 14-18 GB/s (its own many-row kernels at one row), the fp32
-kernel here, the same loop without the widening, at 40 GB/s (1.5-2.7x F.linear on every shape from 40 x 64 to
-4096 x 4096, one run). At the demo's sizes a step is bound by dispatch instead, some 400 small tensor operations of
-3-7 us each: so LlamaRMSNorm and the adapter's prompt attention of a row are one call each here too (eight and
-eleven operations before), with the roundings of the operations they replace. Up to a few rows (a batch's step)
-share each call, every row getting the bits it gets alone. All are compiled with the host's C++ compiler at first
-use (torch.utils.cpp_extension, cached on disk); where that fails, or off x86, `available()` is False and callers
-keep torch's operations (torch.mv for a single bf16 row).
+fp32 in a loop that is slower than the memory (the 2-core AMD EPYC: torch.mv 18-21 GB/s where an fp32 sum reads 36;
+inductor's fused product 15-19). The bf16 kernel widens 16 weights of eight rows at a time (a shift or a mask of
+their bits, no shuffles), multiplies them with fp32 FMAs and sums in fp32 (1.10x and 1.31x the first version of it,
+which widened four rows by shuffles, in two runs taking turns), then the result is rounded to bf16, as a bf16
+product is: the same values up to the order of summation (where the CPU has AVX512-BF16, VDPBF16PS does the widening
+and the FMAs of 32 weights in one instruction: 1.2-1.3x on the paper's matrices). One fp32 row fares no better
+through PyTorch: F.linear on it read the demo preset's 29 decoding matrices at 14-18 GB/s (its own many-row kernels
+at one row), the fp32 kernel here, the same loop without the widening, at 40 GB/s (1.5-2.7x F.linear on every shape
+from 40 x 64 to 4096 x 4096, one run). At the demo's sizes a step is bound by dispatch instead, some 400 small
+tensor operations of 3-7 us each: so LlamaRMSNorm and the adapter's prompt attention of a row are one call each here
+too (eight and eleven operations before), with the roundings of the operations they replace. Up to a few rows (a
+batch's step) share each call, every row getting the bits it gets alone. All are compiled with the host's C++
+compiler at first use (torch.utils.cpp_extension, cached on disk); where that fails, or off x86, `available()` is
+False and callers keep torch's operations (torch.mv for a single bf16 row).
 """
 
 from __future__ import annotations
