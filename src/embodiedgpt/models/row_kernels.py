@@ -170,16 +170,12 @@ torch::Tensor linear_rows(torch::Tensor x, torch::Tensor weight, c10::optional<t
   const uint16_t* W = reinterpret_cast<const uint16_t*>(weight.data_ptr<B>());
   std::vector<float> sums(inputs * rows);
 #ifdef __AVX512BF16__
-  const bool dot_bf16 = width % 32 == 0;
-#else
-  const bool dot_bf16 = false;
-#endif
-  if (dot_bf16) {
-#ifdef __AVX512BF16__
+  if (width % 32 == 0) {
     const uint16_t* in = reinterpret_cast<const uint16_t*>(bits);
     matrix_rows<DotBf16>(W, rows, width, inputs, in, in, sums.data());
+  } else
 #endif
-  } else {
+  {
     const int64_t count = inputs * width;
     // split: each block of 16 columns of a row, its evens then its odds (the bf16 weights' order in `sixteen`)
     std::vector<float> in(count), split(count);
