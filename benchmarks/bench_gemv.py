@@ -3,9 +3,12 @@ paper-size decoding step multiplies them: GB/s of weights read, the two taking t
 this machine's drift (a quarter within minutes on a shared VM) falls on both alike.
 
     python benchmarks/bench_gemv.py [--layers 4] [--rounds 12]
+    python benchmarks/bench_gemv.py --batch-rows 8    # a batched decoding step of the demo preset, fp32
 
 The matrices are those of `--layers` decoder layers (q, k, v, o 4096 x 4096; gate, up 11008 x 4096; down
-4096 x 11008: 0.40 GB a layer), more than any cache holds.
+4096 x 11008: 0.40 GB a layer), more than any cache holds. With `--batch-rows R`: R fp32 rows (the server's batch
+of R replies at a decoding step) times the demo preset's decoding matrices (4 layers 192 wide and the 32002-token
+vocabulary, one thread, as the server runs), the row kernel against F.linear, in GFLOP/s.
 """
 
 from __future__ import annotations
@@ -20,15 +23,50 @@ from embodiedgpt.models import row_kernels
 from embodiedgpt.runinfo import cpu_name
 
 LAYER = [(4096, 4096)] * 4 + [(11008, 4096)] * 2 + [(4096, 11008)]
+DEMO_STEP = ([(192, 192)] * 4 + [(768, 192)] * 2 + [(192, 768)]) * 4 + [(32002, 192)]
+
+
+def batch_rows(rows: int, rounds: int) -> None:
+    """The kernel's rate on a batched step's few fp32 rows, against F.linear (what a batch would use without it)."""
+    torch.set_num_threads(1)
+    generator = torch.Generator().manual_seed(0)
+    matrices = [torch.randn(shape, generator=generator) for shape in DEMO_STEP]
+    inputs = {width: torch.randn(rows, width, generator=generator) for _, width in DEMO_STEP}
+    paths = {"F.linear": torch.nn.functional.linear, "row kernel": row_kernels.linear_rows}
+    for matrix in matrices[-1:] + matrices[:7]:
+        x = inputs[matrix.shape[1]]
+        assert torch.allclose(row_kernels.linear_rows(x, matrix), x @ matrix.T, rtol=1e-4, atol=1e-4)
+    flops = 2 * rows * sum(m.numel() for m in matrices)
+    rates: dict[str, list[float]] = {name: [] for name in paths}
+    for _ in range(rounds):
+        for name, multiply in paths.items():
+            start = time.perf_counter()
+            for _ in range(5):
+                for matrix in matrices:
+                    multiply(inputs[matrix.shape[1]], matrix)
+            rates[name].append(5 * flops / (time.perf_counter() - start) / 1e9)
+    baseline = statistics.median(rates["F.linear"])
+    print(f"{rows} fp32 rows times the demo preset's {len(matrices)} decoding matrices, {rounds} rounds taking turns, "
+          f"1 thread, on {cpu_name()}")  # fmt: skip
+    print("| product | GFLOP/s (median) | GFLOP/s (range) | against F.linear |\n|---|---:|---:|---:|")
+    for name, values in rates.items():
+        median = statistics.median(values)
+        print(f"| {name} | {median:.1f} | {min(values):.1f}-{max(values):.1f} | {median / baseline:.2f}x |")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--rounds", type=int, default=12)
+    parser.add_argument("--batch-rows", type=int, metavar="R", help="R fp32 rows times the demo's matrices instead")
     args = parser.parse_args()
     if not row_kernels.available():
         parser.error("the AVX2 kernel does not build here (an x86 CPU, a C++ compiler and ninja are needed)")
+    if args.batch_rows is not None:
+        if not 1 <= args.batch_rows <= 64:
+            parser.error(f"--batch-rows {args.batch_rows}: expected 1 to 64 rows")
+        batch_rows(args.batch_rows, args.rounds)
+        return
     generator = torch.Generator().manual_seed(0)
     matrices = [torch.randn(shape, generator=generator).bfloat16() for _ in range(args.layers) for shape in LAYER]
     rows = {width: torch.randn(width, generator=generator).bfloat16() for _, width in LAYER}

@@ -128,10 +128,11 @@ def test_rows_of_another_dtype_or_width_are_refused_by_name(dtype) -> None:
 
 @pytest.mark.skipif(not BUILDS, reason="an x86 kernel, built with a C++ compiler and ninja")
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
-@pytest.mark.parametrize("batch", [2, 5, 8])
+@pytest.mark.parametrize("batch", [2, 3, 5, 7, 8])
 def test_each_row_of_a_batch_gets_the_bits_it_gets_alone(dtype, batch) -> None:
     """A batch's decoding step and each of its rows on its own: the same products, norms and prompt attention to
-    the bit (widths with a tail past the blocks of 16, a bias, grouped-query prompt heads)."""
+    the bit (widths with a tail past the blocks of 16, rows past the groups of eight, a bias, grouped-query prompt
+    heads; batches that the AVX-512 fp32 kernel takes four, three, two and one rows at a time)."""
     generator = torch.Generator().manual_seed(batch)
     layer = nn.Linear(83, 37, bias=True).to(dtype)
     x = torch.randn(batch, 1, 83, generator=generator).to(dtype)

@@ -13,7 +13,9 @@ at one row), the fp32 kernel here, the same loop without the widening, at 40 GB/
 from 40 x 64 to 4096 x 4096, one run). At the demo's sizes a step is bound by dispatch instead, some 400 small
 tensor operations of 3-7 us each: so LlamaRMSNorm and the adapter's prompt attention of a row are one call each here
 too (eight and eleven operations before), with the roundings of the operations they replace. Up to a few rows (a
-batch's step) share each call, every row getting the bits it gets alone. All are compiled with the host's C++
+batch's step) share each call, every row getting the bits it gets alone (where the build has AVX-512, fp32 weights
+are taken four rows at a time times up to four inputs, each load serving them all, and requested from memory ahead:
+a batch's eight rows 2.9x as fast as one input at a time on the demo's matrices). All are compiled with the host's C++
 compiler at first use (torch.utils.cpp_extension, cached on disk); where that fails, or off x86, `available()` is
 False and callers keep torch's operations (torch.mv for a single bf16 row).
 """
@@ -88,13 +90,70 @@ static inline void rows_times(const Weight* W, int64_t width, const float* x, co
     y[r] = sum;
   }
 }
-// The widening kernel above as a policy of `matrix_rows`.
+// A policy of `matrix_rows`: `rows<N, M>` multiplies N consecutive rows of W by M consecutive inputs (M up to
+// INPUTS) into y, input m's sums at y + m * out_stride.
+// The widening kernel above as one: one input at a time.
 struct Widened {
-  template <int N, typename Weight>
-  static void rows(const Weight* W, int64_t width, const float* x, const float* body_x, float* y) {
+  static constexpr int INPUTS = 1;
+  template <int N, int M, typename Weight>
+  static void rows(const Weight* W, int64_t width, const float* x, const float* body_x, int64_t, float* y) {
     rows_times<N>(W, width, x, body_x, y);
   }
 };
+#ifdef __AVX512F__
+// fp32 weights where the build has AVX-512 (the AVX512-BF16 build): a 512-bit sum is, lane for lane, the widening
+// kernel's two 256-bit ones (its low half the first, its high half the second) and is reduced as they are, so every
+// product gets `rows_times`'s bits; four rows times up to four inputs at once, each weight load serving every input,
+// and the rows PREFETCH ahead requested from memory while these are summed. A batch's eight rows: 2-3.5x the
+// widening kernel (the demo preset's matrices and 4096 x 4096: 58-98 against 28-50 GFLOP/s, the prefetch most of it
+// on the vocabulary's 32000 x 192, out of cache); one row 1.0-1.5x.
+constexpr int PREFETCH = 16;  // rows ahead: 8-64 all about as fast, none 1.5-3x slower out of cache (one run)
+static inline float total(__m512 z) {  // the widening kernel's total(first + second)
+  const __m256 high = _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(z), 1));
+  return total(_mm256_add_ps(_mm512_castps512_ps256(z), high));
+}
+template <int R, int M>
+static inline void rows_times_inputs(const float* W, int64_t width, const float* x, int64_t out_stride, float* y) {
+  __m512 sums[R][M];
+  for (int r = 0; r < R; ++r)
+    for (int m = 0; m < M; ++m) sums[r][m] = _mm512_setzero_ps();
+  const int64_t body = width - width % 16;
+  for (int64_t i = 0; i < body; i += 16) {
+    __m512 w[R];
+#pragma GCC unroll 8
+    for (int r = 0; r < R; ++r) {
+      w[r] = _mm512_loadu_ps(W + r * width + i);
+      _mm_prefetch(reinterpret_cast<const char*>(W + (PREFETCH + r) * width + i), _MM_HINT_T0);  // never faults
+    }
+#pragma GCC unroll 8
+    for (int m = 0; m < M; ++m) {
+      const __m512 xm = _mm512_loadu_ps(x + m * width + i);
+#pragma GCC unroll 8
+      for (int r = 0; r < R; ++r) sums[r][m] = _mm512_fmadd_ps(w[r], xm, sums[r][m]);
+    }
+  }
+  for (int m = 0; m < M; ++m)
+    for (int r = 0; r < R; ++r) {
+      float sum = total(sums[r][m]);
+      for (int64_t i = body; i < width; ++i) sum += one(W[r * width + i]) * x[m * width + i];
+      y[m * out_stride + r] = sum;
+    }
+}
+struct Wide512 {
+  static constexpr int INPUTS = 4;
+  template <int N, int M>
+  static void rows(const float* W, int64_t width, const float* x, const float*, int64_t out_stride, float* y) {
+    if constexpr (N % 4 == 0) {
+      for (int r = 0; r < N; r += 4) rows_times_inputs<4, M>(W + r * width, width, x, out_stride, y + r);
+    } else {
+      rows_times_inputs<N, M>(W, width, x, out_stride, y);
+    }
+  }
+};
+using Fp32Rows = Wide512;
+#else
+using Fp32Rows = Widened;
+#endif
 #ifdef __AVX512BF16__
 // Where the CPU has AVX512-BF16 (built only there): VDPBF16PS multiplies 32 bf16 weights of a row by 32 bf16
 // inputs and adds each pair of (exact) products into 16 fp32 sums, one instruction for the widening kernel's
@@ -102,8 +161,9 @@ struct Widened {
 // The same values up to the order of summation (and denormals flushed, as the instruction does); rows of a width
 // that is a multiple of 32 only.
 struct DotBf16 {
-  template <int N>
-  static void rows(const uint16_t* W, int64_t width, const uint16_t* x, const uint16_t*, float* y) {
+  static constexpr int INPUTS = 1;
+  template <int N, int M>
+  static void rows(const uint16_t* W, int64_t width, const uint16_t* x, const uint16_t*, int64_t, float* y) {
     __m512 sums[N];
     for (int r = 0; r < N; ++r) sums[r] = _mm512_setzero_ps();
     for (int64_t i = 0; i < width; i += 32) {
@@ -116,10 +176,18 @@ struct DotBf16 {
   }
 };
 #endif
+// Rows of W times inputs [m, inputs) (W, x, body_x and y at the first row), M at a time, then the rest fewer at a time.
+template <typename Dot, int N, int M, typename Weight, typename Input>
+static inline void times_inputs(const Weight* W, int64_t rows, int64_t width, int64_t m, int64_t inputs, const Input* x,
+                                const Input* body_x, float* y) {
+  for (; m + M <= inputs; m += M)
+    Dot::template rows<N, M>(W, width, x + m * width, body_x + m * width, rows, y + m * rows);
+  if constexpr (M > 1) times_inputs<Dot, N, M - 1>(W, rows, width, m, inputs, x, body_x, y);
+}
 // All rows of W times each of `inputs` rows x (inputs, width) into y (inputs, rows), by the `Dot` policy's kernel:
 // W in groups of ROWS rows over the threads (the last rows one at a time), each group times every input in turn,
-// so that a group is read from memory once and from the core's cache for the inputs after the first. Every input's
-// products are those of multiplying it alone: a row of a batch gets the same bits as the same row on its own.
+// so that a group is read from memory once and from the core's cache (or registers) for the inputs after the first.
+// Every input's products are those of multiplying it alone: a row of a batch gets the same bits as on its own.
 template <typename Dot, typename Weight, typename Input>
 static void matrix_rows(const Weight* W, int64_t rows, int64_t width, int64_t inputs, const Input* x,
                         const Input* body_x, float* y) {
@@ -127,14 +195,11 @@ static void matrix_rows(const Weight* W, int64_t rows, int64_t width, int64_t in
   at::parallel_for(0, groups, 8, [&](int64_t begin, int64_t end) {
     for (int64_t g = begin; g < end; ++g) {
       const int64_t first = ROWS * g, count = std::min<int64_t>(ROWS, rows - first);
-      for (int64_t m = 0; m < inputs; ++m) {
-        const Input *xm = x + m * width, *bm = body_x + m * width;
-        float* ym = y + m * rows + first;
-        if (count == ROWS) {
-          Dot::template rows<ROWS>(W + first * width, width, xm, bm, ym);
-        } else {
-          for (int64_t r = 0; r < count; ++r) Dot::template rows<1>(W + (first + r) * width, width, xm, bm, ym + r);
-        }
+      if (count == ROWS) {
+        times_inputs<Dot, ROWS, Dot::INPUTS>(W + first * width, rows, width, 0, inputs, x, body_x, y + first);
+      } else {
+        for (int64_t r = first; r < first + count; ++r)
+          times_inputs<Dot, 1, Dot::INPUTS>(W + r * width, rows, width, 0, inputs, x, body_x, y + r);
       }
     }
   });
@@ -157,7 +222,7 @@ torch::Tensor linear_rows(torch::Tensor x, torch::Tensor weight, c10::optional<t
   if (dtype == at::kFloat) {
     const float* in = x.data_ptr<float>();
     float* y = out.data_ptr<float>();
-    matrix_rows<Widened>(weight.data_ptr<float>(), rows, width, inputs, in, in, y);
+    matrix_rows<Fp32Rows>(weight.data_ptr<float>(), rows, width, inputs, in, in, y);
     if (bias) {
       const float* b = bias->contiguous().data_ptr<float>();
       for (int64_t m = 0; m < inputs; ++m)
