@@ -41,6 +41,7 @@ import torch
 from PIL import Image
 from torch.utils.flop_counter import FlopCounterMode
 
+from embodiedgpt.models import fp32_products
 from embodiedgpt.training.config import TrainConfig
 from embodiedgpt.training.data import StageData, collate
 from embodiedgpt.training.stages import apply_stage
@@ -101,17 +102,18 @@ Trainer(TrainConfig(**config), progress=False).run(callbacks=[take_turns])
 
 
 def matmul_peak(dtype: torch.dtype, size: int = 2048, repeats: int = 10, budget_s: float = 2.0) -> float:
-    """FLOP/s of a square matrix product, best of `repeats` (fewer once `budget_s` is spent: without bf16 units a
-    bf16 product of this size took a minute on one machine)."""
+    """FLOP/s of a square matrix product as this tree's linear layers run it (fp32: through oneDNN where
+    models/fp32_products.py routes them there, 2.2x MKL's rate on the AVX-512 AMD EPYC), best of `repeats` (fewer
+    once `budget_s` is spent: without bf16 units a bf16 product of this size took a minute on one machine)."""
     a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
     start = time.perf_counter()
-    a @ b
+    fp32_products.linear(a, b)
     best = time.perf_counter() - start
     for _ in range(repeats):
         if time.perf_counter() - start > budget_s:
             break
         began = time.perf_counter()
-        a @ b
+        fp32_products.linear(a, b)
         best = min(best, time.perf_counter() - began)
     return 2 * size**3 / best
 

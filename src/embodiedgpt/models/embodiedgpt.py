@@ -28,6 +28,7 @@ from embodiedgpt.models.bf16_products import bf16_products_in_fp32
 from embodiedgpt.models.cls_prompts import LevelTokens
 from embodiedgpt.models.decoding_loop import decode, plain_generation_config, sampling_warpers
 from embodiedgpt.models.embodied_former import EmbodiedFormer
+from embodiedgpt.models.fp32_products import route_linear_layers
 from embodiedgpt.models.language import PrefixAdapter, build_language_model
 from embodiedgpt.models.lean_llama import lean_inference
 from embodiedgpt.models.lean_training import summed_answer_loss, supports_lean_training
@@ -102,6 +103,7 @@ class EmbodiedGPTForConditionalGeneration(nn.Module):
         self.language_model.requires_grad_(not config.language.frozen)
         self.processor: EmbodiedGPTProcessor | None = None
         self.conversion_report: Any = None  # a convert.ConversionReport, set by convert.from_instructblip / ...
+        route_linear_layers(self)  # fp32 products through oneDNN where MKL is the slow path (fp32_products.py)
 
     # --- the visual path -----------------------------------------------------------------------------------------
     def encode_visual(self, pixels: torch.Tensor) -> torch.Tensor:

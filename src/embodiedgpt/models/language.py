@@ -19,13 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM
 from transformers.models.llama.modeling_llama import rotate_half
 
 from embodiedgpt.configs import AdapterConfig, LanguageConfig
-from embodiedgpt.models import row_kernels
+from embodiedgpt.models import fp32_products, row_kernels
 
 
 def hf_language_config(config: LanguageConfig) -> LlamaConfig:
@@ -167,7 +166,7 @@ class PrefixAdapter(nn.Module):
         q = attention.q_proj(hidden).view(batch, length, -1, head_dim).transpose(1, 2)  # (B, H, S, d)
         cos, sin = position_embeddings
         out = self.prompt_attention(attention, index, _rotate(q, cos, sin)).transpose(1, 2).reshape(batch, length, -1)
-        return F.linear(out, attention.o_proj.weight)  # o_proj's bias, if any, is already in the base output
+        return fp32_products.linear(out, attention.o_proj.weight)  # o_proj's bias, if any, is in the base output
 
     def prompt_attention(
         self,

@@ -27,16 +27,16 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from transformers import DynamicCache, LlamaForCausalLM
 from transformers.cache_utils import DynamicLayer
 from transformers.modeling_outputs import CausalLMOutputWithPast
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm
 
-from embodiedgpt.models import bf16_products, row_kernels
+from embodiedgpt.models import bf16_products, fp32_products, row_kernels
 from embodiedgpt.models.attention import attention
 from embodiedgpt.models.bf16_products import MIN_ROWS, bf16_on_cpu, bf16_products_in_fp32
+from embodiedgpt.models.fp32_products import PLAIN_LINEARS
 
 if TYPE_CHECKING:
     from embodiedgpt.models.language import PrefixAdapter
@@ -56,18 +56,18 @@ _COMPILED: dict[int, int] = {}  # id(model) -> those of them that asked for comp
 
 def supports_lean_inference(model: nn.Module) -> bool:
     """A plain LLaMA on one device: its layers are transformers' own (FSDP2 swaps their class for one that gathers
-    the shards around its forward, which a lean pass would bypass), its projections torch Linears (not LoRA,
-    quantised or offloaded ones) and its attention transformers' sdpa or eager."""
+    the shards around its forward, which a lean pass would bypass), its projections torch Linears or Fp32Linears
+    (not LoRA, quantised or offloaded ones) and its attention transformers' sdpa or eager."""
     if not isinstance(model, LlamaForCausalLM) or hasattr(model, "hf_device_map"):
         return False
-    if model.config._attn_implementation not in ("sdpa", "eager") or type(model.lm_head) is not nn.Linear:
+    if model.config._attn_implementation not in ("sdpa", "eager") or type(model.lm_head) not in PLAIN_LINEARS:
         return False
     for layer in model.model.layers:
         if type(layer) is not LlamaDecoderLayer:
             return False
         attention, mlp = layer.self_attn, layer.mlp
         projections = (attention.q_proj, attention.k_proj, attention.v_proj, attention.o_proj)
-        if any(type(p) is not nn.Linear for p in (*projections, mlp.gate_proj, mlp.up_proj, mlp.down_proj)):
+        if any(type(p) not in PLAIN_LINEARS for p in (*projections, mlp.gate_proj, mlp.up_proj, mlp.down_proj)):
             return False
         if type(layer.input_layernorm) is not LlamaRMSNorm or type(layer.post_attention_layernorm) is not LlamaRMSNorm:
             return False
@@ -180,7 +180,7 @@ def _linear(x: torch.Tensor, layer: nn.Linear, few_rows: bool = False) -> torch.
     if few_rows and x.numel() == x.shape[-1] and layer.weight.numel() >= MV_MIN_WEIGHTS:  # one bf16 row, no kernels
         out = torch.mv(layer.weight, x.reshape(-1)).view(*x.shape[:-1], -1)
         return out if layer.bias is None else out + layer.bias
-    return F.linear(x, layer.weight, layer.bias)
+    return fp32_products.linear(x, layer.weight, layer.bias)  # oneDNN where MKL is slow (fp32, many rows)
 
 
 KV_ROOM = 64  # tokens: the least room a layer's key / value buffers gain when they grow (they at least double)
