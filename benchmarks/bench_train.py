@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -130,6 +131,11 @@ def write_data(root: Path, count: int) -> str:
     return f"image-text:{root / 'pairs.jsonl'},root={root / 'images'}"
 
 
+def _onednn_linear_flops(x_shape: list[int], weight_shape: list[int], *_: object, **__: object) -> int:
+    """FlopCounterMode's count of oneDNN's linear (models/fp32_products.py), an operator it does not know."""
+    return 2 * math.prod(x_shape) * weight_shape[0]
+
+
 def flops_per_step(config: TrainConfig) -> int:
     """Counted on one global batch (all micro-batches) of the same data and model."""
     sources = config.sources
@@ -138,7 +144,7 @@ def flops_per_step(config: TrainConfig) -> int:
     apply_stage(model, config.stage)
     assert model.processor is not None
     data = StageData(sources, records, model.processor, seed=0, val_fraction=0.0, augmentation=None)
-    counter = FlopCounterMode(display=False)
+    counter = FlopCounterMode(display=False, custom_mapping={torch.ops.mkldnn._linear_pointwise: _onednn_linear_flops})
     with counter:
         batch = collate(data.train_examples(0, config.batch_size, 0, 1).examples, model.processor)
         model(**batch, answer_loss_only=True).loss.backward()  # what the trainer runs
