@@ -117,7 +117,7 @@ def test_which_cpus_take_onednn(monkeypatch: pytest.MonkeyPatch, setting, vendor
         monkeypatch.delenv("EMBODIEDGPT_FP32_PRODUCTS", raising=False)
     else:
         monkeypatch.setenv("EMBODIEDGPT_FP32_PRODUCTS", setting)
-    monkeypatch.setattr(fp32_products, "_cpu_vendor", lambda: vendor)
+    monkeypatch.setattr(fp32_products.runinfo, "cpu_vendor", lambda: vendor)
     monkeypatch.setattr(fp32_products.platform, "machine", lambda: "x86_64")
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
     monkeypatch.setattr(torch.backends.mkldnn, "is_available", lambda: True)

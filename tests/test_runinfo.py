@@ -1,9 +1,13 @@
 """The machine facts a run records beside its outputs."""
 
+import platform
+import re
+from pathlib import Path
+
 import pytest
 import torch
 
-from embodiedgpt.runinfo import bf16_in_hardware, cpu_name, run_environment
+from embodiedgpt.runinfo import bf16_in_hardware, cpu_name, cpu_vendor, run_environment
 
 
 @pytest.mark.parametrize(
@@ -22,3 +26,11 @@ def test_the_run_environment_names_the_machine():
     environment = run_environment()
     assert environment["processor"] == cpu_name() and environment["processor"]
     assert environment["torch"] == torch.__version__
+
+
+def test_the_cpu_vendor_is_the_first_vendor_id_of_cpuinfo():
+    cpuinfo = Path("/proc/cpuinfo")
+    if not cpuinfo.is_file():
+        pytest.skip("no /proc/cpuinfo here")
+    found = re.search(r"^vendor_id\s*:\s*(.+)$", cpuinfo.read_text(), re.MULTILINE)
+    assert cpu_vendor() == (found.group(1).strip() if found else platform.processor())

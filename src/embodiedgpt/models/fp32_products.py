@@ -17,24 +17,16 @@ from __future__ import annotations
 import functools
 import os
 import platform
-from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from embodiedgpt import runinfo
+
 MIN_ROWS = 16  # rows from which a product goes through oneDNN (fewer: the lean passes' row kernels, or F.linear)
 CHOICES = ("auto", "mkl", "onednn")
-
-
-def _cpu_vendor() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.is_file():
-        for line in cpuinfo.read_text(errors="replace").splitlines():
-            if line.startswith("vendor_id"):
-                return line.partition(":")[2].strip()
-    return platform.processor()
 
 
 @functools.cache
@@ -49,7 +41,7 @@ def onednn_preferred() -> bool:
         return False
     if choice == "onednn":
         return True
-    return torch.backends.cpu.get_cpu_capability() == "AVX512" and _cpu_vendor() != "GenuineIntel"
+    return torch.backends.cpu.get_cpu_capability() == "AVX512" and runinfo.cpu_vendor() != "GenuineIntel"
 
 
 def _product(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
