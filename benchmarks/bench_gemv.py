@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
 
 import torch
 
@@ -26,32 +27,48 @@ LAYER = [(4096, 4096)] * 4 + [(11008, 4096)] * 2 + [(4096, 11008)]
 DEMO_STEP = ([(192, 192)] * 4 + [(768, 192)] * 2 + [(192, 768)]) * 4 + [(32002, 192)]
 
 
+def rates_in_turns(paths: dict[str, Callable[[], object]], work: float, rounds: int) -> dict[str, list[float]]:
+    """Each path's rate (`work` per second) in each of `rounds` rounds, the paths taking turns within a round."""
+    rates: dict[str, list[float]] = {name: [] for name in paths}
+    for _ in range(rounds):
+        for name, run in paths.items():
+            start = time.perf_counter()
+            run()
+            rates[name].append(work / (time.perf_counter() - start))
+    return rates
+
+
+def print_rates(title: str, unit: str, rates: dict[str, list[float]], baseline: str) -> None:
+    print(title)
+    print(f"| product | {unit} (median) | {unit} (range) | against {baseline} |\n|---|---:|---:|---:|")
+    against = statistics.median(rates[baseline])
+    for name, values in rates.items():
+        median = statistics.median(values)
+        print(f"| {name} | {median:.1f} | {min(values):.1f}-{max(values):.1f} | {median / against:.2f}x |")
+
+
 def batch_rows(rows: int, rounds: int) -> None:
     """The kernel's rate on a batched step's few fp32 rows, against F.linear (what a batch would use without it)."""
     torch.set_num_threads(1)
     generator = torch.Generator().manual_seed(0)
     matrices = [torch.randn(shape, generator=generator) for shape in DEMO_STEP]
     inputs = {width: torch.randn(rows, width, generator=generator) for _, width in DEMO_STEP}
-    paths = {"F.linear": torch.nn.functional.linear, "row kernel": row_kernels.linear_rows}
     for matrix in matrices[-1:] + matrices[:7]:
         x = inputs[matrix.shape[1]]
         assert torch.allclose(row_kernels.linear_rows(x, matrix), x @ matrix.T, rtol=1e-4, atol=1e-4)
-    flops = 2 * rows * sum(m.numel() for m in matrices)
-    rates: dict[str, list[float]] = {name: [] for name in paths}
-    for _ in range(rounds):
-        for name, multiply in paths.items():
-            start = time.perf_counter()
+
+    def step(multiply: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> Callable[[], None]:
+        def five_steps() -> None:
             for _ in range(5):
                 for matrix in matrices:
                     multiply(inputs[matrix.shape[1]], matrix)
-            rates[name].append(5 * flops / (time.perf_counter() - start) / 1e9)
-    baseline = statistics.median(rates["F.linear"])
-    print(f"{rows} fp32 rows times the demo preset's {len(matrices)} decoding matrices, {rounds} rounds taking turns, "
-          f"1 thread, on {cpu_name()}")  # fmt: skip
-    print("| product | GFLOP/s (median) | GFLOP/s (range) | against F.linear |\n|---|---:|---:|---:|")
-    for name, values in rates.items():
-        median = statistics.median(values)
-        print(f"| {name} | {median:.1f} | {min(values):.1f}-{max(values):.1f} | {median / baseline:.2f}x |")
+
+        return five_steps
+
+    paths = {"F.linear": step(torch.nn.functional.linear), "row kernel": step(row_kernels.linear_rows)}
+    gflop = 5 * 2 * rows * sum(m.numel() for m in matrices) / 1e9
+    title = f"{rows} fp32 rows times the demo preset's {len(matrices)} decoding matrices, {rounds} rounds taking turns"
+    print_rates(f"{title}, 1 thread, on {cpu_name()}", "GFLOP/s", rates_in_turns(paths, gflop, rounds), "F.linear")
 
 
 def main() -> None:
@@ -70,26 +87,19 @@ def main() -> None:
     generator = torch.Generator().manual_seed(0)
     matrices = [torch.randn(shape, generator=generator).bfloat16() for _ in range(args.layers) for shape in LAYER]
     rows = {width: torch.randn(width, generator=generator).bfloat16() for _, width in LAYER}
-    paths = {"torch.mv": torch.mv, "AVX2 kernel": lambda matrix, row: row_kernels.linear_rows(row, matrix)}
+    products = {"torch.mv": torch.mv, "AVX2 kernel": lambda matrix, row: row_kernels.linear_rows(row, matrix)}
     for matrix in matrices[: len(LAYER)]:  # the same product, up to the order of the sums
         exact = matrix.double() @ rows[matrix.shape[1]].double()
-        for multiply in paths.values():
+        for multiply in products.values():
             assert (multiply(matrix, rows[matrix.shape[1]]).double() - exact).abs().max() <= exact.abs().max() * 0.02
-    read = sum(m.numel() * m.element_size() for m in matrices)
-    rates: dict[str, list[float]] = {name: [] for name in paths}
-    for _ in range(args.rounds):
-        for name, multiply in paths.items():
-            start = time.perf_counter()
-            for matrix in matrices:
-                multiply(matrix, rows[matrix.shape[1]])
-            rates[name].append(read / (time.perf_counter() - start) / 1e9)
-    baseline = statistics.median(rates["torch.mv"])
-    print(f"one bf16 row times {len(matrices)} matrices ({read / 1e9:.2f} GB), {args.rounds} rounds taking turns, "
-          f"{torch.get_num_threads()} threads, on {cpu_name()}")  # fmt: skip
-    print("| product | GB/s (median) | GB/s (range) | against torch.mv |\n|---|---:|---:|---:|")
-    for name, values in rates.items():
-        median = statistics.median(values)
-        print(f"| {name} | {median:.1f} | {min(values):.1f}-{max(values):.1f} | {median / baseline:.2f}x |")
+    paths = {
+        name: (lambda multiply=multiply: [multiply(m, rows[m.shape[1]]) for m in matrices])
+        for name, multiply in products.items()
+    }
+    read = sum(m.numel() * m.element_size() for m in matrices) / 1e9
+    title = f"one bf16 row times {len(matrices)} matrices ({read:.2f} GB), {args.rounds} rounds taking turns"
+    threads = f"{torch.get_num_threads()} threads, on {cpu_name()}"
+    print_rates(f"{title}, {threads}", "GB/s", rates_in_turns(paths, read, args.rounds), "torch.mv")
 
 
 if __name__ == "__main__":
