@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from embodiedgpt.models.fp32_products import onednn_preferred
 from embodiedgpt.runinfo import bf16_in_hardware, cpu_name, cpu_vendor, run_environment
 
 
@@ -26,6 +27,7 @@ def test_the_run_environment_names_the_machine():
     environment = run_environment()
     assert environment["processor"] == cpu_name() and environment["processor"]
     assert environment["torch"] == torch.__version__
+    assert environment["fp32_products"] == ("onednn" if onednn_preferred() else "pytorch")
 
 
 def test_the_cpu_vendor_is_the_first_vendor_id_of_cpuinfo():

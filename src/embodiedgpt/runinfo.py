@@ -65,6 +65,9 @@ def run_environment() -> dict[str, Any]:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             versions[name] = None
-    machine = {"processor": cpu_name(), "bf16_in_hardware": bf16_in_hardware()}
+    from embodiedgpt.models.fp32_products import onednn_preferred  # what the fp32 results' rounding depends on
+
+    fp32_products = "onednn" if onednn_preferred() else "pytorch"
+    machine = {"processor": cpu_name(), "bf16_in_hardware": bf16_in_hardware(), "fp32_products": fp32_products}
     return {"python": sys.version.split()[0], "platform": platform.platform(), "git": git_revision(), **machine,
             **versions}  # fmt: skip
