@@ -3,6 +3,8 @@ switch."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -164,3 +166,34 @@ def test_the_model_routes_its_linear_layers() -> None:
     layers = [m for m in model.modules() if isinstance(m, nn.Linear)]
     assert layers and all(type(m) is Fp32Linear for m in layers)
     assert supports_lean_inference(model.language_model)
+
+
+@needs_onednn
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two cores to tell one thread from two")
+def test_a_worker_thread_runs_onednn_with_torchs_thread_count(onednn) -> None:
+    """torch.set_num_threads sets the calling thread's OpenMP setting only, and oneDNN reads the calling thread's:
+    a worker thread's products still keep to torch's one thread (its CPU time no more than its wall time; two
+    threads gave 1.96x, measured)."""
+    import threading
+    import time
+
+    x, weight = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    busy: list[float] = []
+
+    def work() -> None:
+        linear(x, weight)  # warm
+        cpu, wall = time.process_time(), time.perf_counter()
+        for _ in range(4):
+            linear(x, weight)
+        busy.append((time.process_time() - cpu) / (time.perf_counter() - wall))
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        worker = threading.Thread(target=work)
+        worker.start()
+        worker.join()
+    finally:
+        torch.set_num_threads(before)
+    assert len(busy) == 1 and busy[0] < 1.4, f"{busy[0]:.2f} cores busy"
+    assert len(onednn) == 5

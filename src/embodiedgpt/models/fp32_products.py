@@ -17,6 +17,7 @@ from __future__ import annotations
 import functools
 import os
 import platform
+import threading
 from typing import Any
 
 import torch
@@ -44,8 +45,24 @@ def onednn_preferred() -> bool:
     return torch.backends.cpu.get_cpu_capability() == "AVX512" and runinfo.cpu_vendor() != "GenuineIntel"
 
 
+_THREAD = threading.local()
+
+
+def match_openmp_threads() -> None:
+    """Makes this thread's OpenMP team size torch's thread count. oneDNN runs as many OpenMP threads as the calling
+    thread's own setting, and torch.set_num_threads sets it for the thread that calls it alone: in any other thread
+    (a server's worker, the autograd of a data thread) oneDNN ran on every core (measured: a 2048 x 2048 product
+    in a Python thread after torch.set_num_threads(1) in the main one kept two cores busy). MKL and PyTorch's own
+    kernels read torch's count wherever they run."""
+    wanted = torch.get_num_threads()
+    if getattr(_THREAD, "threads", None) != wanted:
+        torch.set_num_threads(wanted)  # the same count: sets the calling thread's OpenMP setting too
+        _THREAD.threads = wanted
+
+
 def _product(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """x (..., I) times weight (O, I) transposed, plus bias: oneDNN's fp32 product (strided operands accepted)."""
+    match_openmp_threads()
     return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
 
 
@@ -121,6 +138,7 @@ __all__ = [
     "PLAIN_LINEARS",
     "Fp32Linear",
     "linear",
+    "match_openmp_threads",
     "onednn_preferred",
     "route_linear_layers",
     "through_onednn",

@@ -80,7 +80,7 @@ class ActionServer:
             reads_plan = self.policy.extractor.variant.text == "plan"
             text: str | None = plan if reads_plan else self.policy.text_for(image, goal)
         else:
-            with self.engine.admit("planning"), self.engine.lock:
+            with self.engine.admit("planning"), self.engine.generating():
                 text = self.policy.text_for(image, goal)
         made = Session(goal, text)
         with self._sessions_lock:
@@ -105,7 +105,7 @@ class ActionServer:
             try:
                 requests = [p.item for p in group]
                 state = torch.as_tensor(np.stack([r.state for r in requests]))
-                with self.engine.lock:
+                with self.engine.generating():
                     images = np.stack([r.image for r in requests])
                     actions = self.policy.act(images, [r.text for r in requests], state)
                 self.batches.append(len(group))

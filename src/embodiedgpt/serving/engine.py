@@ -25,6 +25,7 @@ from embodiedgpt.inference import (
     prepare_inputs,
 )
 from embodiedgpt.models.embodiedgpt import EmbodiedGPTForConditionalGeneration
+from embodiedgpt.models.fp32_products import match_openmp_threads
 from embodiedgpt.processing.plan_format import Plan, try_parse_plan
 from embodiedgpt.processing.processor import STOP_STRINGS, EmbodiedGPTProcessor, Message, first_stop
 from embodiedgpt.serving.batching import Busy, MicroBatcher, Pending
@@ -99,6 +100,14 @@ class Engine:
         """A place among the requests inside; raises Busy at once when they are all taken."""
         return self.admission.enter(what)
 
+    @contextmanager
+    def generating(self) -> Iterator[None]:
+        """The model's lock, without gradients, this thread's OpenMP team as torch's thread count (oneDNN's
+        products read the calling thread's own setting: fp32_products.match_openmp_threads)."""
+        with self.lock, torch.no_grad():
+            match_openmp_threads()
+            yield
+
     def _inputs(self, conversation: list[Message], visual: Visual | None, system: str | None) -> dict[str, Tensor]:
         assert self.processor is not None
         with self.text_lock:
@@ -112,7 +121,7 @@ class Engine:
         if self.batcher is not None and batchable(options) is not None:
             reply: Reply = self.batcher.submit((inputs, options)).result()
             return reply
-        with self.lock:
+        with self.generating():
             return generate_from_inputs(self.model, inputs, options)
 
     def _generate(self, batch: list[Pending[Prepared]]) -> None:
@@ -127,7 +136,7 @@ class Engine:
         for group in groups.values():
             try:
                 prepared, options = [p.item[0] for p in group], [p.item[1] for p in group]
-                with self.lock, torch.no_grad():
+                with self.generating():
                     replies = generate_batch(self.model, prepared, options)
                 for pending, reply in zip(group, replies, strict=True):
                     pending.future.set_result(reply)
@@ -158,7 +167,7 @@ class Engine:
 
         def run() -> None:
             try:
-                with self.lock, torch.no_grad():
+                with self.generating():
                     result.append(generate_from_inputs(self.model, inputs, options, streamer))
             except BaseException as error:  # handed to the consumer below
                 result.append(error)
