@@ -120,7 +120,7 @@ def test_which_cpus_take_onednn(monkeypatch: pytest.MonkeyPatch, setting, vendor
     else:
         monkeypatch.setenv("EMBODIEDGPT_FP32_PRODUCTS", setting)
     monkeypatch.setattr(fp32_products.runinfo, "cpu_vendor", lambda: vendor)
-    monkeypatch.setattr(fp32_products.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr(fp32_products.runinfo, "cpu_is_x86", lambda: True)
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
     monkeypatch.setattr(torch.backends.mkldnn, "is_available", lambda: True)
     fp32_products.onednn_preferred.cache_clear()

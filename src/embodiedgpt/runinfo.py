@@ -37,6 +37,11 @@ def cpu_name() -> str:
     return _cpuinfo("model name") or platform.processor() or platform.machine()
 
 
+def cpu_is_x86() -> bool:
+    """Whether this is an x86-64 CPU (the row kernels' and oneDNN routing's precondition)."""
+    return platform.machine().lower() in ("x86_64", "amd64")
+
+
 def cpu_vendor() -> str:
     """The CPU's vendor ("GenuineIntel", "AuthenticAMD", ...; Linux's /proc/cpuinfo), else what `platform` knows."""
     return _cpuinfo("vendor_id") or platform.processor()

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import functools
 import os
-import platform
 import threading
 from typing import Any
 
@@ -37,8 +36,7 @@ def onednn_preferred() -> bool:
     choice = os.environ.get("EMBODIEDGPT_FP32_PRODUCTS", "auto").strip().lower()
     if choice not in CHOICES:
         raise ValueError(f"EMBODIEDGPT_FP32_PRODUCTS={choice!r}: expected one of {', '.join(CHOICES)}")
-    x86 = platform.machine().lower() in ("x86_64", "amd64")
-    if choice == "mkl" or not x86 or not torch.backends.mkldnn.is_available():
+    if choice == "mkl" or not runinfo.cpu_is_x86() or not torch.backends.mkldnn.is_available():
         return False
     if choice == "onednn":
         return True

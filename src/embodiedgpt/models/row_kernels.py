@@ -23,11 +23,12 @@ False and callers keep torch's operations (torch.mv for a single bf16 row).
 from __future__ import annotations
 
 import functools
-import platform
 import warnings
 from typing import Any
 
 import torch
+
+from embodiedgpt import runinfo
 
 SOURCE = r"""
 #include <torch/extension.h>
@@ -348,8 +349,8 @@ torch::Tensor prompt_attention_rows(torch::Tensor q, torch::Tensor k, torch::Ten
 @functools.cache
 def _extension() -> Any:
     """The compiled kernel, or None where it cannot be built here (the reason is warned once)."""
-    x86 = platform.machine().lower() in ("x86_64", "amd64")
-    if not x86 or not torch.backends.cpu.get_cpu_capability().startswith("AVX"):  # AVX2 or AVX512: AVX2 is there
+    avx2 = torch.backends.cpu.get_cpu_capability().startswith("AVX")  # AVX2 or AVX512: AVX2 is there
+    if not runinfo.cpu_is_x86() or not avx2:
         return None
     from torch.utils.cpp_extension import load_inline
 
